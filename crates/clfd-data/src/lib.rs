@@ -1,0 +1,3 @@
+//! The MCAP demonstration store.
+//!
+//! Not built yet: see the store issue.

@@ -1,0 +1,44 @@
+//! The one error type of this crate: every variant is bad input, named after the argument.
+
+/// Why a metric could not be computed. Each message names the offending argument.
+#[derive(Debug, Clone, PartialEq, thiserror::Error)]
+pub enum MetricsError {
+    #[error("{name}: sequence is empty (0 frames)")]
+    EmptySequence { name: String },
+    #[error("{name}: embedding dimension is 0")]
+    ZeroDimension { name: String },
+    #[error("{name}: holds {values} values, which is not {rows} x {dim}")]
+    ShapeMismatch {
+        name: String,
+        values: usize,
+        rows: usize,
+        dim: usize,
+    },
+    #[error("{name}: value {value} at frame {frame}, dimension {component} is not finite")]
+    NonFinite {
+        name: String,
+        value: f32,
+        frame: usize,
+        component: usize,
+    },
+    #[error("embedding dimensions differ: {a_name} has D = {a_dim}, {b_name} has D = {b_dim}")]
+    DimensionMismatch {
+        a_name: String,
+        a_dim: usize,
+        b_name: String,
+        b_dim: usize,
+    },
+    #[error(
+        "views must be synchronized (same number of frames): {a_name} has {a_len}, {b_name} has {b_len}"
+    )]
+    Unsynchronized {
+        a_name: String,
+        a_len: usize,
+        b_name: String,
+        b_len: usize,
+    },
+    #[error("demos[{demo}] has {views} view(s); alignment needs at least 2")]
+    TooFewViews { demo: usize, views: usize },
+    #[error("no demos given")]
+    NoDemos,
+}

@@ -1,0 +1,149 @@
+//! Nearest neighbours of one embedding set in another.
+
+use rayon::prelude::*;
+
+use crate::kernel::{PackedReference, CHUNK_ROWS};
+use crate::{Embeddings, MetricsError};
+
+/// For each frame of a query set, its nearest frame in a reference set.
+#[derive(Debug, Clone, PartialEq)]
+pub struct Neighbours {
+    /// `index[i]` = argmin_j ||query[i] - reference[j]||_2, ties toward the lower `j`.
+    pub index: Vec<u32>,
+    /// `distance[i]` = ||query[i] - reference[index[i]]||_2, computed directly (not expanded).
+    pub distance: Vec<f32>,
+}
+
+/// Nearest neighbour (Euclidean) in `reference` of every frame of `query`.
+///
+/// The search ranks candidates by `|b|^2 - 2 a.b` in f32, so two candidates whose distances
+/// differ by less than f32 rounding of that expression may be ranked either way; exact ties
+/// (duplicate reference frames) always go to the lower index. The returned distance of the
+/// winner is recomputed as `sqrt(sum (a - b)^2)`.
+pub fn nearest_neighbours(
+    query: &Embeddings<'_>,
+    reference: &Embeddings<'_>,
+) -> Result<Neighbours, MetricsError> {
+    query.check_same_dim(reference)?;
+    let packed = PackedReference::new(reference.data(), reference.len(), reference.dim());
+    Ok(nearest_with_packed(query, reference, &packed))
+}
+
+pub(crate) fn nearest_with_packed(
+    query: &Embeddings<'_>,
+    reference: &Embeddings<'_>,
+    packed: &PackedReference,
+) -> Neighbours {
+    let dim = query.dim();
+    let mut index = vec![0u32; query.len()];
+    index
+        .par_chunks_mut(CHUNK_ROWS)
+        .zip(query.data().par_chunks(CHUNK_ROWS * dim))
+        .for_each(|(out, rows)| packed.nearest_chunk(rows, out));
+    let distance = index
+        .par_iter()
+        .enumerate()
+        .map(|(i, &j)| {
+            let sq: f32 = query
+                .row(i)
+                .iter()
+                .zip(reference.row(j as usize))
+                .map(|(a, b)| (a - b) * (a - b))
+                .sum();
+            sq.sqrt()
+        })
+        .collect();
+    Neighbours { index, distance }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    fn brute_force(a: &[f32], b: &[f32], dim: usize) -> Vec<u32> {
+        a.chunks(dim)
+            .map(|q| {
+                let mut best = (f64::INFINITY, 0u32);
+                for (j, r) in b.chunks(dim).enumerate() {
+                    let d: f64 = q.iter().zip(r).map(|(x, y)| ((x - y) as f64).powi(2)).sum();
+                    if d < best.0 {
+                        best = (d, j as u32);
+                    }
+                }
+                best.1
+            })
+            .collect()
+    }
+
+    fn pseudo_random(n: usize, seed: u64) -> Vec<f32> {
+        let mut state = seed.wrapping_mul(6364136223846793005).wrapping_add(1);
+        (0..n)
+            .map(|_| {
+                state = state
+                    .wrapping_mul(6364136223846793005)
+                    .wrapping_add(1442695040888963407);
+                ((state >> 40) as f32 / (1u64 << 24) as f32) * 2.0 - 1.0
+            })
+            .collect()
+    }
+
+    #[test]
+    fn matches_brute_force_on_odd_sizes() {
+        for &(la, lb, dim) in &[
+            (1, 1, 1),
+            (7, 5, 3),
+            (50, 33, 32),
+            (97, 131, 17),
+            (200, 300, 64),
+        ] {
+            let a = pseudo_random(la * dim, 1);
+            let b = pseudo_random(lb * dim, 2);
+            let qa = Embeddings::new("a", &a, la, dim).unwrap();
+            let qb = Embeddings::new("b", &b, lb, dim).unwrap();
+            let got = nearest_neighbours(&qa, &qb).unwrap();
+            assert_eq!(
+                got.index,
+                brute_force(&a, &b, dim),
+                "la={la} lb={lb} dim={dim}"
+            );
+        }
+    }
+
+    #[test]
+    fn duplicate_reference_frames_tie_toward_lower_index() {
+        let dim = 4;
+        let frame = [0.5f32, -1.0, 2.0, 0.25];
+        let mut b = pseudo_random(40 * dim, 3);
+        for j in [7usize, 23, 35] {
+            b[j * dim..(j + 1) * dim].copy_from_slice(&frame);
+        }
+        let qa = Embeddings::new("a", &frame, 1, dim).unwrap();
+        let qb = Embeddings::new("b", &b, 40, dim).unwrap();
+        let got = nearest_neighbours(&qa, &qb).unwrap();
+        assert_eq!(got.index, vec![7]);
+        assert_eq!(got.distance, vec![0.0]);
+    }
+
+    #[test]
+    fn distances_are_exact_for_the_winner() {
+        let a = [0.0f32, 0.0, 3.0, 4.0];
+        let b = [3.0f32, 4.0, 10.0, 10.0];
+        let qa = Embeddings::new("a", &a, 2, 2).unwrap();
+        let qb = Embeddings::new("b", &b, 2, 2).unwrap();
+        let got = nearest_neighbours(&qa, &qb).unwrap();
+        assert_eq!(got.index, vec![0, 0]);
+        assert_eq!(got.distance, vec![5.0, 0.0]);
+    }
+
+    #[test]
+    fn mismatched_dimension_is_an_error_naming_both() {
+        let a = [0.0f32; 6];
+        let qa = Embeddings::new("a", &a, 2, 3).unwrap();
+        let qb = Embeddings::new("b", &a, 3, 2).unwrap();
+        let err = nearest_neighbours(&qa, &qb).unwrap_err();
+        assert_eq!(
+            err.to_string(),
+            "embedding dimensions differ: a has D = 3, b has D = 2"
+        );
+    }
+}

@@ -1,0 +1,89 @@
+//! The exception hierarchy and the one mapping from Rust errors to Python exceptions.
+//!
+//! `ClfdError` is the root; `InvalidInputError` is also a `ValueError` and `DataError` also an
+//! `OSError`, so callers can catch either the library's or Python's usual class. The classes
+//! are made with `type(...)` at import because pyo3's `create_exception!` takes one base.
+
+use pyo3::exceptions::{PyException, PyOSError, PyValueError};
+use pyo3::prelude::*;
+use pyo3::sync::PyOnceLock;
+use pyo3::types::{PyDict, PyTuple, PyType};
+
+static CLFD_ERROR: PyOnceLock<Py<PyType>> = PyOnceLock::new();
+static INVALID_INPUT_ERROR: PyOnceLock<Py<PyType>> = PyOnceLock::new();
+static DATA_ERROR: PyOnceLock<Py<PyType>> = PyOnceLock::new();
+
+fn new_class<'py>(
+    py: Python<'py>,
+    name: &str,
+    doc: &str,
+    bases: Vec<Bound<'py, PyType>>,
+) -> PyResult<Bound<'py, PyType>> {
+    let namespace = PyDict::new(py);
+    namespace.set_item("__doc__", doc)?;
+    namespace.set_item("__module__", "clfd")?;
+    let class = py
+        .get_type::<PyType>()
+        .call1((name, PyTuple::new(py, bases)?, namespace))?;
+    Ok(class.cast_into::<PyType>()?)
+}
+
+pub(crate) fn register(m: &Bound<'_, PyModule>) -> PyResult<()> {
+    let py = m.py();
+    let root = new_class(
+        py,
+        "ClfdError",
+        "Root of every error raised by clfd.",
+        vec![py.get_type::<PyException>()],
+    )?;
+    let invalid = new_class(
+        py,
+        "InvalidInputError",
+        "An argument has the wrong shape, type or value; the message names it.",
+        vec![root.clone(), py.get_type::<PyValueError>()],
+    )?;
+    let data = new_class(
+        py,
+        "DataError",
+        "A file is missing, truncated or corrupt; the message names it.",
+        vec![root.clone(), py.get_type::<PyOSError>()],
+    )?;
+    m.add("ClfdError", &root)?;
+    m.add("InvalidInputError", &invalid)?;
+    m.add("DataError", &data)?;
+    let _ = CLFD_ERROR.set(py, root.unbind());
+    let _ = INVALID_INPUT_ERROR.set(py, invalid.unbind());
+    let _ = DATA_ERROR.set(py, data.unbind());
+    Ok(())
+}
+
+fn raise(py: Python<'_>, class: &PyOnceLock<Py<PyType>>, message: String) -> PyErr {
+    match class.get(py) {
+        Some(class) => PyErr::from_type(class.bind(py).clone(), message),
+        None => PyException::new_err(message),
+    }
+}
+
+/// Bad input from the caller: becomes `clfd.InvalidInputError` (a `ValueError`).
+pub(crate) fn invalid_input(message: impl Into<String>) -> PyErr {
+    Python::attach(|py| raise(py, &INVALID_INPUT_ERROR, message.into()))
+}
+
+/// Everything the Rust core can fail with, mapped in one place.
+pub(crate) enum Error {
+    Metrics(clfd_metrics::MetricsError),
+}
+
+impl From<clfd_metrics::MetricsError> for Error {
+    fn from(e: clfd_metrics::MetricsError) -> Self {
+        Error::Metrics(e)
+    }
+}
+
+impl From<Error> for PyErr {
+    fn from(e: Error) -> PyErr {
+        match e {
+            Error::Metrics(e) => invalid_input(e.to_string()),
+        }
+    }
+}

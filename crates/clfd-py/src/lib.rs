@@ -1,0 +1,17 @@
+//! `clfd._native`: the Rust core as a Python extension module.
+//!
+//! Python code should import from `clfd` (which re-exports and documents this module, see
+//! `python/clfd/_native.pyi`), not from here.
+
+mod errors;
+mod metrics;
+
+use pyo3::prelude::*;
+
+#[pymodule]
+fn _native(m: &Bound<'_, PyModule>) -> PyResult<()> {
+    m.add("__version__", env!("CARGO_PKG_VERSION"))?;
+    errors::register(m)?;
+    metrics::register(m)?;
+    Ok(())
+}

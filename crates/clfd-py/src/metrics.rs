@@ -1,0 +1,149 @@
+//! Bindings of `clfd-metrics` on numpy arrays: no copy of the input, GIL released while working.
+
+use clfd_metrics::{AlignmentSet, Embeddings};
+use numpy::ndarray::Array2;
+use numpy::{IntoPyArray, PyArray1, PyArray2, PyArrayMethods, PyReadonlyArray2, PyUntypedArray};
+use numpy::{PyUntypedArrayMethods, ToPyArray};
+use pyo3::prelude::*;
+
+use crate::errors::{invalid_input, Error};
+
+/// Borrows a C-contiguous 2-d float32 array, or says which argument is wrong and why.
+fn borrow_matrix<'py>(name: &str, obj: &Bound<'py, PyAny>) -> PyResult<PyReadonlyArray2<'py, f32>> {
+    let Ok(untyped) = obj.cast::<PyUntypedArray>() else {
+        let type_name = obj.get_type().name()?;
+        return Err(invalid_input(format!(
+            "{name}: expected a numpy array, got {type_name}"
+        )));
+    };
+    if untyped.ndim() != 2 {
+        return Err(invalid_input(format!(
+            "{name}: expected a 2-d (frames x dim) array, got {} dimension(s) with shape {:?}",
+            untyped.ndim(),
+            untyped.shape()
+        )));
+    }
+    let Ok(array) = obj.cast::<PyArray2<f32>>() else {
+        return Err(invalid_input(format!(
+            "{name}: expected dtype float32, got {} (clfd.metrics converts; _native does not)",
+            untyped.dtype()
+        )));
+    };
+    if !array.is_c_contiguous() {
+        return Err(invalid_input(format!(
+            "{name}: array is not C-contiguous (clfd.metrics converts; _native does not)"
+        )));
+    }
+    Ok(array.readonly())
+}
+
+fn embeddings<'a>(name: &'a str, array: &'a PyReadonlyArray2<'_, f32>) -> PyResult<Embeddings<'a>> {
+    let shape = array.shape();
+    let data = array
+        .as_slice()
+        .map_err(|_| invalid_input(format!("{name}: array is not C-contiguous")))?;
+    Ok(Embeddings::new(name, data, shape[0], shape[1]).map_err(Error::from)?)
+}
+
+type NeighboursArrays<'py> = (Bound<'py, PyArray1<i64>>, Bound<'py, PyArray1<f32>>);
+
+/// Nearest neighbour in `reference` of every row of `query`: (indices int64, distances float32).
+#[pyfunction]
+fn nearest_neighbours<'py>(
+    py: Python<'py>,
+    query: &Bound<'py, PyAny>,
+    reference: &Bound<'py, PyAny>,
+) -> PyResult<NeighboursArrays<'py>> {
+    let (qa, ra) = (
+        borrow_matrix("query", query)?,
+        borrow_matrix("reference", reference)?,
+    );
+    let (q, r) = (embeddings("query", &qa)?, embeddings("reference", &ra)?);
+    let found = py
+        .detach(|| clfd_metrics::nearest_neighbours(&q, &r))
+        .map_err(Error::from)?;
+    let index: Vec<i64> = found.index.iter().map(|&j| j as i64).collect();
+    Ok((index.into_pyarray(py), found.distance.into_pyarray(py)))
+}
+
+/// Alignment error of view `a` against view `b` of one demo, in percent.
+#[pyfunction]
+fn alignment_error(py: Python<'_>, a: &Bound<'_, PyAny>, b: &Bound<'_, PyAny>) -> PyResult<f64> {
+    let (aa, ba) = (borrow_matrix("a", a)?, borrow_matrix("b", b)?);
+    let (ea, eb) = (embeddings("a", &aa)?, embeddings("b", &ba)?);
+    Ok(py
+        .detach(|| clfd_metrics::alignment_error(&ea, &eb))
+        .map_err(Error::from)?)
+}
+
+/// Alignment error of `demos[d][v]` arrays: (mean percent, pairs as an `P x 4` float64 array of
+/// demo, query view, reference view, percent).
+#[pyfunction]
+fn alignment_error_set<'py>(
+    py: Python<'py>,
+    demos: &Bound<'py, PyAny>,
+) -> PyResult<(f64, Bound<'py, PyArray2<f64>>)> {
+    let mut arrays: Vec<Vec<(String, PyReadonlyArray2<'py, f32>)>> = Vec::new();
+    for (d, views) in demos.try_iter()?.enumerate() {
+        let views = views?;
+        let mut row = Vec::new();
+        let iter = views.try_iter().map_err(|_| {
+            invalid_input(format!("demos[{d}]: expected a sequence of view arrays"))
+        })?;
+        for (v, view) in iter.enumerate() {
+            let name = format!("demos[{d}][{v}]");
+            let array = borrow_matrix(&name, &view?)?;
+            row.push((name, array));
+        }
+        arrays.push(row);
+    }
+    let demos: Vec<Vec<Embeddings<'_>>> = arrays
+        .iter()
+        .map(|views| views.iter().map(|(n, a)| embeddings(n, a)).collect())
+        .collect::<PyResult<_>>()?;
+    let AlignmentSet { mean, pairs } = py
+        .detach(|| clfd_metrics::alignment_error_set(&demos))
+        .map_err(Error::from)?;
+    let table = Array2::from_shape_fn((pairs.len(), 4), |(i, c)| {
+        let p = &pairs[i];
+        [
+            p.demo as f64,
+            p.query_view as f64,
+            p.reference_view as f64,
+            p.error,
+        ][c]
+    });
+    Ok((mean, table.to_pyarray(py)))
+}
+
+/// Cosine-similarity matrix `len(a) x len(b)`, float32.
+#[pyfunction]
+fn cosine_similarity<'py>(
+    py: Python<'py>,
+    a: &Bound<'py, PyAny>,
+    b: &Bound<'py, PyAny>,
+) -> PyResult<Bound<'py, PyArray2<f32>>> {
+    let (aa, ba) = (borrow_matrix("a", a)?, borrow_matrix("b", b)?);
+    let (ea, eb) = (embeddings("a", &aa)?, embeddings("b", &ba)?);
+    let values = py
+        .detach(|| clfd_metrics::cosine_similarity(&ea, &eb))
+        .map_err(Error::from)?;
+    let matrix = Array2::from_shape_vec((ea.len(), eb.len()), values)
+        .map_err(|e| invalid_input(e.to_string()))?;
+    Ok(matrix.into_pyarray(py))
+}
+
+/// The instruction set the metric kernels use on this CPU.
+#[pyfunction]
+fn metrics_instruction_set() -> &'static str {
+    clfd_metrics::instruction_set()
+}
+
+pub(crate) fn register(m: &Bound<'_, PyModule>) -> PyResult<()> {
+    m.add_function(wrap_pyfunction!(nearest_neighbours, m)?)?;
+    m.add_function(wrap_pyfunction!(alignment_error, m)?)?;
+    m.add_function(wrap_pyfunction!(alignment_error_set, m)?)?;
+    m.add_function(wrap_pyfunction!(cosine_similarity, m)?)?;
+    m.add_function(wrap_pyfunction!(metrics_instruction_set, m)?)?;
+    Ok(())
+}

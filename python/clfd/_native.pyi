@@ -1,0 +1,78 @@
+"""Type stubs for the Rust extension ``clfd._native``. Import from ``clfd`` instead.
+
+Every function here takes C-contiguous float32 arrays as they are, without copying, and
+releases the GIL while it works. Anything else is refused with ``InvalidInputError``: the
+wrappers in ``clfd.metrics`` convert first.
+"""
+
+from typing import Final, final
+
+import numpy as np
+import numpy.typing as npt
+
+__all__ = [
+    "ClfdError",
+    "DataError",
+    "InvalidInputError",
+    "alignment_error",
+    "alignment_error_set",
+    "cosine_similarity",
+    "metrics_instruction_set",
+    "nearest_neighbours",
+]
+
+__version__: Final[str]
+
+class ClfdError(Exception):
+    """Root of every error raised by clfd."""
+
+@final
+class InvalidInputError(ClfdError, ValueError):
+    """An argument has the wrong shape, type or value; the message names it."""
+
+@final
+class DataError(ClfdError, OSError):
+    """A file is missing, truncated or corrupt; the message names it."""
+
+F32Matrix = npt.NDArray[np.float32]
+
+def nearest_neighbours(
+    query: F32Matrix, reference: F32Matrix
+) -> tuple[npt.NDArray[np.int64], npt.NDArray[np.float32]]:
+    """Nearest row of ``reference`` (Euclidean) for every row of ``query``.
+
+    Returns:
+        ``(index, distance)``, both of length ``len(query)``; ties go to the lower index.
+
+    Raises:
+        InvalidInputError: not a 2-d C-contiguous float32 array, empty, NaN/inf, or the two
+            embedding dimensions differ.
+    """
+
+def alignment_error(a: F32Matrix, b: F32Matrix) -> float:
+    """Alignment error AE(a, b) in percent (TCN definition), ``a`` and ``b`` of equal length.
+
+    Raises:
+        InvalidInputError: as ``nearest_neighbours``, or the lengths differ.
+    """
+
+def alignment_error_set(demos: list[list[F32Matrix]]) -> tuple[float, npt.NDArray[np.float64]]:
+    """Mean alignment error (percent) over every ordered pair of distinct views of every demo.
+
+    Returns:
+        ``(mean, pairs)`` where ``pairs`` is ``P x 4``: demo, query view, reference view, percent.
+
+    Raises:
+        InvalidInputError: no demos, a demo with fewer than 2 views, views of one demo of
+            different lengths, or any array as in ``nearest_neighbours``.
+    """
+
+def cosine_similarity(a: F32Matrix, b: F32Matrix) -> F32Matrix:
+    """``len(a) x len(b)`` cosine similarities; all-zero rows have similarity 0.
+
+    Raises:
+        InvalidInputError: as ``nearest_neighbours``.
+    """
+
+def metrics_instruction_set() -> str:
+    """``"avx512f"``, ``"avx2+fma"`` or ``"baseline"``: what the metric kernels run with here."""

@@ -1,0 +1,97 @@
+"""Alignment error, nearest neighbours and cosine similarity on numpy arrays.
+
+Thin wrappers over the Rust kernels in ``clfd._native``. Inputs are ``L x D`` arrays of
+embeddings (one row per frame). C-contiguous float32 arrays are passed through without a copy;
+anything else array-like (float64, a non-contiguous view, a torch tensor on the CPU, a list)
+is first converted with ``np.ascontiguousarray(x, dtype=np.float32)``, which copies.
+
+Alignment error is the TCN definition (see DESIGN.md): for synchronized views ``a`` and ``b``
+of ``L`` frames, ``AE(a, b) = mean_i |i - j*(i)| / L`` with ``j*(i)`` the nearest frame of ``b``
+to frame ``i`` of ``a``; reported in percent. Nearest-neighbour ties go to the lower index.
+"""
+
+from __future__ import annotations
+
+from collections.abc import Sequence
+
+import numpy as np
+import numpy.typing as npt
+
+from clfd import _native
+from clfd._native import InvalidInputError
+
+__all__ = [
+    "alignment_error",
+    "alignment_error_set",
+    "cosine_similarity",
+    "instruction_set",
+    "nearest_neighbours",
+]
+
+
+def _as_f32_matrix(x: npt.ArrayLike, name: str) -> npt.NDArray[np.float32]:
+    if isinstance(x, np.ndarray) and x.dtype == np.float32 and x.flags.c_contiguous:
+        return x
+    if hasattr(x, "detach") and hasattr(x, "cpu"):  # a torch tensor
+        x = x.detach().cpu().numpy()
+    try:
+        return np.ascontiguousarray(x, dtype=np.float32)
+    except (TypeError, ValueError) as e:
+        raise InvalidInputError(f"{name}: cannot be read as a float32 array ({e})") from None
+
+
+def nearest_neighbours(
+    query: npt.ArrayLike, reference: npt.ArrayLike
+) -> tuple[npt.NDArray[np.int64], npt.NDArray[np.float32]]:
+    """For each row of ``query`` the index of, and distance to, its nearest row of ``reference``.
+
+    Raises:
+        InvalidInputError: wrong rank, empty, NaN/inf, or mismatched embedding dimension.
+    """
+    return _native.nearest_neighbours(
+        _as_f32_matrix(query, "query"), _as_f32_matrix(reference, "reference")
+    )
+
+
+def alignment_error(a: npt.ArrayLike, b: npt.ArrayLike) -> float:
+    """Alignment error AE(a, b) in percent; not symmetric (frames of ``a`` are matched in ``b``).
+
+    Raises:
+        InvalidInputError: as ``nearest_neighbours``, or ``a`` and ``b`` differ in length.
+    """
+    return _native.alignment_error(_as_f32_matrix(a, "a"), _as_f32_matrix(b, "b"))
+
+
+def alignment_error_set(
+    demos: Sequence[Sequence[npt.ArrayLike]], *, return_pairs: bool = False
+) -> float | tuple[float, npt.NDArray[np.float64]]:
+    """Alignment error in percent of a whole evaluation set, ``demos[d][v]`` an ``L_d x D`` array.
+
+    The mean is over every ordered pair of distinct views of every demo (the TCN paper's and
+    CLfD's Table 1 figure). With ``return_pairs`` also returns the ``P x 4`` array of
+    ``(demo, query view, reference view, percent)`` rows.
+
+    Raises:
+        InvalidInputError: no demos, a demo with under 2 views, unsynchronized views, or any
+            array as in ``nearest_neighbours``.
+    """
+    converted = [
+        [_as_f32_matrix(view, f"demos[{d}][{v}]") for v, view in enumerate(views)]
+        for d, views in enumerate(demos)
+    ]
+    mean, pairs = _native.alignment_error_set(converted)
+    return (mean, pairs) if return_pairs else mean
+
+
+def cosine_similarity(a: npt.ArrayLike, b: npt.ArrayLike) -> npt.NDArray[np.float32]:
+    """The ``len(a) x len(b)`` cosine-similarity matrix; all-zero rows give 0.
+
+    Raises:
+        InvalidInputError: as ``nearest_neighbours``.
+    """
+    return _native.cosine_similarity(_as_f32_matrix(a, "a"), _as_f32_matrix(b, "b"))
+
+
+def instruction_set() -> str:
+    """The SIMD instruction set the kernels picked on this CPU."""
+    return _native.metrics_instruction_set()

@@ -1,0 +1,147 @@
+"""clfd.metrics against a plain numpy reference, on random data and on hand-made cases."""
+
+import clfd
+import numpy as np
+import pytest
+from clfd import metrics
+
+
+def reference_distances(a: np.ndarray, b: np.ndarray) -> np.ndarray:
+    a, b = a.astype(np.float64), b.astype(np.float64)
+    return np.sqrt(((a[:, None, :] - b[None, :, :]) ** 2).sum(-1))
+
+
+def reference_alignment_error(a: np.ndarray, b: np.ndarray) -> float:
+    j = reference_distances(a, b).argmin(axis=1)
+    return 100.0 * np.abs(np.arange(len(a)) - j).mean() / len(a)
+
+
+def assert_same_neighbours(a, b, index, distance):
+    d = reference_distances(a, b)
+    best = d.min(axis=1)
+    # Where f32 rounding picks another candidate, it must be as near as the best within rounding.
+    chosen = d[np.arange(len(a)), index]
+    np.testing.assert_allclose(chosen, best, rtol=1e-4, atol=1e-5)
+    np.testing.assert_allclose(distance, chosen, rtol=1e-5, atol=1e-5)
+    assert np.mean(index == d.argmin(axis=1)) > 0.99
+
+
+@pytest.mark.parametrize("la,lb,dim", [(1, 1, 1), (37, 53, 32), (300, 211, 32), (64, 64, 7)])
+def test_nearest_neighbours_match_numpy(la, lb, dim):
+    rng = np.random.default_rng(la + lb + dim)
+    a = rng.standard_normal((la, dim), dtype=np.float32)
+    b = rng.standard_normal((lb, dim), dtype=np.float32)
+    index, distance = metrics.nearest_neighbours(a, b)
+    assert index.dtype == np.int64 and distance.dtype == np.float32
+    assert_same_neighbours(a, b, index, distance)
+
+
+def test_alignment_error_matches_numpy_on_random_views():
+    rng = np.random.default_rng(1)
+    for length in (5, 80, 257):
+        a = rng.standard_normal((length, 32), dtype=np.float32)
+        b = a + 0.5 * rng.standard_normal((length, 32), dtype=np.float32)
+        assert metrics.alignment_error(a, b) == pytest.approx(reference_alignment_error(a, b))
+
+
+def test_identical_views_have_zero_error():
+    a = np.random.default_rng(2).standard_normal((100, 32), dtype=np.float32)
+    assert metrics.alignment_error(a, a) == 0.0
+
+
+@pytest.mark.parametrize("length", [10, 11, 100])
+def test_reversed_view_gives_the_known_value(length):
+    t = np.arange(length, dtype=np.float32)
+    a = np.stack([t, np.sin(t), 0.1 * t], axis=1)
+    want = 50.0 if length % 2 == 0 else 100.0 * (length**2 - 1) / (2 * length**2)
+    assert metrics.alignment_error(a, a[::-1]) == pytest.approx(want)
+
+
+def test_ties_go_to_the_lower_index():
+    b = np.zeros((6, 4), dtype=np.float32)
+    b[1] = b[4] = 1.0
+    b[[0, 2, 3, 5]] = 5.0
+    index, distance = metrics.nearest_neighbours(np.ones((1, 4), dtype=np.float32), b)
+    assert index.tolist() == [1] and distance.tolist() == [0.0]
+
+
+def test_set_averages_every_ordered_pair_of_every_demo():
+    rng = np.random.default_rng(3)
+    demos = []
+    for length, views in [(30, 2), (45, 3), (12, 5)]:
+        base = rng.standard_normal((length, 32), dtype=np.float32)
+        demos.append(
+            [base + rng.standard_normal(base.shape, dtype=np.float32) for _ in range(views)]
+        )
+    want = [
+        reference_alignment_error(views[q], views[r])
+        for views in demos
+        for q in range(len(views))
+        for r in range(len(views))
+        if q != r
+    ]
+    mean, pairs = metrics.alignment_error_set(demos, return_pairs=True)
+    assert pairs.shape == (2 + 6 + 20, 4)
+    np.testing.assert_allclose(pairs[:, 3], want)
+    assert mean == pytest.approx(np.mean(want))
+    assert metrics.alignment_error_set(demos) == pytest.approx(mean)
+
+
+def test_cosine_similarity_matches_numpy():
+    rng = np.random.default_rng(4)
+    a = rng.standard_normal((70, 32), dtype=np.float32)
+    b = rng.standard_normal((41, 32), dtype=np.float32)
+    b[3] = 0.0
+    norms = np.linalg.norm(b, axis=1, keepdims=True)
+    b_unit = np.divide(b, norms, out=np.zeros_like(b), where=norms > 0)
+    want = (a / np.linalg.norm(a, axis=1, keepdims=True)) @ b_unit.T
+    np.testing.assert_allclose(metrics.cosine_similarity(a, b), want, atol=1e-5)
+
+
+def test_float64_and_non_contiguous_inputs_are_converted():
+    rng = np.random.default_rng(5)
+    a64 = rng.standard_normal((50, 64))
+    strided = a64[:, ::2]
+    assert not strided.flags.c_contiguous
+    b = np.ascontiguousarray(strided, dtype=np.float32)
+    assert metrics.alignment_error(strided, b) == 0.0
+
+
+@pytest.mark.parametrize(
+    "a,b,message",
+    [
+        (np.zeros((3,), np.float32), np.zeros((3, 2), np.float32), "a: expected a 2-d"),
+        (np.zeros((3, 2), np.float32), np.zeros((3, 4), np.float32), "b has D = 4"),
+        (np.zeros((0, 2), np.float32), np.zeros((3, 2), np.float32), "a: sequence is empty"),
+        (np.full((3, 2), np.nan, np.float32), np.zeros((3, 2), np.float32), "a: value NaN"),
+        (np.zeros((3, 2), np.float32), np.full((3, 2), np.inf, np.float32), "b: value inf"),
+        (np.zeros((3, 2), np.float32), np.zeros((4, 2), np.float32), "b has 4"),
+        ("abc", np.zeros((3, 2), np.float32), "a: cannot be read"),
+    ],
+)
+def test_bad_input_raises_a_value_error_naming_the_argument(a, b, message):
+    with pytest.raises(clfd.InvalidInputError, match=message) as caught:
+        metrics.alignment_error(a, b)
+    assert isinstance(caught.value, ValueError) and isinstance(caught.value, clfd.ClfdError)
+
+
+def test_native_module_refuses_what_the_wrapper_would_convert():
+    from clfd import _native
+
+    with pytest.raises(clfd.InvalidInputError, match="dtype float32, got float64"):
+        _native.cosine_similarity(np.zeros((2, 2)), np.zeros((2, 2), np.float32))
+    strided = np.zeros((4, 4), np.float32)[:, ::2]
+    with pytest.raises(clfd.InvalidInputError, match="not C-contiguous"):
+        _native.nearest_neighbours(strided, strided)
+    with pytest.raises(clfd.InvalidInputError, match="expected a numpy array, got list"):
+        _native.alignment_error([[1.0]], np.zeros((1, 1), np.float32))
+
+
+def test_set_rejects_bad_structure():
+    one = np.zeros((3, 2), np.float32)
+    with pytest.raises(clfd.InvalidInputError, match="no demos"):
+        metrics.alignment_error_set([])
+    with pytest.raises(clfd.InvalidInputError, match=r"demos\[1\] has 1 view"):
+        metrics.alignment_error_set([[one, one], [one]])
+    with pytest.raises(clfd.InvalidInputError, match=r"demos\[0\]\[1\] has 2"):
+        metrics.alignment_error_set([[one, one[:2]]])
