@@ -1,0 +1,233 @@
+//! The scene configuration: every dimension, gain and range of the world, with defaults.
+//!
+//! World frame: z up, the table top at z = 0, the robot base at the origin, x pointing away
+//! from the robot. Lengths in metres, masses in kilograms, angles in radians.
+
+use std::path::{Path, PathBuf};
+
+use serde::{Deserialize, Serialize};
+
+use crate::SimError;
+
+/// The whole scene. Load with [`SceneConfig::from_toml_file`]; unset fields keep defaults.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize, Default)]
+#[serde(default, deny_unknown_fields)]
+pub struct SceneConfig {
+    pub physics: PhysicsConfig,
+    pub robot: RobotConfig,
+    pub table: TableConfig,
+    pub cube: CubeConfig,
+    pub goal: GoalConfig,
+    pub placement: PlacementConfig,
+}
+
+/// Integration and contact settings (those that made a friction grasp stable, DESIGN.md).
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+#[serde(default, deny_unknown_fields)]
+pub struct PhysicsConfig {
+    /// Physics time step in seconds.
+    pub dt: f32,
+    /// Control (action) rate in Hz; each action is held for `round(1 / (control_hz * dt))` steps.
+    pub control_hz: f32,
+    pub solver_iterations: usize,
+    /// Natural frequency (Hz) of the contact constraint softness.
+    pub contact_natural_frequency: f32,
+    pub gravity: f32,
+}
+
+impl Default for PhysicsConfig {
+    fn default() -> Self {
+        Self {
+            dt: 1.0 / 240.0,
+            control_hz: 20.0,
+            solver_iterations: 8,
+            contact_natural_frequency: 120.0,
+            gravity: 9.81,
+        }
+    }
+}
+
+/// The robot description and its controller.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+#[serde(default, deny_unknown_fields)]
+pub struct RobotConfig {
+    /// A Panda-like URDF (7 revolute arm joints, 2 prismatic fingers). `None`: the
+    /// `CLFD_PANDA_URDF` environment variable, else the low-poly Panda bundled in this crate.
+    pub urdf: Option<PathBuf>,
+    /// Joint angles at reset (the Panda's "ready" pose by default).
+    pub start_joints: [f32; 7],
+    /// Distance from the hand frame to the grasp point between the fingertips, along hand z.
+    pub tcp_offset: f32,
+    /// Arm joint position motors (acceleration-based): stiffness and damping.
+    pub arm_stiffness: f32,
+    pub arm_damping: f32,
+    /// Finger position motors: stiffness, damping and the largest force, which sets the squeeze.
+    pub finger_stiffness: f32,
+    pub finger_damping: f32,
+    pub finger_max_force: f32,
+    /// Finger opening (each finger, metres) for a gripper command of +1.
+    pub finger_open: f32,
+    /// Friction coefficient of every robot collider.
+    pub friction: f32,
+}
+
+impl Default for RobotConfig {
+    fn default() -> Self {
+        Self {
+            urdf: None,
+            start_joints: [0.0, -0.785, 0.0, -2.356, 0.0, 1.571, 0.785],
+            tcp_offset: 0.1034,
+            arm_stiffness: 1.0e4,
+            arm_damping: 200.0,
+            finger_stiffness: 1.0e3,
+            finger_damping: 50.0,
+            finger_max_force: 4.0,
+            finger_open: 0.04,
+            friction: 1.0,
+        }
+    }
+}
+
+/// The table: a box whose top face is z = 0.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+#[serde(default, deny_unknown_fields)]
+pub struct TableConfig {
+    /// Full extents (x, y, z).
+    pub size: [f32; 3],
+    /// Centre of the top face in x, y.
+    pub centre: [f32; 2],
+    pub friction: f32,
+    pub colour: [f32; 3],
+}
+
+impl Default for TableConfig {
+    fn default() -> Self {
+        Self {
+            size: [1.4, 1.2, 0.05],
+            centre: [0.35, 0.0],
+            friction: 1.0,
+            colour: [0.55, 0.42, 0.30],
+        }
+    }
+}
+
+/// The red box to pick.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+#[serde(default, deny_unknown_fields)]
+pub struct CubeConfig {
+    /// Edge length.
+    pub size: f32,
+    pub mass: f32,
+    pub friction: f32,
+    pub colour: [f32; 3],
+}
+
+impl Default for CubeConfig {
+    fn default() -> Self {
+        Self {
+            size: 0.05,
+            mass: 0.1,
+            friction: 1.0,
+            colour: [0.85, 0.08, 0.08],
+        }
+    }
+}
+
+/// The green goal plane: a thin square pad lying on the table.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+#[serde(default, deny_unknown_fields)]
+pub struct GoalConfig {
+    /// Edge length of the square.
+    pub size: f32,
+    pub thickness: f32,
+    pub colour: [f32; 3],
+}
+
+impl Default for GoalConfig {
+    fn default() -> Self {
+        Self {
+            size: 0.12,
+            thickness: 0.004,
+            colour: [0.10, 0.70, 0.20],
+        }
+    }
+}
+
+/// Where reset may put the box and the goal: centres drawn uniformly in the rectangle.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+#[serde(default, deny_unknown_fields)]
+pub struct PlacementConfig {
+    pub x_range: [f32; 2],
+    pub y_range: [f32; 2],
+    /// Box yaw drawn in [-yaw_range, yaw_range].
+    pub yaw_range: f32,
+    /// Smallest distance between the box and goal centres (they never overlap).
+    pub min_separation: f32,
+}
+
+impl Default for PlacementConfig {
+    fn default() -> Self {
+        Self {
+            x_range: [0.35, 0.62],
+            y_range: [-0.28, 0.28],
+            yaw_range: 0.6,
+            min_separation: 0.18,
+        }
+    }
+}
+
+impl SceneConfig {
+    /// Reads a TOML file; fields it leaves out keep their defaults.
+    pub fn from_toml_file(path: &Path) -> Result<Self, SimError> {
+        let text = std::fs::read_to_string(path).map_err(|e| SimError::ConfigFile {
+            path: path.into(),
+            reason: e.to_string(),
+        })?;
+        let config: Self = toml::from_str(&text).map_err(|e| SimError::ConfigFile {
+            path: path.into(),
+            reason: e.to_string(),
+        })?;
+        config.validate()?;
+        Ok(config)
+    }
+
+    /// Checks values that would make the world meaningless or the placement impossible.
+    pub fn validate(&self) -> Result<(), SimError> {
+        let p = &self.physics;
+        if !(p.dt > 0.0 && p.dt <= 0.05) {
+            return Err(SimError::Config(format!("physics.dt = {} must be in (0, 0.05]", p.dt)));
+        }
+        if !(p.control_hz > 0.0 && p.control_hz * p.dt <= 1.0) {
+            return Err(SimError::Config(format!(
+                "physics.control_hz = {} must be positive and at most 1 / dt",
+                p.control_hz
+            )));
+        }
+        let pl = &self.placement;
+        let (w, h) = (pl.x_range[1] - pl.x_range[0], pl.y_range[1] - pl.y_range[0]);
+        if !(w >= 0.0 && h >= 0.0) {
+            return Err(SimError::Config("placement ranges must be [low, high]".into()));
+        }
+        let clearance = (self.cube.size * std::f32::consts::SQRT_2 + self.goal.size) / 2.0;
+        if pl.min_separation < clearance {
+            return Err(SimError::Config(format!(
+                "placement.min_separation = {} lets the box overlap the goal (needs >= {clearance:.3})",
+                pl.min_separation
+            )));
+        }
+        if (w * w + h * h).sqrt() < pl.min_separation {
+            return Err(SimError::Config(
+                "placement region is too small for min_separation".into(),
+            ));
+        }
+        if self.cube.size <= 0.0 || self.cube.mass <= 0.0 {
+            return Err(SimError::Config("cube.size and cube.mass must be positive".into()));
+        }
+        Ok(())
+    }
+
+    /// Physics steps per control step.
+    pub fn substeps(&self) -> usize {
+        ((1.0 / (self.physics.control_hz * self.physics.dt)).round() as usize).max(1)
+    }
+}

@@ -1,0 +1,231 @@
+//! Loading a Panda-like URDF into a Rapier multibody template, with the pitfalls of
+//! rapier3d-urdf handled: `package://` mesh paths are resolved, a mesh that is missing, of an
+//! unsupported format or that yields no collider is an error (rapier3d-urdf drops it
+//! silently), `<mimic>` is replaced by driving both fingers to the same target, and the
+//! joints' effort and velocity limits, which rapier3d-urdf ignores, are read here.
+
+use std::collections::HashMap;
+use std::path::{Path, PathBuf};
+
+use rapier3d::geometry::MeshConverter;
+use rapier3d::prelude::ColliderBuilder;
+use rapier3d_urdf::{UrdfLoaderOptions, UrdfRobot};
+use urdf_rs::{Geometry, JointType, Robot};
+
+use crate::{RobotConfig, SimError};
+
+/// Number of arm joints of a Panda-like robot.
+pub const ARM_JOINTS: usize = 7;
+
+/// Mesh formats this build can turn into colliders.
+const COLLISION_MESH_FORMATS: &[&str] = &["stl"];
+
+/// The low-poly Panda shipped with this crate: Franka's published kinematics and limits,
+/// capsules for the links, boxes for the hand and fingers.
+pub fn bundled_panda_urdf() -> &'static str {
+    include_str!("../assets/panda_lowpoly.urdf")
+}
+
+/// A loaded robot, ready to be inserted into a world any number of times.
+#[derive(Clone)]
+pub(crate) struct RobotModel {
+    pub(crate) template: UrdfRobot,
+    /// Indices into `template.joints`, from the base outwards.
+    pub(crate) arm_joints: [usize; ARM_JOINTS],
+    pub(crate) finger_joints: [usize; 2],
+    /// Index into `template.links` of the hand (the fingers' parent).
+    pub(crate) hand_link: usize,
+    pub(crate) lower: [f32; ARM_JOINTS],
+    pub(crate) upper: [f32; ARM_JOINTS],
+    /// Joint velocity limits (rad/s) from the URDF; commands beyond them are clipped.
+    pub(crate) velocity_limits: [f32; ARM_JOINTS],
+    pub(crate) efforts: [f32; ARM_JOINTS],
+    pub(crate) finger_upper: f32,
+}
+
+/// Where the URDF comes from: the config, `CLFD_PANDA_URDF`, or the bundled low-poly Panda.
+fn urdf_source(config: &RobotConfig) -> Option<PathBuf> {
+    config
+        .urdf
+        .clone()
+        .or_else(|| std::env::var_os("CLFD_PANDA_URDF").map(PathBuf::from))
+}
+
+/// Turns `package://NAME/rest` into a path, looking for a folder `NAME` beside or above the
+/// URDF's folder (ROS's package layout, and example-robot-data's).
+fn resolve_mesh_path(urdf: &Path, filename: &str) -> PathBuf {
+    let base = urdf.parent().unwrap_or(Path::new("."));
+    let Some(rest) = filename.strip_prefix("package://") else {
+        let p = Path::new(filename.strip_prefix("file://").unwrap_or(filename));
+        return if p.is_absolute() { p.into() } else { base.join(p) };
+    };
+    let (package, inner) = rest.split_once('/').unwrap_or((rest, ""));
+    for dir in base.ancestors() {
+        if dir.file_name().is_some_and(|n| n == package) {
+            return dir.join(inner);
+        }
+        let candidate = dir.join(package);
+        if candidate.is_dir() {
+            return candidate.join(inner);
+        }
+    }
+    base.join(inner)
+}
+
+fn resolve_meshes(robot: &mut Robot, urdf: &Path) -> Result<(), SimError> {
+    for link in &mut robot.links {
+        let geometries = link
+            .collision
+            .iter_mut()
+            .map(|c| (&mut c.geometry, true))
+            .chain(link.visual.iter_mut().map(|v| (&mut v.geometry, false)));
+        for (geometry, is_collision) in geometries {
+            let Geometry::Mesh { filename, .. } = geometry else {
+                continue;
+            };
+            let path = resolve_mesh_path(urdf, filename);
+            if !path.is_file() {
+                return Err(SimError::Mesh {
+                    urdf: urdf.into(),
+                    mesh: filename.clone(),
+                    reason: format!("no file at {}", path.display()),
+                });
+            }
+            let ext = path
+                .extension()
+                .and_then(|e| e.to_str())
+                .unwrap_or("")
+                .to_ascii_lowercase();
+            if is_collision && !COLLISION_MESH_FORMATS.contains(&ext.as_str()) {
+                return Err(SimError::Mesh {
+                    urdf: urdf.into(),
+                    mesh: filename.clone(),
+                    reason: format!(
+                        "collision meshes must be one of {COLLISION_MESH_FORMATS:?}, not .{ext}"
+                    ),
+                });
+            }
+            *filename = path.to_string_lossy().into_owned();
+        }
+    }
+    Ok(())
+}
+
+fn joint_depths(robot: &Robot) -> HashMap<&str, usize> {
+    let parent: HashMap<&str, &str> = robot
+        .joints
+        .iter()
+        .map(|j| (j.child.link.as_str(), j.parent.link.as_str()))
+        .collect();
+    robot
+        .links
+        .iter()
+        .map(|l| {
+            let (mut depth, mut name) = (0, l.name.as_str());
+            while let Some(&p) = parent.get(name) {
+                depth += 1;
+                name = p;
+                if depth > robot.links.len() {
+                    break; // a cycle: urdf-rs does not reject them
+                }
+            }
+            (l.name.as_str(), depth)
+        })
+        .collect()
+}
+
+impl RobotModel {
+    pub(crate) fn load(config: &RobotConfig) -> Result<Self, SimError> {
+        let source = urdf_source(config);
+        let (label, text) = match &source {
+            Some(path) => (
+                path.clone(),
+                std::fs::read_to_string(path).map_err(|e| SimError::Urdf {
+                    path: path.clone(),
+                    reason: e.to_string(),
+                })?,
+            ),
+            None => (
+                PathBuf::from("<bundled panda_lowpoly.urdf>"),
+                bundled_panda_urdf().to_owned(),
+            ),
+        };
+        let mut robot = urdf_rs::read_from_string(&text).map_err(|e| SimError::Urdf {
+            path: label.clone(),
+            reason: e.to_string(),
+        })?;
+        resolve_meshes(&mut robot, &label)?;
+        let options = UrdfLoaderOptions {
+            make_roots_fixed: true,
+            mesh_converter: Some(MeshConverter::ConvexHull),
+            collider_blueprint: ColliderBuilder::default()
+                .density(0.0)
+                .friction(config.friction),
+            ..Default::default()
+        };
+        let template = UrdfRobot::from_robot(&robot, options, Path::new("/"));
+        for link in &template.links {
+            let source_link = &robot.links[link.urdf_link_index];
+            if !source_link.collision.is_empty() && link.colliders.is_empty() {
+                return Err(SimError::Mesh {
+                    urdf: label.clone(),
+                    mesh: format!("(collision of link {})", source_link.name),
+                    reason: "no collider could be built from it".into(),
+                });
+            }
+        }
+        Self::from_template(template, &robot, &label)
+    }
+
+    fn from_template(template: UrdfRobot, robot: &Robot, label: &Path) -> Result<Self, SimError> {
+        let not_panda = |reason: String| SimError::NotPandaLike {
+            path: label.into(),
+            reason,
+        };
+        let depths = joint_depths(robot);
+        let mut arm: Vec<usize> = Vec::new();
+        let mut fingers: Vec<usize> = Vec::new();
+        for (i, joint) in template.joints.iter().enumerate() {
+            match robot.joints[joint.urdf_joint_index].joint_type {
+                JointType::Revolute | JointType::Continuous => arm.push(i),
+                JointType::Prismatic => fingers.push(i),
+                _ => {}
+            }
+        }
+        let depth_of = |i: &usize| {
+            let j = &robot.joints[template.joints[*i].urdf_joint_index];
+            depths.get(j.child.link.as_str()).copied().unwrap_or(0)
+        };
+        arm.sort_by_key(depth_of);
+        let arm: [usize; ARM_JOINTS] = arm.try_into().map_err(|a: Vec<usize>| {
+            not_panda(format!("{} revolute joints, expected {ARM_JOINTS}", a.len()))
+        })?;
+        let fingers: [usize; 2] = fingers.try_into().map_err(|f: Vec<usize>| {
+            not_panda(format!("{} prismatic finger joints, expected 2", f.len()))
+        })?;
+        let hand_link = template.joints[fingers[0]].link1;
+        if template.joints[fingers[1]].link1 != hand_link {
+            return Err(not_panda("the two fingers hang from different links".into()));
+        }
+        let urdf_joint = |i: usize| &robot.joints[template.joints[i].urdf_joint_index];
+        let limit = |i: usize, f: fn(&urdf_rs::JointLimit) -> f64| f(&urdf_joint(i).limit) as f32;
+        let lower = arm.map(|i| limit(i, |l| l.lower));
+        let upper = arm.map(|i| limit(i, |l| l.upper));
+        let velocity_limits = arm.map(|i| limit(i, |l| l.velocity));
+        let efforts = arm.map(|i| limit(i, |l| l.effort));
+        if velocity_limits.iter().chain(&efforts).any(|v| !(*v > 0.0)) {
+            return Err(not_panda("every arm joint needs positive effort and velocity limits".into()));
+        }
+        Ok(Self {
+            finger_upper: limit(fingers[0], |l| l.upper),
+            template,
+            arm_joints: arm,
+            finger_joints: fingers,
+            hand_link,
+            lower,
+            upper,
+            velocity_limits,
+            efforts,
+        })
+    }
+}
