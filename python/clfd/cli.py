@@ -13,7 +13,7 @@ from clfd import metrics
 
 # Stages of the pipeline (DESIGN.md) that this build does not have yet.
 NOT_BUILT_YET = [
-    "clfd-sim: the Panda pick-and-place world and its scripted demonstrator",
+    "clfd-sim in Python: the world is in Rust (cargo bench -p clfd-sim) but not yet in _native",
     "clfd-sim: headless wgpu rendering of the five cameras",
     "clfd-data: the MCAP demonstration store and clfd-gen-demos",
     "training (CLfD, TCN, CMC), evaluation, the reproduction report, RL",

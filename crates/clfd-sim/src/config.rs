@@ -81,7 +81,7 @@ impl Default for RobotConfig {
             arm_damping: 200.0,
             finger_stiffness: 1.0e3,
             finger_damping: 50.0,
-            finger_max_force: 4.0,
+            finger_max_force: 10.0,
             finger_open: 0.04,
             friction: 1.0,
         }
@@ -168,10 +168,10 @@ pub struct PlacementConfig {
 impl Default for PlacementConfig {
     fn default() -> Self {
         Self {
-            x_range: [0.35, 0.62],
-            y_range: [-0.28, 0.28],
+            x_range: [0.38, 0.62],
+            y_range: [-0.22, 0.22],
             yaw_range: 0.6,
-            min_separation: 0.18,
+            min_separation: 0.16,
         }
     }
 }
@@ -195,7 +195,10 @@ impl SceneConfig {
     pub fn validate(&self) -> Result<(), SimError> {
         let p = &self.physics;
         if !(p.dt > 0.0 && p.dt <= 0.05) {
-            return Err(SimError::Config(format!("physics.dt = {} must be in (0, 0.05]", p.dt)));
+            return Err(SimError::Config(format!(
+                "physics.dt = {} must be in (0, 0.05]",
+                p.dt
+            )));
         }
         if !(p.control_hz > 0.0 && p.control_hz * p.dt <= 1.0) {
             return Err(SimError::Config(format!(
@@ -206,7 +209,9 @@ impl SceneConfig {
         let pl = &self.placement;
         let (w, h) = (pl.x_range[1] - pl.x_range[0], pl.y_range[1] - pl.y_range[0]);
         if !(w >= 0.0 && h >= 0.0) {
-            return Err(SimError::Config("placement ranges must be [low, high]".into()));
+            return Err(SimError::Config(
+                "placement ranges must be [low, high]".into(),
+            ));
         }
         let clearance = (self.cube.size * std::f32::consts::SQRT_2 + self.goal.size) / 2.0;
         if pl.min_separation < clearance {
@@ -221,7 +226,9 @@ impl SceneConfig {
             ));
         }
         if self.cube.size <= 0.0 || self.cube.mass <= 0.0 {
-            return Err(SimError::Config("cube.size and cube.mass must be positive".into()));
+            return Err(SimError::Config(
+                "cube.size and cube.mass must be positive".into(),
+            ));
         }
         Ok(())
     }

@@ -57,7 +57,11 @@ fn resolve_mesh_path(urdf: &Path, filename: &str) -> PathBuf {
     let base = urdf.parent().unwrap_or(Path::new("."));
     let Some(rest) = filename.strip_prefix("package://") else {
         let p = Path::new(filename.strip_prefix("file://").unwrap_or(filename));
-        return if p.is_absolute() { p.into() } else { base.join(p) };
+        return if p.is_absolute() {
+            p.into()
+        } else {
+            base.join(p)
+        };
     };
     let (package, inner) = rest.split_once('/').unwrap_or((rest, ""));
     for dir in base.ancestors() {
@@ -198,14 +202,19 @@ impl RobotModel {
         };
         arm.sort_by_key(depth_of);
         let arm: [usize; ARM_JOINTS] = arm.try_into().map_err(|a: Vec<usize>| {
-            not_panda(format!("{} revolute joints, expected {ARM_JOINTS}", a.len()))
+            not_panda(format!(
+                "{} revolute joints, expected {ARM_JOINTS}",
+                a.len()
+            ))
         })?;
         let fingers: [usize; 2] = fingers.try_into().map_err(|f: Vec<usize>| {
             not_panda(format!("{} prismatic finger joints, expected 2", f.len()))
         })?;
         let hand_link = template.joints[fingers[0]].link1;
         if template.joints[fingers[1]].link1 != hand_link {
-            return Err(not_panda("the two fingers hang from different links".into()));
+            return Err(not_panda(
+                "the two fingers hang from different links".into(),
+            ));
         }
         let urdf_joint = |i: usize| &robot.joints[template.joints[i].urdf_joint_index];
         let limit = |i: usize, f: fn(&urdf_rs::JointLimit) -> f64| f(&urdf_joint(i).limit) as f32;
@@ -213,8 +222,14 @@ impl RobotModel {
         let upper = arm.map(|i| limit(i, |l| l.upper));
         let velocity_limits = arm.map(|i| limit(i, |l| l.velocity));
         let efforts = arm.map(|i| limit(i, |l| l.effort));
-        if velocity_limits.iter().chain(&efforts).any(|v| !(*v > 0.0)) {
-            return Err(not_panda("every arm joint needs positive effort and velocity limits".into()));
+        if velocity_limits
+            .iter()
+            .chain(&efforts)
+            .any(|v| v.is_nan() || *v <= 0.0)
+        {
+            return Err(not_panda(
+                "every arm joint needs positive effort and velocity limits".into(),
+            ));
         }
         Ok(Self {
             finger_upper: limit(fingers[0], |l| l.upper),
