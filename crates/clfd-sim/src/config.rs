@@ -32,6 +32,8 @@ pub struct PhysicsConfig {
     pub solver_iterations: usize,
     /// Natural frequency (Hz) of the contact constraint softness.
     pub contact_natural_frequency: f32,
+    /// Distance (m) at which contacts are predicted before they touch.
+    pub contact_prediction_distance: f32,
     pub gravity: f32,
 }
 
@@ -42,6 +44,7 @@ impl Default for PhysicsConfig {
             control_hz: 20.0,
             solver_iterations: 8,
             contact_natural_frequency: 120.0,
+            contact_prediction_distance: 0.0005,
             gravity: 9.81,
         }
     }
@@ -81,8 +84,8 @@ impl Default for RobotConfig {
             arm_damping: 200.0,
             finger_stiffness: 1.0e3,
             finger_damping: 50.0,
-            finger_max_force: 10.0,
-            finger_open: 0.04,
+            finger_max_force: 4.0,
+            finger_open: 0.038,
             friction: 1.0,
         }
     }

@@ -228,6 +228,9 @@ impl World {
         params.dt = config.physics.dt;
         params.num_solver_iterations = config.physics.solver_iterations;
         params.contact_softness.natural_frequency = config.physics.contact_natural_frequency;
+        // Rapier's default (2 cm) lets speculative contacts of the fast-moving finger links
+        // push the box into the table while the open fingers are still 1 cm away from it.
+        params.normalized_prediction_distance = config.physics.contact_prediction_distance;
 
         let t = &config.table;
         let table = physics.insert_body(RigidBodyBuilder::fixed().translation(Vector::new(

@@ -32,7 +32,7 @@ fn demonstrator_succeeds_on_99_of_100_seeds_without_slipping() {
         })
         .unwrap();
         assert!(
-            worst_slip < 0.02,
+            worst_slip < 0.005,
             "seed {seed}: box slipped {worst_slip} m in the grip"
         );
         if summary.success {
@@ -42,10 +42,8 @@ fn demonstrator_succeeds_on_99_of_100_seeds_without_slipping() {
         }
     }
     assert!(successes >= 99, "{successes}/100 demos succeeded");
-    // Issue #3 asks for at most 2 mm; the box is pressed up to ~6 mm into the table on some
-    // seeds during the final descent (see the closing note of #3). This bound pins today's.
     assert!(
-        worst_penetration < 0.007,
+        worst_penetration < 0.002,
         "box went {worst_penetration} m into the table"
     );
 }
