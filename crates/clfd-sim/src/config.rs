@@ -10,7 +10,7 @@ use serde::{Deserialize, Serialize};
 use crate::SimError;
 
 /// The whole scene. Load with [`SceneConfig::from_toml_file`]; unset fields keep defaults.
-#[derive(Debug, Clone, PartialEq, Serialize, Deserialize, Default)]
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
 #[serde(default, deny_unknown_fields)]
 pub struct SceneConfig {
     pub physics: PhysicsConfig,
@@ -19,6 +19,135 @@ pub struct SceneConfig {
     pub cube: CubeConfig,
     pub goal: GoalConfig,
     pub placement: PlacementConfig,
+    pub render: RenderConfig,
+    /// The cameras, by name. Defaults: `wrist`, `front`, `top`, `overhead`, `right`.
+    pub cameras: Vec<CameraConfig>,
+}
+
+impl Default for SceneConfig {
+    fn default() -> Self {
+        Self {
+            physics: Default::default(),
+            robot: Default::default(),
+            table: Default::default(),
+            cube: Default::default(),
+            goal: Default::default(),
+            placement: Default::default(),
+            render: Default::default(),
+            cameras: CameraConfig::defaults(),
+        }
+    }
+}
+
+/// What a camera is fixed to.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize, Deserialize)]
+#[serde(rename_all = "lowercase")]
+pub enum CameraMount {
+    /// The world frame.
+    World,
+    /// The Panda's hand frame (z along the fingers).
+    Hand,
+}
+
+/// One pinhole camera: it sits at `eye` and looks at `target`, in the mount's frame.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields)]
+pub struct CameraConfig {
+    pub name: String,
+    pub mount: CameraMount,
+    pub eye: [f32; 3],
+    pub target: [f32; 3],
+    pub up: [f32; 3],
+    /// Vertical field of view, degrees.
+    pub fov_y: f32,
+    pub near: f32,
+    pub far: f32,
+}
+
+impl CameraConfig {
+    /// The five cameras of the paper: wrist, front, top, overhead (behind and above the
+    /// robot) and right.
+    pub fn defaults() -> Vec<Self> {
+        let world = |name: &str, eye: [f32; 3], target: [f32; 3], up: [f32; 3], fov_y: f32| Self {
+            name: name.into(),
+            mount: CameraMount::World,
+            eye,
+            target,
+            up,
+            fov_y,
+            near: 0.02,
+            far: 5.0,
+        };
+        vec![
+            Self {
+                name: "wrist".into(),
+                mount: CameraMount::Hand,
+                eye: [0.07, 0.0, 0.01],
+                target: [0.0, 0.0, 0.2],
+                up: [1.0, 0.0, 0.0],
+                fov_y: 70.0,
+                near: 0.01,
+                far: 3.0,
+            },
+            world(
+                "front",
+                [1.35, 0.0, 0.5],
+                [0.45, 0.0, 0.05],
+                [0.0, 0.0, 1.0],
+                45.0,
+            ),
+            world(
+                "top",
+                [0.48, 0.0, 1.45],
+                [0.48, 0.0, 0.0],
+                [1.0, 0.0, 0.0],
+                45.0,
+            ),
+            world(
+                "overhead",
+                [-0.55, 0.0, 1.05],
+                [0.5, 0.0, 0.0],
+                [0.0, 0.0, 1.0],
+                50.0,
+            ),
+            world(
+                "right",
+                [0.48, -1.2, 0.45],
+                [0.48, 0.0, 0.05],
+                [0.0, 0.0, 1.0],
+                45.0,
+            ),
+        ]
+    }
+}
+
+/// Rendering settings.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+#[serde(default, deny_unknown_fields)]
+pub struct RenderConfig {
+    /// Robot detail; `None` picks `low` on CPU adapters and `full` on GPUs.
+    pub lod: Option<crate::Lod>,
+    /// wgpu backends to try, comma-separated (`vulkan`, `gl`, `metal`, `dx12`); `None` takes
+    /// `WGPU_BACKEND` or, without it, Vulkan and GL.
+    pub backends: Option<String>,
+    /// Direction the light travels (world frame).
+    pub light_direction: [f32; 3],
+    pub light_intensity: f32,
+    pub ambient: f32,
+    pub background: [f32; 3],
+}
+
+impl Default for RenderConfig {
+    fn default() -> Self {
+        Self {
+            lod: None,
+            backends: None,
+            light_direction: [-0.4, 0.3, -1.0],
+            light_intensity: 0.75,
+            ambient: 0.35,
+            background: [0.80, 0.86, 0.92],
+        }
+    }
 }
 
 /// Integration and contact settings (those that made a friction grasp stable, DESIGN.md).
@@ -227,6 +356,21 @@ impl SceneConfig {
             return Err(SimError::Config(
                 "placement region is too small for min_separation".into(),
             ));
+        }
+        let mut names = std::collections::HashSet::new();
+        for cam in &self.cameras {
+            if !names.insert(cam.name.as_str()) {
+                return Err(SimError::Config(format!(
+                    "camera {:?} is defined twice",
+                    cam.name
+                )));
+            }
+            if !(cam.fov_y > 0.0 && cam.fov_y < 180.0 && cam.near > 0.0 && cam.far > cam.near) {
+                return Err(SimError::Config(format!(
+                    "camera {:?}: needs 0 < fov_y < 180 and 0 < near < far",
+                    cam.name
+                )));
+            }
         }
         if self.cube.size <= 0.0 || self.cube.mass <= 0.0 {
             return Err(SimError::Config(

@@ -1,22 +1,28 @@
-//! The Panda pick-and-place world, its scripted demonstrator and (to come) the headless renderer.
+//! The Panda pick-and-place world, its scripted demonstrator and its headless renderer.
 //!
 //! [`World`] owns the Rapier simulation: a Franka Panda multibody on a table, a red box and a
 //! green goal plane, stepped with joint-velocity [`Action`]s at the control rate. The
-//! [`Demonstrator`] drives it through pick and place with inverse kinematics. Everything is
-//! set by a [`SceneConfig`].
+//! [`Demonstrator`] drives it through pick and place with inverse kinematics. [`Renderer`]
+//! draws the world's [`Scene`] from five cameras with wgpu, offscreen, on any adapter
+//! (llvmpipe included). Everything is set by a [`SceneConfig`].
 
 mod config;
 mod demonstrator;
 mod error;
+mod render;
 mod robot;
+mod scene;
 mod world;
 
 pub use config::{
-    CubeConfig, GoalConfig, PhysicsConfig, PlacementConfig, RobotConfig, SceneConfig, TableConfig,
+    CameraConfig, CameraMount, CubeConfig, GoalConfig, PhysicsConfig, PlacementConfig,
+    RenderConfig, RobotConfig, SceneConfig, TableConfig,
 };
 pub use demonstrator::{record_demo, DemoSummary, Demonstrator};
 pub use error::SimError;
+pub use render::{contact_sheet, Image, PendingFrame, Renderer, MAX_RESOLUTION};
 pub use robot::{bundled_panda_urdf, ARM_JOINTS};
+pub use scene::{Attachment, Lod, Scene, Visual, VisualShape};
 pub use world::{Action, Snapshot, Stage, State, World};
 
 /// Rapier's math types, re-exported so callers need not depend on rapier3d.

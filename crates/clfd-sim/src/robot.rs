@@ -8,10 +8,13 @@ use std::collections::HashMap;
 use std::path::{Path, PathBuf};
 
 use rapier3d::geometry::MeshConverter;
+use rapier3d::glamx::EulerRot;
+use rapier3d::math::{Pose, Rotation, Vector};
 use rapier3d::prelude::ColliderBuilder;
 use rapier3d_urdf::{UrdfLoaderOptions, UrdfRobot};
 use urdf_rs::{Geometry, JointType, Robot};
 
+use crate::scene::VisualShape;
 use crate::{RobotConfig, SimError};
 
 /// Number of arm joints of a Panda-like robot.
@@ -41,6 +44,103 @@ pub(crate) struct RobotModel {
     pub(crate) velocity_limits: [f32; ARM_JOINTS],
     pub(crate) efforts: [f32; ARM_JOINTS],
     pub(crate) finger_upper: f32,
+    /// Per template link: what to draw, at full detail (URDF visuals) and low detail (URDF
+    /// collision shapes).
+    pub(crate) visuals_full: Vec<Vec<LinkShape>>,
+    pub(crate) visuals_low: Vec<Vec<LinkShape>>,
+}
+
+/// One drawable shape of a link, in the link's frame.
+#[derive(Clone, Debug)]
+pub(crate) struct LinkShape {
+    pub(crate) local: Pose,
+    pub(crate) shape: VisualShape,
+    pub(crate) colour: [f32; 3],
+}
+
+fn urdf_pose(pose: &urdf_rs::Pose) -> Pose {
+    Pose::from_parts(
+        Vector::new(pose.xyz[0] as f32, pose.xyz[1] as f32, pose.xyz[2] as f32),
+        Rotation::from_euler(
+            EulerRot::ZYX,
+            pose.rpy[2] as f32,
+            pose.rpy[1] as f32,
+            pose.rpy[0] as f32,
+        ),
+    )
+}
+
+fn visual_shape(geometry: &Geometry) -> VisualShape {
+    match geometry {
+        Geometry::Box { size } => VisualShape::Cuboid {
+            half_extents: [
+                size[0] as f32 / 2.0,
+                size[1] as f32 / 2.0,
+                size[2] as f32 / 2.0,
+            ],
+        },
+        Geometry::Cylinder { radius, length } => VisualShape::Cylinder {
+            half_height: *length as f32 / 2.0,
+            radius: *radius as f32,
+        },
+        Geometry::Capsule { radius, length } => VisualShape::Capsule {
+            half_height: *length as f32 / 2.0,
+            radius: *radius as f32,
+        },
+        Geometry::Sphere { radius } => VisualShape::Sphere {
+            radius: *radius as f32,
+        },
+        Geometry::Mesh { filename, scale } => VisualShape::Mesh {
+            path: PathBuf::from(filename),
+            scale: scale.map_or([1.0; 3], |s| [s[0] as f32, s[1] as f32, s[2] as f32]),
+        },
+    }
+}
+
+const DEFAULT_ROBOT_COLOUR: [f32; 3] = [0.85, 0.85, 0.85];
+
+fn link_shapes(robot: &Robot, link: &urdf_rs::Link) -> (Vec<LinkShape>, Vec<LinkShape>) {
+    let named: HashMap<&str, [f32; 3]> = robot
+        .materials
+        .iter()
+        .filter_map(|m| {
+            let c = m.color.as_ref()?.rgba;
+            Some((m.name.as_str(), [c[0] as f32, c[1] as f32, c[2] as f32]))
+        })
+        .collect();
+    let full: Vec<LinkShape> = link
+        .visual
+        .iter()
+        .map(|v| {
+            let colour = v
+                .material
+                .as_ref()
+                .and_then(|m| {
+                    m.color
+                        .as_ref()
+                        .map(|c| [c.rgba[0] as f32, c.rgba[1] as f32, c.rgba[2] as f32])
+                        .or_else(|| named.get(m.name.as_str()).copied())
+                })
+                .unwrap_or(DEFAULT_ROBOT_COLOUR);
+            LinkShape {
+                local: urdf_pose(&v.origin),
+                shape: visual_shape(&v.geometry),
+                colour,
+            }
+        })
+        .collect();
+    // Low detail draws the collision shapes, in the colour of the link's first visual.
+    let colour = full.first().map_or(DEFAULT_ROBOT_COLOUR, |s| s.colour);
+    let low = link
+        .collision
+        .iter()
+        .map(|c| LinkShape {
+            local: urdf_pose(&c.origin),
+            shape: visual_shape(&c.geometry),
+            colour,
+        })
+        .collect();
+    (full, low)
 }
 
 /// Where the URDF comes from: the config, `CLFD_PANDA_URDF`, or the bundled low-poly Panda.
@@ -231,7 +331,14 @@ impl RobotModel {
                 "every arm joint needs positive effort and velocity limits".into(),
             ));
         }
+        let (visuals_full, visuals_low) = template
+            .links
+            .iter()
+            .map(|l| link_shapes(robot, &robot.links[l.urdf_link_index]))
+            .unzip();
         Ok(Self {
+            visuals_full,
+            visuals_low,
             finger_upper: limit(fingers[0], |l| l.upper),
             template,
             arm_joints: arm,

@@ -502,6 +502,30 @@ impl World {
             && !self.touches_box(1)
     }
 
+    pub(crate) fn robot_model(&self) -> &RobotModel {
+        &self.robot
+    }
+
+    /// The goal plane's pose (its centre).
+    pub fn goal_pose(&self) -> Pose {
+        self.dynamic.goal
+    }
+
+    /// The box's pose (its centre).
+    pub fn box_pose(&self) -> Pose {
+        self.cube_pose()
+    }
+
+    /// The pose of robot link `i` (in the loaded robot's link order); identity if out of range.
+    pub fn robot_link_pose(&self, i: usize) -> Pose {
+        self.dynamic
+            .handles
+            .robot_bodies
+            .get(i)
+            .and_then(|&h| self.dynamic.physics.bodies.get(h))
+            .map_or(Pose::IDENTITY, |rb| *rb.position())
+    }
+
     /// The pose of the hand link (the frame the fingers hang from).
     pub fn hand_pose(&self) -> Pose {
         *self.dynamic.physics.bodies[self.dynamic.handles.hand].position()

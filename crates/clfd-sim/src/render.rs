@@ -1,0 +1,922 @@
+//! Headless rendering of the world's cameras with wgpu: no window, no display server.
+//!
+//! The whole scene is one static vertex buffer in which every vertex carries the index of the
+//! visual it belongs to; each frame uploads one transform per visual and one view-projection
+//! per camera, and draws all requested cameras into stacked viewports of one colour + depth
+//! target in a single render pass, with a single copy and a single readback. On llvmpipe the
+//! cost is geometry, so the robot is drawn at a level of detail ([`Lod`]).
+
+use std::collections::HashMap;
+use std::f32::consts::{PI, TAU};
+
+use bytemuck::{Pod, Zeroable};
+use rapier3d::glamx::{Mat4, Vec3, Vec4};
+use rapier3d::math::Pose;
+
+use crate::config::{CameraConfig, CameraMount};
+use crate::scene::{Lod, Scene, VisualShape};
+use crate::{SimError, World};
+
+/// Largest width or height accepted for one view.
+pub const MAX_RESOLUTION: u32 = 4096;
+const CAMERA_SLOT: u64 = 256;
+const COLOR_FORMAT: wgpu::TextureFormat = wgpu::TextureFormat::Rgba8Unorm;
+const DEPTH_FORMAT: wgpu::TextureFormat = wgpu::TextureFormat::Depth32Float;
+const SEGMENTS: usize = 8;
+
+/// One rendered view: `height x width x 3` RGB bytes, row-major, top row first.
+#[derive(Debug, Clone, PartialEq, Eq)]
+pub struct Image {
+    pub camera: String,
+    pub width: u32,
+    pub height: u32,
+    pub rgb: Vec<u8>,
+}
+
+#[repr(C)]
+#[derive(Clone, Copy, Pod, Zeroable)]
+struct Vertex {
+    position: [f32; 3],
+    normal: [f32; 3],
+    visual: u32,
+}
+
+#[repr(C)]
+#[derive(Clone, Copy, Pod, Zeroable)]
+struct VisualUniform {
+    model: [[f32; 4]; 4],
+    colour: [f32; 4],
+}
+
+#[repr(C)]
+#[derive(Clone, Copy, Pod, Zeroable)]
+struct CameraUniform {
+    view_proj: [[f32; 4]; 4],
+    light_direction: [f32; 4],
+    /// ambient, light intensity, unused, unused
+    light: [f32; 4],
+}
+
+const SHADER: &str = r#"
+struct Camera { view_proj: mat4x4<f32>, light_direction: vec4<f32>, light: vec4<f32> };
+struct Visual { model: mat4x4<f32>, colour: vec4<f32> };
+@group(0) @binding(0) var<uniform> camera: Camera;
+@group(0) @binding(1) var<storage, read> visuals: array<Visual>;
+
+struct VsOut {
+    @builtin(position) position: vec4<f32>,
+    @location(0) normal: vec3<f32>,
+    @location(1) colour: vec3<f32>,
+};
+
+@vertex
+fn vs_main(@location(0) position: vec3<f32>, @location(1) normal: vec3<f32>,
+           @location(2) visual: u32) -> VsOut {
+    let v = visuals[visual];
+    var out: VsOut;
+    out.position = camera.view_proj * v.model * vec4<f32>(position, 1.0);
+    out.normal = (v.model * vec4<f32>(normal, 0.0)).xyz;
+    out.colour = v.colour.rgb;
+    return out;
+}
+
+@fragment
+fn fs_main(in: VsOut) -> @location(0) vec4<f32> {
+    let lambert = max(dot(normalize(in.normal), -normalize(camera.light_direction.xyz)), 0.0);
+    return vec4<f32>(in.colour * (camera.light.x + camera.light.y * lambert), 1.0);
+}
+"#;
+
+/// Corners (position, normal) of triangles, three per triangle.
+type Triangles = Vec<([f32; 3], [f32; 3])>;
+
+/// Triangles (counter-clockwise seen from outside) of a shape in its own frame.
+fn tessellate(shape: &VisualShape, lod_segments: usize) -> Result<Triangles, String> {
+    let mut tris = Vec::new();
+    let mut quad = |a: Vec3, b: Vec3, c: Vec3, d: Vec3, na: Vec3, nb: Vec3, nc: Vec3, nd: Vec3| {
+        for (p, n) in [(a, na), (b, nb), (c, nc), (a, na), (c, nc), (d, nd)] {
+            tris.push((p.to_array(), n.to_array()));
+        }
+    };
+    match shape {
+        VisualShape::Cuboid { half_extents: h } => {
+            let h = Vec3::from_array(*h);
+            for axis in 0..3 {
+                for sign in [-1.0f32, 1.0] {
+                    let mut n = Vec3::ZERO;
+                    n[axis] = sign;
+                    let (u, v) = (
+                        Vec3::from_array(basis((axis + 1) % 3)),
+                        Vec3::from_array(basis((axis + 2) % 3)),
+                    );
+                    let (u, v) = if sign > 0.0 { (u, v) } else { (v, u) };
+                    let c = n * h;
+                    let (du, dv) = (u * h, v * h);
+                    quad(
+                        c - du - dv,
+                        c + du - dv,
+                        c + du + dv,
+                        c - du + dv,
+                        n,
+                        n,
+                        n,
+                        n,
+                    );
+                }
+            }
+        }
+        VisualShape::Sphere { radius } => {
+            sphere_band(
+                &mut quad,
+                *radius,
+                0.0,
+                0.0,
+                -PI / 2.0,
+                PI / 2.0,
+                lod_segments,
+            );
+        }
+        VisualShape::Capsule {
+            half_height,
+            radius,
+        } => {
+            cylinder_side(&mut quad, *radius, *half_height, lod_segments);
+            sphere_band(
+                &mut quad,
+                *radius,
+                *half_height,
+                0.0,
+                0.0,
+                PI / 2.0,
+                lod_segments,
+            );
+            sphere_band(
+                &mut quad,
+                *radius,
+                -*half_height,
+                0.0,
+                -PI / 2.0,
+                0.0,
+                lod_segments,
+            );
+        }
+        VisualShape::Cylinder {
+            half_height,
+            radius,
+        } => {
+            cylinder_side(&mut quad, *radius, *half_height, lod_segments);
+            for (z, n) in [(*half_height, Vec3::Z), (-*half_height, -Vec3::Z)] {
+                for i in 0..lod_segments {
+                    let (a0, a1) = (
+                        TAU * i as f32 / lod_segments as f32,
+                        TAU * (i + 1) as f32 / lod_segments as f32,
+                    );
+                    let p0 = Vec3::new(radius * a0.cos(), radius * a0.sin(), z);
+                    let p1 = Vec3::new(radius * a1.cos(), radius * a1.sin(), z);
+                    let c = Vec3::new(0.0, 0.0, z);
+                    let (p0, p1) = if n.z > 0.0 { (p0, p1) } else { (p1, p0) };
+                    quad(c, p0, p1, p1, n, n, n, n);
+                }
+            }
+        }
+        VisualShape::Mesh { path, scale } => {
+            let scene = mesh_loader::Loader::default()
+                .load(path)
+                .map_err(|e| format!("mesh {}: {e}", path.display()))?;
+            let s = Vec3::from_array(*scale);
+            for mesh in &scene.meshes {
+                for face in &mesh.faces {
+                    let p = face.map(|i| Vec3::from_array(mesh.vertices[i as usize]) * s);
+                    let n = (p[1] - p[0]).cross(p[2] - p[0]).normalize_or_zero();
+                    for q in p {
+                        tris.push((q.to_array(), n.to_array()));
+                    }
+                }
+            }
+            if tris.is_empty() {
+                return Err(format!("mesh {} has no triangles", path.display()));
+            }
+        }
+    }
+    Ok(tris)
+}
+
+fn basis(axis: usize) -> [f32; 3] {
+    let mut b = [0.0; 3];
+    b[axis] = 1.0;
+    b
+}
+
+type QuadFn<'a> = dyn FnMut(Vec3, Vec3, Vec3, Vec3, Vec3, Vec3, Vec3, Vec3) + 'a;
+
+fn cylinder_side(quad: &mut QuadFn<'_>, r: f32, h: f32, n: usize) {
+    for i in 0..n {
+        let (a0, a1) = (TAU * i as f32 / n as f32, TAU * (i + 1) as f32 / n as f32);
+        let (n0, n1) = (
+            Vec3::new(a0.cos(), a0.sin(), 0.0),
+            Vec3::new(a1.cos(), a1.sin(), 0.0),
+        );
+        let up = Vec3::new(0.0, 0.0, h);
+        quad(
+            n0 * r - up,
+            n1 * r - up,
+            n1 * r + up,
+            n0 * r + up,
+            n0,
+            n1,
+            n1,
+            n0,
+        );
+    }
+}
+
+/// Latitudes `lat0..lat1` of a sphere of radius `r` centred at `(0, 0, z)`.
+fn sphere_band(
+    quad: &mut QuadFn<'_>,
+    r: f32,
+    z: f32,
+    _unused: f32,
+    lat0: f32,
+    lat1: f32,
+    n: usize,
+) {
+    let rings = (n / 4).max(2);
+    let centre = Vec3::new(0.0, 0.0, z);
+    let point =
+        |lat: f32, lon: f32| Vec3::new(lat.cos() * lon.cos(), lat.cos() * lon.sin(), lat.sin());
+    for j in 0..rings {
+        let (t0, t1) = (
+            lat0 + (lat1 - lat0) * j as f32 / rings as f32,
+            lat0 + (lat1 - lat0) * (j + 1) as f32 / rings as f32,
+        );
+        for i in 0..n {
+            let (l0, l1) = (TAU * i as f32 / n as f32, TAU * (i + 1) as f32 / n as f32);
+            let (a, b, c, d) = (point(t0, l0), point(t0, l1), point(t1, l1), point(t1, l0));
+            quad(
+                centre + a * r,
+                centre + b * r,
+                centre + c * r,
+                centre + d * r,
+                a,
+                b,
+                c,
+                d,
+            );
+        }
+    }
+}
+
+/// Right-handed view matrix: the camera looks down its -z.
+fn look_at(eye: Vec3, target: Vec3, up: Vec3) -> Mat4 {
+    let f = (target - eye).normalize();
+    let s = f.cross(up).normalize();
+    let u = s.cross(f);
+    Mat4::from_cols(
+        Vec4::new(s.x, u.x, -f.x, 0.0),
+        Vec4::new(s.y, u.y, -f.y, 0.0),
+        Vec4::new(s.z, u.z, -f.z, 0.0),
+        Vec4::new(-s.dot(eye), -u.dot(eye), f.dot(eye), 1.0),
+    )
+}
+
+/// Right-handed perspective projection to wgpu's clip space (depth in [0, 1]).
+fn perspective(fov_y: f32, aspect: f32, near: f32, far: f32) -> Mat4 {
+    let h = 1.0 / (fov_y / 2.0).tan();
+    let r = far / (near - far);
+    Mat4::from_cols(
+        Vec4::new(h / aspect, 0.0, 0.0, 0.0),
+        Vec4::new(0.0, h, 0.0, 0.0),
+        Vec4::new(0.0, 0.0, r, -1.0),
+        Vec4::new(0.0, 0.0, r * near, 0.0),
+    )
+}
+
+fn mat(pose: &Pose) -> [[f32; 4]; 4] {
+    pose.to_mat4().to_cols_array_2d()
+}
+
+struct Target {
+    colour: wgpu::Texture,
+    depth: wgpu::TextureView,
+    readback: wgpu::Buffer,
+    padded_row: u32,
+}
+
+/// Renders a [`World`]'s cameras. Build once per world (it uploads the world's geometry).
+pub struct Renderer {
+    device: wgpu::Device,
+    queue: wgpu::Queue,
+    pipeline: wgpu::RenderPipeline,
+    bind_group: wgpu::BindGroup,
+    vertices: wgpu::Buffer,
+    index_buffer: wgpu::Buffer,
+    index_count: u32,
+    visual_buffer: wgpu::Buffer,
+    camera_buffer: wgpu::Buffer,
+    scene: Scene,
+    cameras: Vec<CameraConfig>,
+    max_cameras: usize,
+    targets: HashMap<(u32, u32, u32), Target>,
+    adapter: String,
+    light: CameraUniform,
+    background: wgpu::Color,
+}
+
+/// The config's backend list, else `WGPU_BACKEND`, else Vulkan and GL.
+fn backends(config: Option<&str>) -> wgpu::Backends {
+    match config
+        .map(str::to_owned)
+        .or_else(|| std::env::var("WGPU_BACKEND").ok())
+    {
+        Some(list) => wgpu::Backends::from_comma_list(&list),
+        None => wgpu::Backends::VULKAN | wgpu::Backends::GL,
+    }
+}
+
+impl Renderer {
+    /// Finds an adapter (a GPU if there is one, else llvmpipe through Vulkan or GL/EGL; the
+    /// `WGPU_BACKEND` variable chooses, e.g. `vulkan` or `gl`), logs it once to stderr, and
+    /// uploads the world's scene.
+    pub fn new(world: &World) -> Result<Self, SimError> {
+        let backends = backends(world.config().render.backends.as_deref());
+        let mut descriptor = wgpu::InstanceDescriptor::new_without_display_handle();
+        descriptor.backends = backends;
+        let instance = wgpu::Instance::new(descriptor);
+        let adapter = pollster::block_on(instance.request_adapter(&wgpu::RequestAdapterOptions {
+            power_preference: wgpu::PowerPreference::HighPerformance,
+            force_fallback_adapter: false,
+            compatible_surface: None,
+            apply_limit_buckets: false,
+        }))
+        .map_err(|e| SimError::NoAdapter {
+            backends: format!("{backends:?}"),
+            reason: e.to_string(),
+        })?;
+        let info = adapter.get_info();
+        let adapter_name = format!("{} ({:?}, {:?})", info.name, info.backend, info.device_type);
+        log_adapter_once(&adapter_name);
+        let limits = wgpu::Limits::downlevel_defaults().using_resolution(adapter.limits());
+        let (device, queue) = pollster::block_on(adapter.request_device(&wgpu::DeviceDescriptor {
+            label: Some("clfd renderer"),
+            required_features: wgpu::Features::empty(),
+            required_limits: limits.clone(),
+            ..Default::default()
+        }))
+        .map_err(|e| SimError::Render(format!("cannot open {adapter_name}: {e}")))?;
+
+        let config = world.config();
+        let lod = config
+            .render
+            .lod
+            .unwrap_or(if info.device_type == wgpu::DeviceType::Cpu {
+                Lod::Low
+            } else {
+                Lod::Full
+            });
+        let scene = world.scene(lod);
+        let mut vertex_data = Vec::new();
+        for (i, visual) in scene.visuals.iter().enumerate() {
+            let tris = tessellate(&visual.shape, SEGMENTS).map_err(SimError::Render)?;
+            vertex_data.extend(tris.into_iter().map(|(position, normal)| Vertex {
+                position,
+                normal,
+                visual: i as u32,
+            }));
+        }
+        // Shared corners are drawn once: llvmpipe's cost is vertex work.
+        let mut unique: HashMap<[u32; 7], u32> = HashMap::new();
+        let mut vertex_list: Vec<Vertex> = Vec::new();
+        let indices: Vec<u32> = vertex_data
+            .iter()
+            .map(|v| {
+                let key: [u32; 7] = bytemuck::cast(*v);
+                *unique.entry(key).or_insert_with(|| {
+                    vertex_list.push(*v);
+                    (vertex_list.len() - 1) as u32
+                })
+            })
+            .collect();
+        use wgpu::util::DeviceExt;
+        let vertices = device.create_buffer_init(&wgpu::util::BufferInitDescriptor {
+            label: Some("scene vertices"),
+            contents: bytemuck::cast_slice(&vertex_list),
+            usage: wgpu::BufferUsages::VERTEX,
+        });
+        let index_buffer = device.create_buffer_init(&wgpu::util::BufferInitDescriptor {
+            label: Some("scene indices"),
+            contents: bytemuck::cast_slice(&indices),
+            usage: wgpu::BufferUsages::INDEX,
+        });
+        let visual_buffer = device.create_buffer(&wgpu::BufferDescriptor {
+            label: Some("visual transforms"),
+            size: (scene.visuals.len().max(1) * std::mem::size_of::<VisualUniform>()) as u64,
+            usage: wgpu::BufferUsages::STORAGE | wgpu::BufferUsages::COPY_DST,
+            mapped_at_creation: false,
+        });
+        let max_cameras = config.cameras.len().max(1);
+        let camera_buffer = device.create_buffer(&wgpu::BufferDescriptor {
+            label: Some("cameras"),
+            size: CAMERA_SLOT * max_cameras as u64,
+            usage: wgpu::BufferUsages::UNIFORM | wgpu::BufferUsages::COPY_DST,
+            mapped_at_creation: false,
+        });
+        let layout = device.create_bind_group_layout(&wgpu::BindGroupLayoutDescriptor {
+            label: Some("scene layout"),
+            entries: &[
+                wgpu::BindGroupLayoutEntry {
+                    binding: 0,
+                    visibility: wgpu::ShaderStages::VERTEX_FRAGMENT,
+                    ty: wgpu::BindingType::Buffer {
+                        ty: wgpu::BufferBindingType::Uniform,
+                        has_dynamic_offset: true,
+                        min_binding_size: wgpu::BufferSize::new(
+                            std::mem::size_of::<CameraUniform>() as u64,
+                        ),
+                    },
+                    count: None,
+                },
+                wgpu::BindGroupLayoutEntry {
+                    binding: 1,
+                    visibility: wgpu::ShaderStages::VERTEX,
+                    ty: wgpu::BindingType::Buffer {
+                        ty: wgpu::BufferBindingType::Storage { read_only: true },
+                        has_dynamic_offset: false,
+                        min_binding_size: None,
+                    },
+                    count: None,
+                },
+            ],
+        });
+        let bind_group = device.create_bind_group(&wgpu::BindGroupDescriptor {
+            label: Some("scene bind group"),
+            layout: &layout,
+            entries: &[
+                wgpu::BindGroupEntry {
+                    binding: 0,
+                    resource: wgpu::BindingResource::Buffer(wgpu::BufferBinding {
+                        buffer: &camera_buffer,
+                        offset: 0,
+                        size: wgpu::BufferSize::new(std::mem::size_of::<CameraUniform>() as u64),
+                    }),
+                },
+                wgpu::BindGroupEntry {
+                    binding: 1,
+                    resource: visual_buffer.as_entire_binding(),
+                },
+            ],
+        });
+        let shader = device.create_shader_module(wgpu::ShaderModuleDescriptor {
+            label: Some("scene shader"),
+            source: wgpu::ShaderSource::Wgsl(SHADER.into()),
+        });
+        let pipeline_layout = device.create_pipeline_layout(&wgpu::PipelineLayoutDescriptor {
+            label: Some("scene pipeline layout"),
+            bind_group_layouts: &[Some(&layout)],
+            immediate_size: 0,
+        });
+        let pipeline = device.create_render_pipeline(&wgpu::RenderPipelineDescriptor {
+            label: Some("scene pipeline"),
+            layout: Some(&pipeline_layout),
+            vertex: wgpu::VertexState {
+                module: &shader,
+                entry_point: Some("vs_main"),
+                compilation_options: Default::default(),
+                buffers: &[Some(wgpu::VertexBufferLayout {
+                    array_stride: std::mem::size_of::<Vertex>() as u64,
+                    step_mode: wgpu::VertexStepMode::Vertex,
+                    attributes: &wgpu::vertex_attr_array![0 => Float32x3, 1 => Float32x3, 2 => Uint32],
+                })],
+            },
+            primitive: wgpu::PrimitiveState {
+                cull_mode: Some(wgpu::Face::Back),
+                ..Default::default()
+            },
+            depth_stencil: Some(wgpu::DepthStencilState {
+                format: DEPTH_FORMAT,
+                depth_write_enabled: Some(true),
+                depth_compare: Some(wgpu::CompareFunction::Less),
+                stencil: Default::default(),
+                bias: Default::default(),
+            }),
+            multisample: Default::default(),
+            fragment: Some(wgpu::FragmentState {
+                module: &shader,
+                entry_point: Some("fs_main"),
+                compilation_options: Default::default(),
+                targets: &[Some(COLOR_FORMAT.into())],
+            }),
+            multiview_mask: None,
+            cache: None,
+        });
+        let r = &config.render;
+        let light = CameraUniform {
+            view_proj: [[0.0; 4]; 4],
+            light_direction: [
+                r.light_direction[0],
+                r.light_direction[1],
+                r.light_direction[2],
+                0.0,
+            ],
+            light: [r.ambient, r.light_intensity, 0.0, 0.0],
+        };
+        let bg = r.background;
+        Ok(Self {
+            max_cameras,
+            device,
+            queue,
+            pipeline,
+            bind_group,
+            index_count: indices.len() as u32,
+            vertices,
+            index_buffer,
+            visual_buffer,
+            camera_buffer,
+            scene,
+            cameras: config.cameras.clone(),
+            targets: HashMap::new(),
+            adapter: adapter_name,
+            light,
+            background: wgpu::Color {
+                r: bg[0] as f64,
+                g: bg[1] as f64,
+                b: bg[2] as f64,
+                a: 1.0,
+            },
+        })
+    }
+
+    /// The adapter in use, e.g. `llvmpipe (LLVM 15.0.6, 256 bits) (Vulkan, Cpu)`.
+    pub fn adapter(&self) -> &str {
+        &self.adapter
+    }
+
+    /// The level of detail the robot is drawn at.
+    pub fn lod(&self) -> Lod {
+        self.scene.lod
+    }
+
+    /// Triangles drawn per view.
+    pub fn triangles(&self) -> u32 {
+        self.index_count / 3
+    }
+
+    /// The names of the configured cameras.
+    pub fn camera_names(&self) -> Vec<&str> {
+        self.cameras.iter().map(|c| c.name.as_str()).collect()
+    }
+
+    /// Where a world point lands in `camera`'s `width x height` image: (column, row) from the
+    /// top-left, or `None` when it is behind the camera or outside the image.
+    pub fn project(
+        &self,
+        world: &World,
+        camera: &str,
+        point: [f32; 3],
+        width: u32,
+        height: u32,
+    ) -> Option<(u32, u32)> {
+        let camera = self.cameras.iter().find(|c| c.name == camera)?;
+        let clip = self.view_proj(camera, world, width as f32 / height as f32)
+            * Vec4::new(point[0], point[1], point[2], 1.0);
+        if clip.w <= 0.0 {
+            return None;
+        }
+        let (x, y) = (clip.x / clip.w, clip.y / clip.w);
+        if x.abs() > 1.0 || y.abs() > 1.0 {
+            return None;
+        }
+        let col = ((x + 1.0) / 2.0 * width as f32) as u32;
+        let row = ((1.0 - y) / 2.0 * height as f32) as u32;
+        Some((col.min(width - 1), row.min(height - 1)))
+    }
+
+    fn view_proj(&self, camera: &CameraConfig, world: &World, aspect: f32) -> Mat4 {
+        let mount = match camera.mount {
+            CameraMount::World => Pose::IDENTITY,
+            CameraMount::Hand => world.hand_pose(),
+        };
+        let eye = mount.transform_point(Vec3::from_array(camera.eye));
+        let target = mount.transform_point(Vec3::from_array(camera.target));
+        let up = mount.transform_vector(Vec3::from_array(camera.up));
+        perspective(camera.fov_y.to_radians(), aspect, camera.near, camera.far)
+            * look_at(eye, target, up)
+    }
+
+    fn target(&mut self, width: u32, height: u32, views: u32) -> &Target {
+        self.targets
+            .entry((width, height, views))
+            .or_insert_with(|| {
+                let size = wgpu::Extent3d {
+                    width,
+                    height: height * views,
+                    depth_or_array_layers: 1,
+                };
+                let colour = self.device.create_texture(&wgpu::TextureDescriptor {
+                    label: Some("colour target"),
+                    size,
+                    mip_level_count: 1,
+                    sample_count: 1,
+                    dimension: wgpu::TextureDimension::D2,
+                    format: COLOR_FORMAT,
+                    usage: wgpu::TextureUsages::RENDER_ATTACHMENT | wgpu::TextureUsages::COPY_SRC,
+                    view_formats: &[],
+                });
+                let depth = self
+                    .device
+                    .create_texture(&wgpu::TextureDescriptor {
+                        label: Some("depth target"),
+                        size,
+                        mip_level_count: 1,
+                        sample_count: 1,
+                        dimension: wgpu::TextureDimension::D2,
+                        format: DEPTH_FORMAT,
+                        usage: wgpu::TextureUsages::RENDER_ATTACHMENT,
+                        view_formats: &[],
+                    })
+                    .create_view(&Default::default());
+                let padded_row = (width * 4).div_ceil(wgpu::COPY_BYTES_PER_ROW_ALIGNMENT)
+                    * wgpu::COPY_BYTES_PER_ROW_ALIGNMENT;
+                let readback = self.device.create_buffer(&wgpu::BufferDescriptor {
+                    label: Some("readback"),
+                    size: padded_row as u64 * (height * views) as u64,
+                    usage: wgpu::BufferUsages::MAP_READ | wgpu::BufferUsages::COPY_DST,
+                    mapped_at_creation: false,
+                });
+                Target {
+                    colour,
+                    depth,
+                    readback,
+                    padded_row,
+                }
+            })
+    }
+
+    /// Starts rendering `cameras` (empty = all) of the world as it is now and returns at
+    /// once; [`Renderer::finish`] waits for the images. Step the world in between to overlap
+    /// physics with rendering: the images show the world at `begin`.
+    pub fn begin(
+        &mut self,
+        world: &World,
+        cameras: &[&str],
+        width: u32,
+        height: u32,
+    ) -> Result<PendingFrame, SimError> {
+        if width == 0 || height == 0 || width > MAX_RESOLUTION || height > MAX_RESOLUTION {
+            return Err(SimError::Resolution {
+                width,
+                height,
+                max: MAX_RESOLUTION,
+            });
+        }
+        let chosen: Vec<CameraConfig> = if cameras.is_empty() {
+            self.cameras.clone()
+        } else {
+            cameras
+                .iter()
+                .map(|name| {
+                    self.cameras
+                        .iter()
+                        .find(|c| c.name == *name)
+                        .cloned()
+                        .ok_or_else(|| SimError::UnknownCamera {
+                            name: (*name).to_owned(),
+                            known: self.camera_names().join(", "),
+                        })
+                })
+                .collect::<Result<_, _>>()?
+        };
+        let poses = world.visual_poses(&self.scene);
+        let uniforms: Vec<VisualUniform> = poses
+            .iter()
+            .zip(&self.scene.visuals)
+            .map(|(pose, v)| VisualUniform {
+                model: mat(pose),
+                colour: [v.colour[0], v.colour[1], v.colour[2], 1.0],
+            })
+            .collect();
+        self.queue
+            .write_buffer(&self.visual_buffer, 0, bytemuck::cast_slice(&uniforms));
+        // Views are stacked in one target; beyond the adapter's texture size, in batches.
+        let max_dim = self.device.limits().max_texture_dimension_2d;
+        let per_batch = ((max_dim / height) as usize).clamp(1, self.max_cameras);
+        let batches: Vec<Vec<CameraConfig>> = chosen.chunks(per_batch).map(<[_]>::to_vec).collect();
+        let mut done = Vec::new();
+        for (i, batch) in batches.iter().enumerate() {
+            self.submit(world, batch, width, height);
+            if i + 1 < batches.len() {
+                done.extend(self.read(batch, width, height)?);
+            }
+        }
+        Ok(PendingFrame {
+            done,
+            last: batches.into_iter().last().unwrap_or_default(),
+            width,
+            height,
+        })
+    }
+
+    /// Waits for the frame started by [`Renderer::begin`] and returns its images.
+    pub fn finish(&mut self, frame: PendingFrame) -> Result<Vec<Image>, SimError> {
+        let mut images = frame.done;
+        if !frame.last.is_empty() {
+            images.extend(self.read(&frame.last, frame.width, frame.height)?);
+        }
+        Ok(images)
+    }
+
+    /// Renders `cameras` (names from the config; empty = all) at `width x height`.
+    pub fn render(
+        &mut self,
+        world: &World,
+        cameras: &[&str],
+        width: u32,
+        height: u32,
+    ) -> Result<Vec<Image>, SimError> {
+        let frame = self.begin(world, cameras, width, height)?;
+        self.finish(frame)
+    }
+
+    fn submit(&mut self, world: &World, cameras: &[CameraConfig], width: u32, height: u32) {
+        let aspect = width as f32 / height as f32;
+        let mut slots = vec![0u8; CAMERA_SLOT as usize * cameras.len()];
+        for (i, camera) in cameras.iter().enumerate() {
+            let uniform = CameraUniform {
+                view_proj: self.view_proj(camera, world, aspect).to_cols_array_2d(),
+                ..self.light
+            };
+            let at = i * CAMERA_SLOT as usize;
+            slots[at..at + std::mem::size_of::<CameraUniform>()]
+                .copy_from_slice(bytemuck::bytes_of(&uniform));
+        }
+        self.queue.write_buffer(&self.camera_buffer, 0, &slots);
+        let views = cameras.len() as u32;
+        let background = self.background;
+        self.target(width, height, views);
+        let target = &self.targets[&(width, height, views)];
+        let colour_view = target.colour.create_view(&Default::default());
+        let mut encoder = self.device.create_command_encoder(&Default::default());
+        {
+            let mut pass = encoder.begin_render_pass(&wgpu::RenderPassDescriptor {
+                label: Some("cameras"),
+                color_attachments: &[Some(wgpu::RenderPassColorAttachment {
+                    view: &colour_view,
+                    depth_slice: None,
+                    resolve_target: None,
+                    ops: wgpu::Operations {
+                        load: wgpu::LoadOp::Clear(background),
+                        store: wgpu::StoreOp::Store,
+                    },
+                })],
+                depth_stencil_attachment: Some(wgpu::RenderPassDepthStencilAttachment {
+                    view: &target.depth,
+                    depth_ops: Some(wgpu::Operations {
+                        load: wgpu::LoadOp::Clear(1.0),
+                        store: wgpu::StoreOp::Discard,
+                    }),
+                    stencil_ops: None,
+                }),
+                ..Default::default()
+            });
+            pass.set_pipeline(&self.pipeline);
+            pass.set_vertex_buffer(0, self.vertices.slice(..));
+            pass.set_index_buffer(self.index_buffer.slice(..), wgpu::IndexFormat::Uint32);
+            for i in 0..views {
+                pass.set_viewport(
+                    0.0,
+                    (i * height) as f32,
+                    width as f32,
+                    height as f32,
+                    0.0,
+                    1.0,
+                );
+                pass.set_scissor_rect(0, i * height, width, height);
+                pass.set_bind_group(0, &self.bind_group, &[i * CAMERA_SLOT as u32]);
+                pass.draw_indexed(0..self.index_count, 0, 0..1);
+            }
+        }
+        encoder.copy_texture_to_buffer(
+            wgpu::TexelCopyTextureInfo {
+                texture: &target.colour,
+                mip_level: 0,
+                origin: wgpu::Origin3d::ZERO,
+                aspect: wgpu::TextureAspect::All,
+            },
+            wgpu::TexelCopyBufferInfo {
+                buffer: &target.readback,
+                layout: wgpu::TexelCopyBufferLayout {
+                    offset: 0,
+                    bytes_per_row: Some(target.padded_row),
+                    rows_per_image: None,
+                },
+            },
+            wgpu::Extent3d {
+                width,
+                height: height * views,
+                depth_or_array_layers: 1,
+            },
+        );
+        self.queue.submit([encoder.finish()]);
+        target
+            .readback
+            .slice(..)
+            .map_async(wgpu::MapMode::Read, |_| {});
+    }
+
+    fn read(
+        &mut self,
+        cameras: &[CameraConfig],
+        width: u32,
+        height: u32,
+    ) -> Result<Vec<Image>, SimError> {
+        self.device
+            .poll(wgpu::PollType::wait_indefinitely())
+            .map_err(|e| SimError::Render(format!("waiting for the GPU: {e}")))?;
+        let target = &self.targets[&(width, height, cameras.len() as u32)];
+        let data = target
+            .readback
+            .slice(..)
+            .get_mapped_range()
+            .map_err(|e| SimError::Render(format!("reading the image back: {e}")))?;
+        let images = cameras
+            .iter()
+            .enumerate()
+            .map(|(i, camera)| {
+                let mut rgb = Vec::with_capacity((width * height * 3) as usize);
+                for row in 0..height {
+                    let start = ((i as u32 * height + row) * target.padded_row) as usize;
+                    for px in data[start..start + (width * 4) as usize].chunks_exact(4) {
+                        rgb.extend_from_slice(&px[..3]);
+                    }
+                }
+                Image {
+                    camera: camera.name.clone(),
+                    width,
+                    height,
+                    rgb,
+                }
+            })
+            .collect();
+        drop(data);
+        target.readback.unmap();
+        Ok(images)
+    }
+}
+
+/// A frame being rendered; pass it to [`Renderer::finish`].
+#[must_use = "a started frame must be finished"]
+pub struct PendingFrame {
+    done: Vec<Image>,
+    last: Vec<CameraConfig>,
+    width: u32,
+    height: u32,
+}
+
+impl Image {
+    /// Writes the image as an RGB PNG.
+    pub fn write_png(&self, path: &std::path::Path) -> Result<(), SimError> {
+        let io = |e: String| SimError::Render(format!("writing {}: {e}", path.display()));
+        let file = std::fs::File::create(path).map_err(|e| io(e.to_string()))?;
+        let mut encoder = png::Encoder::new(std::io::BufWriter::new(file), self.width, self.height);
+        encoder.set_color(png::ColorType::Rgb);
+        encoder.set_depth(png::BitDepth::Eight);
+        let mut writer = encoder.write_header().map_err(|e| io(e.to_string()))?;
+        writer
+            .write_image_data(&self.rgb)
+            .map_err(|e| io(e.to_string()))
+    }
+}
+
+/// The views side by side, in the order given, with a 2-pixel white gap.
+pub fn contact_sheet(images: &[Image]) -> Image {
+    let gap = 2;
+    let height = images.iter().map(|i| i.height).max().unwrap_or(0);
+    let width =
+        images.iter().map(|i| i.width).sum::<u32>() + gap * images.len().saturating_sub(1) as u32;
+    let mut rgb = vec![255u8; (width * height * 3) as usize];
+    let mut x0 = 0;
+    for image in images {
+        for row in 0..image.height {
+            let src = (row * image.width * 3) as usize;
+            let dst = ((row * width + x0) * 3) as usize;
+            rgb[dst..dst + (image.width * 3) as usize]
+                .copy_from_slice(&image.rgb[src..src + (image.width * 3) as usize]);
+        }
+        x0 += image.width + gap;
+    }
+    let camera = images
+        .iter()
+        .map(|i| i.camera.as_str())
+        .collect::<Vec<_>>()
+        .join(" | ");
+    Image {
+        camera,
+        width,
+        height,
+        rgb,
+    }
+}
+
+fn log_adapter_once(name: &str) {
+    static LOGGED: std::sync::Once = std::sync::Once::new();
+    LOGGED.call_once(|| eprintln!("clfd renderer: using adapter {name}"));
+}

@@ -1,0 +1,152 @@
+//! The renderer on whatever adapter is here (llvmpipe in CI).
+
+use clfd_sim::{Action, Renderer, SceneConfig, SimError, World};
+
+fn world_and_renderer(config: SceneConfig) -> (World, Renderer) {
+    let world = World::new(config).unwrap();
+    let renderer = Renderer::new(&world).expect("an adapter (apt install mesa-vulkan-drivers)");
+    (world, renderer)
+}
+
+fn is_red(px: &[u8]) -> bool {
+    // Shaded faces of the box are darker, never less saturated.
+    let (r, g, b) = (px[0] as u32, px[1] as u32, px[2] as u32);
+    r > 60 && r > 3 * g && r > 3 * b
+}
+
+#[test]
+fn every_camera_gives_a_non_blank_image() {
+    let (world, mut renderer) = world_and_renderer(SceneConfig::default());
+    let images = renderer.render(&world, &[], 64, 48).unwrap();
+    let names: Vec<&str> = images.iter().map(|i| i.camera.as_str()).collect();
+    assert_eq!(names, ["wrist", "front", "top", "overhead", "right"]);
+    for image in &images {
+        assert_eq!(image.rgb.len(), 64 * 48 * 3);
+        let first = &image.rgb[..3];
+        let distinct = image.rgb.chunks(3).filter(|p| *p != first).count();
+        assert!(
+            distinct > 64 * 48 / 10,
+            "{} is nearly uniform",
+            image.camera
+        );
+    }
+}
+
+#[test]
+fn the_red_box_is_where_its_projection_says_in_front_and_top() {
+    let (mut world, mut renderer) = world_and_renderer(SceneConfig::default());
+    for seed in 0..5 {
+        let state = world.reset(seed);
+        for camera in ["front", "top"] {
+            let image = &renderer.render(&world, &[camera], 128, 128).unwrap()[0];
+            let (col, row) = renderer
+                .project(&world, camera, state.box_position, 128, 128)
+                .expect("the box is in view");
+            let at = ((row * 128 + col) * 3) as usize;
+            assert!(
+                is_red(&image.rgb[at..at + 3]),
+                "seed {seed}, {camera}: pixel ({col}, {row}) is {:?}, not red",
+                &image.rgb[at..at + 3]
+            );
+            let red = image.rgb.chunks(3).filter(|p| is_red(p)).count();
+            assert!(
+                red < 128 * 128 / 4,
+                "seed {seed}, {camera}: {red} red pixels"
+            );
+        }
+    }
+}
+
+#[test]
+fn the_wrist_view_follows_the_hand_and_fixed_views_do_not_follow_camera_edits() {
+    let (mut world, mut renderer) = world_and_renderer(SceneConfig::default());
+    world.reset(0);
+    let before = renderer
+        .render(&world, &["wrist", "front"], 64, 64)
+        .unwrap();
+    let turn = Action {
+        joint_velocities: [1.0, 0.0, 0.0, 0.0, 0.0, 0.0, 0.0],
+        gripper: 1.0,
+    };
+    for _ in 0..4 {
+        world.step(&turn).unwrap();
+    }
+    let after = renderer.render(&world, &["wrist"], 64, 64).unwrap();
+    assert_ne!(
+        before[0].rgb, after[0].rgb,
+        "the wrist view did not change when the hand moved"
+    );
+
+    let mut edited = SceneConfig::default();
+    for camera in edited.cameras.iter_mut().filter(|c| c.name == "wrist") {
+        camera.fov_y = 30.0;
+        camera.eye[0] += 0.05;
+    }
+    let (mut other, mut other_renderer) = world_and_renderer(edited);
+    other.reset(0);
+    let edited_views = other_renderer
+        .render(&other, &["wrist", "front"], 64, 64)
+        .unwrap();
+    assert_eq!(
+        before[1].rgb, edited_views[1].rgb,
+        "front changed with the wrist camera's config"
+    );
+    assert_ne!(before[0].rgb, edited_views[0].rgb);
+}
+
+#[test]
+fn rendering_the_same_state_twice_gives_identical_bytes() {
+    let (mut world, mut renderer) = world_and_renderer(SceneConfig::default());
+    world.reset(7);
+    let a = renderer.render(&world, &[], 96, 96).unwrap();
+    let b = renderer.render(&world, &[], 96, 96).unwrap();
+    assert_eq!(a, b);
+    let frame = renderer.begin(&world, &[], 96, 96).unwrap();
+    assert_eq!(
+        renderer.finish(frame).unwrap(),
+        a,
+        "begin/finish differs from render"
+    );
+}
+
+#[test]
+fn any_resolution_and_subset_of_cameras() {
+    let (world, mut renderer) = world_and_renderer(SceneConfig::default());
+    for (w, h) in [(1, 1), (224, 224), (299, 299), (320, 200)] {
+        let images = renderer.render(&world, &["top", "right"], w, h).unwrap();
+        assert_eq!(images.len(), 2);
+        assert!(images.iter().all(|i| i.rgb.len() == (w * h * 3) as usize));
+    }
+}
+
+#[test]
+fn bad_cameras_and_resolutions_are_clear_errors() {
+    let (world, mut renderer) = world_and_renderer(SceneConfig::default());
+    let err = renderer.render(&world, &["left"], 64, 64).unwrap_err();
+    assert!(matches!(err, SimError::UnknownCamera { .. }), "{err}");
+    assert!(
+        err.to_string()
+            .contains("wrist, front, top, overhead, right"),
+        "{err}"
+    );
+    for (w, h) in [(0, 64), (64, 0), (100_000, 64)] {
+        let err = renderer.render(&world, &[], w, h).unwrap_err();
+        assert!(matches!(err, SimError::Resolution { .. }), "{w}x{h}: {err}");
+    }
+}
+
+#[test]
+fn no_adapter_names_the_backends_tried_and_what_to_install() {
+    let mut config = SceneConfig::default();
+    config.render.backends = Some("metal".into());
+    let world = World::new(config).unwrap();
+    let err = Renderer::new(&world)
+        .err()
+        .expect("no Metal adapter on Linux");
+    let message = err.to_string();
+    assert!(matches!(err, SimError::NoAdapter { .. }), "{message}");
+    assert!(
+        message.contains("mesa-vulkan-drivers") && message.contains("METAL"),
+        "{message}"
+    );
+}
