@@ -135,6 +135,36 @@ pub struct RenderConfig {
     pub light_intensity: f32,
     pub ambient: f32,
     pub background: [f32; 3],
+    /// Seeded per-episode variation of lighting, colours and camera poses; off when `None`.
+    pub randomization: Option<DomainRandomization>,
+}
+
+/// How far each look parameter may stray from the config, drawn per reset seed (so one demo
+/// has one look, and the same seed gives the same look).
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+#[serde(default, deny_unknown_fields)]
+pub struct DomainRandomization {
+    /// Largest change of the light direction, radians.
+    pub light_direction: f32,
+    /// Light intensity factor drawn in [low, high].
+    pub light_intensity: [f32; 2],
+    /// Largest change of each RGB channel of the table and the background.
+    pub table_colour: f32,
+    pub background: f32,
+    /// Largest offset of each camera's eye and target, metres, per axis.
+    pub camera_position: f32,
+}
+
+impl Default for DomainRandomization {
+    fn default() -> Self {
+        Self {
+            light_direction: 0.4,
+            light_intensity: [0.7, 1.2],
+            table_colour: 0.15,
+            background: 0.15,
+            camera_position: 0.02,
+        }
+    }
 }
 
 impl Default for RenderConfig {
@@ -146,6 +176,7 @@ impl Default for RenderConfig {
             light_intensity: 0.75,
             ambient: 0.35,
             background: [0.80, 0.86, 0.92],
+            randomization: None,
         }
     }
 }

@@ -15,8 +15,8 @@ mod scene;
 mod world;
 
 pub use config::{
-    CameraConfig, CameraMount, CubeConfig, GoalConfig, PhysicsConfig, PlacementConfig,
-    RenderConfig, RobotConfig, SceneConfig, TableConfig,
+    CameraConfig, CameraMount, CubeConfig, DomainRandomization, GoalConfig, PhysicsConfig,
+    PlacementConfig, RenderConfig, RobotConfig, SceneConfig, TableConfig,
 };
 pub use demonstrator::{record_demo, DemoSummary, Demonstrator};
 pub use error::SimError;

@@ -13,8 +13,9 @@ use bytemuck::{Pod, Zeroable};
 use rapier3d::glamx::{Mat4, Vec3, Vec4};
 use rapier3d::math::Pose;
 
-use crate::config::{CameraConfig, CameraMount};
+use crate::config::{CameraConfig, CameraMount, RenderConfig};
 use crate::scene::{Lod, Scene, VisualShape};
+use crate::world::SplitMix64;
 use crate::{SimError, World};
 
 /// Largest width or height accepted for one view.
@@ -318,8 +319,19 @@ pub struct Renderer {
     max_cameras: usize,
     targets: HashMap<(u32, u32, u32), Target>,
     adapter: String,
-    light: CameraUniform,
-    background: wgpu::Color,
+    settings: RenderConfig,
+}
+
+/// Lighting, colours and camera offsets of one frame: the config's, or drawn from the reset
+/// seed when domain randomization is on.
+struct Look {
+    light_direction: Vec3,
+    light_intensity: f32,
+    ambient: f32,
+    table_colour: [f32; 3],
+    background: [f32; 3],
+    /// Per configured camera: eye and target offsets.
+    camera_offsets: Vec<(Vec3, Vec3)>,
 }
 
 /// The config's backend list, else `WGPU_BACKEND`, else Vulkan and GL.
@@ -508,18 +520,6 @@ impl Renderer {
             multiview_mask: None,
             cache: None,
         });
-        let r = &config.render;
-        let light = CameraUniform {
-            view_proj: [[0.0; 4]; 4],
-            light_direction: [
-                r.light_direction[0],
-                r.light_direction[1],
-                r.light_direction[2],
-                0.0,
-            ],
-            light: [r.ambient, r.light_intensity, 0.0, 0.0],
-        };
-        let bg = r.background;
         Ok(Self {
             max_cameras,
             device,
@@ -535,13 +535,7 @@ impl Renderer {
             cameras: config.cameras.clone(),
             targets: HashMap::new(),
             adapter: adapter_name,
-            light,
-            background: wgpu::Color {
-                r: bg[0] as f64,
-                g: bg[1] as f64,
-                b: bg[2] as f64,
-                a: 1.0,
-            },
+            settings: config.render.clone(),
         })
     }
 
@@ -565,6 +559,43 @@ impl Renderer {
         self.cameras.iter().map(|c| c.name.as_str()).collect()
     }
 
+    fn look(&self, world: &World) -> Look {
+        let r = &self.settings;
+        let table = world.config().table.colour;
+        let mut look = Look {
+            light_direction: Vec3::from_array(r.light_direction).normalize_or_zero(),
+            light_intensity: r.light_intensity,
+            ambient: r.ambient,
+            table_colour: table,
+            background: r.background,
+            camera_offsets: vec![(Vec3::ZERO, Vec3::ZERO); self.cameras.len()],
+        };
+        let Some(dr) = &r.randomization else {
+            return look;
+        };
+        let mut rng = SplitMix64(world.seed() ^ 0x6c6f_6f6b_5f64_725f);
+        let mut jitter = |amount: f32| rng.uniform([-amount, amount]);
+        let axis = Vec3::new(jitter(1.0), jitter(1.0), jitter(1.0)).normalize_or_zero();
+        let angle = jitter(dr.light_direction);
+        look.light_direction = (rapier3d::math::Rotation::from_axis_angle(axis, angle)
+            * look.light_direction)
+            .normalize_or_zero();
+        look.table_colour = table.map(|c| (c + jitter(dr.table_colour)).clamp(0.0, 1.0));
+        look.background = r
+            .background
+            .map(|c| (c + jitter(dr.background)).clamp(0.0, 1.0));
+        for offsets in &mut look.camera_offsets {
+            let p = dr.camera_position;
+            *offsets = (
+                Vec3::new(jitter(p), jitter(p), jitter(p)),
+                Vec3::new(jitter(p), jitter(p), jitter(p)),
+            );
+        }
+        let [low, high] = dr.light_intensity;
+        look.light_intensity *= low + (high - low) * (jitter(0.5) + 0.5);
+        look
+    }
+
     /// Where a world point lands in `camera`'s `width x height` image: (column, row) from the
     /// top-left, or `None` when it is behind the camera or outside the image.
     pub fn project(
@@ -575,8 +606,9 @@ impl Renderer {
         width: u32,
         height: u32,
     ) -> Option<(u32, u32)> {
-        let camera = self.cameras.iter().find(|c| c.name == camera)?;
-        let clip = self.view_proj(camera, world, width as f32 / height as f32)
+        let index = self.cameras.iter().position(|c| c.name == camera)?;
+        let look = self.look(world);
+        let clip = self.view_proj(index, &look, world, width as f32 / height as f32)
             * Vec4::new(point[0], point[1], point[2], 1.0);
         if clip.w <= 0.0 {
             return None;
@@ -590,13 +622,15 @@ impl Renderer {
         Some((col.min(width - 1), row.min(height - 1)))
     }
 
-    fn view_proj(&self, camera: &CameraConfig, world: &World, aspect: f32) -> Mat4 {
+    fn view_proj(&self, index: usize, look: &Look, world: &World, aspect: f32) -> Mat4 {
+        let camera = &self.cameras[index];
+        let (eye_offset, target_offset) = look.camera_offsets[index];
         let mount = match camera.mount {
             CameraMount::World => Pose::IDENTITY,
             CameraMount::Hand => world.hand_pose(),
         };
-        let eye = mount.transform_point(Vec3::from_array(camera.eye));
-        let target = mount.transform_point(Vec3::from_array(camera.target));
+        let eye = mount.transform_point(Vec3::from_array(camera.eye) + eye_offset);
+        let target = mount.transform_point(Vec3::from_array(camera.target) + target_offset);
         let up = mount.transform_vector(Vec3::from_array(camera.up));
         perspective(camera.fov_y.to_radians(), aspect, camera.near, camera.far)
             * look_at(eye, target, up)
@@ -668,16 +702,15 @@ impl Renderer {
                 max: MAX_RESOLUTION,
             });
         }
-        let chosen: Vec<CameraConfig> = if cameras.is_empty() {
-            self.cameras.clone()
+        let chosen: Vec<usize> = if cameras.is_empty() {
+            (0..self.cameras.len()).collect()
         } else {
             cameras
                 .iter()
                 .map(|name| {
                     self.cameras
                         .iter()
-                        .find(|c| c.name == *name)
-                        .cloned()
+                        .position(|c| c.name == *name)
                         .ok_or_else(|| SimError::UnknownCamera {
                             name: (*name).to_owned(),
                             known: self.camera_names().join(", "),
@@ -685,13 +718,21 @@ impl Renderer {
                 })
                 .collect::<Result<_, _>>()?
         };
+        let look = self.look(world);
         let poses = world.visual_poses(&self.scene);
         let uniforms: Vec<VisualUniform> = poses
             .iter()
             .zip(&self.scene.visuals)
-            .map(|(pose, v)| VisualUniform {
-                model: mat(pose),
-                colour: [v.colour[0], v.colour[1], v.colour[2], 1.0],
+            .map(|(pose, v)| {
+                let c = if v.name == "table" {
+                    look.table_colour
+                } else {
+                    v.colour
+                };
+                VisualUniform {
+                    model: mat(pose),
+                    colour: [c[0], c[1], c[2], 1.0],
+                }
             })
             .collect();
         self.queue
@@ -699,10 +740,10 @@ impl Renderer {
         // Views are stacked in one target; beyond the adapter's texture size, in batches.
         let max_dim = self.device.limits().max_texture_dimension_2d;
         let per_batch = ((max_dim / height) as usize).clamp(1, self.max_cameras);
-        let batches: Vec<Vec<CameraConfig>> = chosen.chunks(per_batch).map(<[_]>::to_vec).collect();
+        let batches: Vec<Vec<usize>> = chosen.chunks(per_batch).map(<[_]>::to_vec).collect();
         let mut done = Vec::new();
         for (i, batch) in batches.iter().enumerate() {
-            self.submit(world, batch, width, height);
+            self.submit(world, &look, batch, width, height);
             if i + 1 < batches.len() {
                 done.extend(self.read(batch, width, height)?);
             }
@@ -736,13 +777,17 @@ impl Renderer {
         self.finish(frame)
     }
 
-    fn submit(&mut self, world: &World, cameras: &[CameraConfig], width: u32, height: u32) {
+    fn submit(&mut self, world: &World, look: &Look, cameras: &[usize], width: u32, height: u32) {
         let aspect = width as f32 / height as f32;
         let mut slots = vec![0u8; CAMERA_SLOT as usize * cameras.len()];
-        for (i, camera) in cameras.iter().enumerate() {
+        for (i, &camera) in cameras.iter().enumerate() {
+            let d = look.light_direction;
             let uniform = CameraUniform {
-                view_proj: self.view_proj(camera, world, aspect).to_cols_array_2d(),
-                ..self.light
+                view_proj: self
+                    .view_proj(camera, look, world, aspect)
+                    .to_cols_array_2d(),
+                light_direction: [d.x, d.y, d.z, 0.0],
+                light: [look.ambient, look.light_intensity, 0.0, 0.0],
             };
             let at = i * CAMERA_SLOT as usize;
             slots[at..at + std::mem::size_of::<CameraUniform>()]
@@ -750,7 +795,12 @@ impl Renderer {
         }
         self.queue.write_buffer(&self.camera_buffer, 0, &slots);
         let views = cameras.len() as u32;
-        let background = self.background;
+        let background = wgpu::Color {
+            r: look.background[0] as f64,
+            g: look.background[1] as f64,
+            b: look.background[2] as f64,
+            a: 1.0,
+        };
         self.target(width, height, views);
         let target = &self.targets[&(width, height, views)];
         let colour_view = target.colour.create_view(&Default::default());
@@ -822,12 +872,7 @@ impl Renderer {
             .map_async(wgpu::MapMode::Read, |_| {});
     }
 
-    fn read(
-        &mut self,
-        cameras: &[CameraConfig],
-        width: u32,
-        height: u32,
-    ) -> Result<Vec<Image>, SimError> {
+    fn read(&mut self, cameras: &[usize], width: u32, height: u32) -> Result<Vec<Image>, SimError> {
         self.device
             .poll(wgpu::PollType::wait_indefinitely())
             .map_err(|e| SimError::Render(format!("waiting for the GPU: {e}")))?;
@@ -840,7 +885,7 @@ impl Renderer {
         let images = cameras
             .iter()
             .enumerate()
-            .map(|(i, camera)| {
+            .map(|(i, &camera)| {
                 let mut rgb = Vec::with_capacity((width * height * 3) as usize);
                 for row in 0..height {
                     let start = ((i as u32 * height + row) * target.padded_row) as usize;
@@ -849,7 +894,7 @@ impl Renderer {
                     }
                 }
                 Image {
-                    camera: camera.name.clone(),
+                    camera: self.cameras[camera].name.clone(),
                     width,
                     height,
                     rgb,
@@ -866,7 +911,7 @@ impl Renderer {
 #[must_use = "a started frame must be finished"]
 pub struct PendingFrame {
     done: Vec<Image>,
-    last: Vec<CameraConfig>,
+    last: Vec<usize>,
     width: u32,
     height: u32,
 }

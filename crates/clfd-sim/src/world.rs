@@ -140,10 +140,10 @@ pub struct World {
 }
 
 /// SplitMix64: a tiny, fully specified generator, so a seed means the same scene everywhere.
-struct SplitMix64(u64);
+pub(crate) struct SplitMix64(pub(crate) u64);
 
 impl SplitMix64 {
-    fn next_f32(&mut self) -> f32 {
+    pub(crate) fn next_f32(&mut self) -> f32 {
         self.0 = self.0.wrapping_add(0x9e37_79b9_7f4a_7c15);
         let mut z = self.0;
         z = (z ^ (z >> 30)).wrapping_mul(0xbf58_476d_1ce4_e5b9);
@@ -152,7 +152,7 @@ impl SplitMix64 {
         (z >> 40) as f32 / (1u64 << 24) as f32
     }
 
-    fn uniform(&mut self, range: [f32; 2]) -> f32 {
+    pub(crate) fn uniform(&mut self, range: [f32; 2]) -> f32 {
         range[0] + (range[1] - range[0]) * self.next_f32()
     }
 }

@@ -150,3 +150,37 @@ fn no_adapter_names_the_backends_tried_and_what_to_install() {
         "{message}"
     );
 }
+
+#[test]
+fn domain_randomization_is_seeded_and_off_by_default() {
+    let mut config = SceneConfig::default();
+    config.render.randomization = Some(clfd_sim::DomainRandomization::default());
+    let (mut world, mut renderer) = world_and_renderer(config);
+    let (mut plain, mut plain_renderer) = world_and_renderer(SceneConfig::default());
+    let view = |w: &mut World, r: &mut Renderer, seed| {
+        w.reset(seed);
+        r.render(w, &["front"], 64, 64).unwrap().remove(0).rgb
+    };
+    let (a, b, a_again) = (
+        view(&mut world, &mut renderer, 1),
+        view(&mut world, &mut renderer, 2),
+        view(&mut world, &mut renderer, 1),
+    );
+    assert_eq!(a, a_again, "the same seed gave another look");
+    assert_ne!(a, b);
+    assert_ne!(
+        a,
+        view(&mut plain, &mut plain_renderer, 1),
+        "randomization changed nothing"
+    );
+    // Off by default: only the box and goal positions depend on the seed, not the background.
+    let (p1, p2) = (
+        view(&mut plain, &mut plain_renderer, 1),
+        view(&mut plain, &mut plain_renderer, 2),
+    );
+    assert_eq!(
+        p1[..3],
+        p2[..3],
+        "the background corner changed without randomization"
+    );
+}
