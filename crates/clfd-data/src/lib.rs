@@ -1,3 +1,55 @@
 //! The MCAP demonstration store.
 //!
-//! Not built yet: see the store issue.
+//! A data set is a directory: `manifest.json` (what the set is meant to hold: cameras,
+//! resolution, splits, format version) and one MCAP file per completed demo
+//! (`demo_00042.mcap`). Every message uses a Foxglove schema where one exists
+//! (`foxglove.RawImage` or `foxglove.CompressedImage` on `/camera/<name>/image`,
+//! `foxglove.JointStates` on `/robot/joint_states`, `foxglove.PoseInFrame` on `/box/pose`,
+//! `/goal/pose` and `/robot/tcp_pose`) and `clfd.TaskState` (stage, success, grasp, action)
+//! on `/task/state`; every message of one control step carries the same log time. A demo is
+//! written to `*.mcap.partial` and renamed when complete, so a crash loses only the demo in
+//! progress. [`DemoFile`] reads any frame through the MCAP summary and message indexes with a
+//! cache of decompressed chunks; [`Dataset`] reads batches in parallel.
+
+mod dataset;
+mod error;
+mod messages;
+mod reader;
+mod writer;
+
+pub use dataset::{Dataset, DemoInfo, Manifest, Split, FORMAT_VERSION};
+pub use error::DataError;
+pub use messages::{ImageEncoding, TaskState, Topics};
+pub use reader::{DemoFile, DemoMetadata, DemoStates};
+pub use writer::{DemoWriter, RobotRecord, StepRecord};
+
+/// Helpers for tests of this crate and its users: a deterministic robot record per step.
+#[doc(hidden)]
+pub mod writer_support {
+    use crate::{RobotRecord, TaskState};
+
+    /// A made-up but deterministic robot state for step `step`.
+    pub fn robot_record(step: usize) -> RobotRecord {
+        let t = step as f32 * 0.1;
+        RobotRecord {
+            joint_positions: std::array::from_fn(|j| t + j as f32),
+            joint_velocities: std::array::from_fn(|j| -t * j as f32),
+            finger_positions: [0.04 - t * 0.001, 0.04 - t * 0.001],
+            tcp: ([0.3, 0.0, 0.4 - t * 0.01], [1.0, 0.0, 0.0, 0.0]),
+            box_pose: ([0.5, 0.1, 0.025 + t * 0.001], [0.0, 0.0, 0.0, 1.0]),
+            goal_pose: ([0.4, -0.2, 0.002], [0.0, 0.0, 0.0, 1.0]),
+            task: TaskState {
+                step: step as u32,
+                stage: if step >= 5 {
+                    "place".into()
+                } else {
+                    "pick".into()
+                },
+                success: false,
+                grasped: step >= 3,
+                gripper_command: 1.0,
+                action: if step == 0 { vec![] } else { vec![0.1; 8] },
+            },
+        }
+    }
+}

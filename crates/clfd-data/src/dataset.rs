@@ -1,0 +1,293 @@
+//! A data set: a directory with `manifest.json` and one MCAP file per completed demo.
+
+use std::path::{Path, PathBuf};
+
+use rayon::prelude::*;
+use serde::{Deserialize, Serialize};
+
+use crate::messages::ImageEncoding;
+use crate::reader::DemoFile;
+use crate::DataError;
+
+/// Version of the on-disk format (manifest and demo files); checked on open.
+pub const FORMAT_VERSION: u32 = 1;
+const FORMAT: &str = "clfd-demos";
+const MANIFEST: &str = "manifest.json";
+
+/// Which part of the data set a demo belongs to.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize, Deserialize)]
+#[serde(rename_all = "lowercase")]
+pub enum Split {
+    Train,
+    Val,
+    Test,
+}
+
+impl Split {
+    pub fn name(self) -> &'static str {
+        match self {
+            Split::Train => "train",
+            Split::Val => "val",
+            Split::Test => "test",
+        }
+    }
+
+    pub fn parse(name: &str) -> Option<Self> {
+        match name {
+            "train" => Some(Split::Train),
+            "val" => Some(Split::Val),
+            "test" => Some(Split::Test),
+            _ => None,
+        }
+    }
+}
+
+/// What a data set is meant to hold; written once when it is created.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+pub struct Manifest {
+    pub format: String,
+    pub format_version: u32,
+    pub cameras: Vec<String>,
+    pub width: u32,
+    pub height: u32,
+    pub image_encoding: ImageEncoding,
+    pub control_hz: f32,
+    /// Demos planned, and how many of them go to train, val and test (in index order).
+    pub demos: usize,
+    pub splits: [usize; 3],
+    /// Seed of demo 0; demo `i` starts from seed `seed + i`.
+    pub seed: u64,
+    /// Where the demos come from (`clfd-sim`, or the importer and its source).
+    pub source: String,
+    pub software: String,
+}
+
+impl Manifest {
+    /// A manifest for `demos` demos split in the proportions of `ratios` (train, val, test).
+    #[allow(clippy::too_many_arguments)]
+    pub fn new(
+        cameras: Vec<String>,
+        width: u32,
+        height: u32,
+        image_encoding: ImageEncoding,
+        control_hz: f32,
+        demos: usize,
+        ratios: [usize; 3],
+        seed: u64,
+        source: &str,
+    ) -> Self {
+        let total: usize = ratios.iter().sum::<usize>().max(1);
+        let train = (demos * ratios[0] + total / 2) / total;
+        let val = ((demos * (ratios[0] + ratios[1]) + total / 2) / total).saturating_sub(train);
+        Self {
+            format: FORMAT.into(),
+            format_version: FORMAT_VERSION,
+            cameras,
+            width,
+            height,
+            image_encoding,
+            control_hz,
+            demos,
+            splits: [train, val, demos - train - val],
+            seed,
+            source: source.into(),
+            software: format!("clfd {}", env!("CARGO_PKG_VERSION")),
+        }
+    }
+
+    /// The split of demo `index`.
+    pub fn split_of(&self, index: usize) -> Split {
+        if index < self.splits[0] {
+            Split::Train
+        } else if index < self.splits[0] + self.splits[1] {
+            Split::Val
+        } else {
+            Split::Test
+        }
+    }
+}
+
+/// One completed demo of a data set.
+pub struct DemoInfo {
+    pub index: usize,
+    pub split: Split,
+    pub file: DemoFile,
+}
+
+/// An open data set.
+pub struct Dataset {
+    dir: PathBuf,
+    manifest: Manifest,
+    demos: Vec<DemoInfo>,
+}
+
+/// The file name of demo `index`.
+pub fn demo_file_name(index: usize) -> String {
+    format!("demo_{index:05}.mcap")
+}
+
+fn parse_index(name: &str) -> Option<usize> {
+    name.strip_prefix("demo_")?
+        .strip_suffix(".mcap")?
+        .parse()
+        .ok()
+}
+
+impl Dataset {
+    /// Writes `manifest.json` in `dir` (creating it), or checks that the one there matches:
+    /// a resumed or sharded generation must not mix settings.
+    pub fn create(dir: &Path, manifest: &Manifest) -> Result<(), DataError> {
+        std::fs::create_dir_all(dir).map_err(|e| DataError::io(dir, e))?;
+        let path = dir.join(MANIFEST);
+        if path.exists() {
+            let existing = Self::read_manifest(dir)?;
+            let same = Manifest {
+                software: existing.software.clone(),
+                ..manifest.clone()
+            };
+            if existing != same {
+                return Err(DataError::Manifest {
+                    path,
+                    reason: "exists with other settings (cameras, resolution, demos, splits or \
+                             seed); use another --out or the same settings"
+                        .into(),
+                });
+            }
+            return Ok(());
+        }
+        let text = serde_json::to_string_pretty(manifest)
+            .map_err(|e| DataError::InvalidInput(e.to_string()))?;
+        let tmp = dir.join("manifest.json.partial");
+        std::fs::write(&tmp, text).map_err(|e| DataError::io(&tmp, e))?;
+        std::fs::rename(&tmp, &path).map_err(|e| DataError::io(&path, e))
+    }
+
+    fn read_manifest(dir: &Path) -> Result<Manifest, DataError> {
+        let path = dir.join(MANIFEST);
+        let text = std::fs::read_to_string(&path).map_err(|e| DataError::io(&path, e))?;
+        let manifest: Manifest = serde_json::from_str(&text).map_err(|e| DataError::Manifest {
+            path: path.clone(),
+            reason: e.to_string(),
+        })?;
+        if manifest.format != FORMAT || manifest.format_version != FORMAT_VERSION {
+            return Err(DataError::Manifest {
+                path,
+                reason: format!(
+                    "format {} version {}; this build reads {FORMAT} version {FORMAT_VERSION}",
+                    manifest.format, manifest.format_version
+                ),
+            });
+        }
+        Ok(manifest)
+    }
+
+    /// The indexes of the completed demos in `dir` (files renamed into place).
+    pub fn completed(dir: &Path) -> Result<Vec<usize>, DataError> {
+        let mut found = Vec::new();
+        for entry in std::fs::read_dir(dir).map_err(|e| DataError::io(dir, e))? {
+            let entry = entry.map_err(|e| DataError::io(dir, e))?;
+            if let Some(index) = entry.file_name().to_str().and_then(parse_index) {
+                found.push(index);
+            }
+        }
+        found.sort_unstable();
+        Ok(found)
+    }
+
+    /// The path demo `index` has (or will have).
+    pub fn demo_path(dir: &Path, index: usize) -> PathBuf {
+        dir.join(demo_file_name(index))
+    }
+
+    /// Opens the data set: the manifest, then every completed demo.
+    pub fn open(dir: &Path) -> Result<Self, DataError> {
+        let manifest = Self::read_manifest(dir)?;
+        let indexes = Self::completed(dir)?;
+        let demos = indexes
+            .par_iter()
+            .map(|&index| {
+                let file = DemoFile::open(&Self::demo_path(dir, index))?;
+                let split =
+                    Split::parse(&file.metadata().split).unwrap_or(manifest.split_of(index));
+                Ok(DemoInfo { index, split, file })
+            })
+            .collect::<Result<Vec<_>, DataError>>()?;
+        Ok(Self {
+            dir: dir.into(),
+            manifest,
+            demos,
+        })
+    }
+
+    pub fn dir(&self) -> &Path {
+        &self.dir
+    }
+
+    pub fn manifest(&self) -> &Manifest {
+        &self.manifest
+    }
+
+    /// The completed demos, by increasing index.
+    pub fn demos(&self) -> &[DemoInfo] {
+        &self.demos
+    }
+
+    /// Demo at position `i` of [`Dataset::demos`].
+    pub fn demo(&self, i: usize) -> Result<&DemoInfo, DataError> {
+        self.demos.get(i).ok_or(DataError::MissingDemo {
+            demo: i,
+            demos: self.demos.len(),
+        })
+    }
+
+    /// Reads `(demo position, step, camera)` frames into `out` (`len x H x W x 3`), in parallel.
+    pub fn read_batch(
+        &self,
+        frames: &[(usize, usize, &str)],
+        out: &mut [u8],
+    ) -> Result<(), DataError> {
+        let frame = (self.manifest.width * self.manifest.height * 3) as usize;
+        if out.len() != frame * frames.len() {
+            return Err(DataError::InvalidInput(format!(
+                "output holds {} bytes, {} frames need {}",
+                out.len(),
+                frames.len(),
+                frame * frames.len()
+            )));
+        }
+        out.par_chunks_mut(frame)
+            .zip(frames.par_iter())
+            .try_for_each(|(slot, &(demo, step, camera))| {
+                self.demo(demo)?.file.read_image_into(step, camera, slot)
+            })
+    }
+
+    /// Checks every file of `dir` (manifest, every demo, every message, every CRC) and returns
+    /// each problem found, by file; an empty list means the data set is sound.
+    pub fn verify(dir: &Path) -> Vec<(PathBuf, DataError)> {
+        let mut problems = Vec::new();
+        if let Err(e) = Self::read_manifest(dir) {
+            problems.push((dir.join(MANIFEST), e));
+        }
+        let entries: Vec<PathBuf> = match std::fs::read_dir(dir) {
+            Ok(entries) => entries.filter_map(|e| e.ok().map(|e| e.path())).collect(),
+            Err(e) => return vec![(dir.into(), DataError::io(dir, e))],
+        };
+        let mut demo_paths: Vec<PathBuf> = entries
+            .into_iter()
+            .filter(|p| p.extension().is_some_and(|e| e == "mcap"))
+            .collect();
+        demo_paths.sort();
+        let mut checked: Vec<(PathBuf, DataError)> = demo_paths
+            .par_iter()
+            .filter_map(|path| {
+                DemoFile::open(path)
+                    .and_then(|f| f.verify())
+                    .err()
+                    .map(|e| (path.clone(), e))
+            })
+            .collect();
+        problems.append(&mut checked);
+        problems
+    }
+}

@@ -1,0 +1,340 @@
+//! Writing one demo: messages step by step into `*.mcap.partial`, renamed when finished.
+
+use std::collections::{BTreeMap, HashMap};
+use std::fs::File;
+use std::io::BufWriter;
+use std::path::{Path, PathBuf};
+
+use foxglove::messages::{
+    CompressedImage, JointState, JointStates, Pose, PoseInFrame, Quaternion, RawImage, Timestamp,
+    Vector3,
+};
+use foxglove::Encode;
+use prost::Message as _;
+
+use crate::messages::{ImageEncoding, TaskState, Topics};
+use crate::reader::DemoMetadata;
+use crate::DataError;
+
+/// Bytes of a chunk before it is compressed and flushed: an image or two per chunk keeps a
+/// random frame read to one small decompression.
+const CHUNK_SIZE: u64 = 64 * 1024;
+
+/// Names of the joints in `/robot/joint_states`.
+pub(crate) const JOINT_NAMES: [&str; 9] = [
+    "panda_joint1",
+    "panda_joint2",
+    "panda_joint3",
+    "panda_joint4",
+    "panda_joint5",
+    "panda_joint6",
+    "panda_joint7",
+    "panda_finger_joint1",
+    "panda_finger_joint2",
+];
+
+/// Everything recorded at one control step.
+pub struct StepRecord<'a> {
+    pub step: u32,
+    /// Simulated time of the step, nanoseconds: the log time of every message of the step.
+    pub time_ns: u64,
+    /// RGB bytes (`height x width x 3`) per camera, in the writer's camera order.
+    pub images: &'a [&'a [u8]],
+    /// Robot state; `None` for image-only demos (real videos).
+    pub robot: Option<RobotRecord>,
+}
+
+/// The robot and object state of one step.
+#[derive(Debug, Clone, PartialEq)]
+pub struct RobotRecord {
+    pub joint_positions: [f32; 7],
+    pub joint_velocities: [f32; 7],
+    pub finger_positions: [f32; 2],
+    pub tcp: ([f32; 3], [f32; 4]),
+    pub box_pose: ([f32; 3], [f32; 4]),
+    pub goal_pose: ([f32; 3], [f32; 4]),
+    pub task: TaskState,
+}
+
+/// Writes one demo file. Dropping it unfinished deletes the partial file.
+pub struct DemoWriter {
+    path: PathBuf,
+    partial: PathBuf,
+    writer: Option<mcap::Writer<BufWriter<File>>>,
+    channels: HashMap<String, u16>,
+    cameras: Vec<String>,
+    width: u32,
+    height: u32,
+    encoding: ImageEncoding,
+    sequence: u32,
+    steps: usize,
+}
+
+fn pose_in_frame(time: Timestamp, (p, q): ([f32; 3], [f32; 4])) -> PoseInFrame {
+    PoseInFrame {
+        timestamp: Some(time),
+        frame_id: "world".into(),
+        pose: Some(Pose {
+            position: Some(Vector3 {
+                x: p[0] as f64,
+                y: p[1] as f64,
+                z: p[2] as f64,
+            }),
+            orientation: Some(Quaternion {
+                x: q[0] as f64,
+                y: q[1] as f64,
+                z: q[2] as f64,
+                w: q[3] as f64,
+            }),
+        }),
+    }
+}
+
+fn encode_png(rgb: &[u8], width: u32, height: u32) -> Result<Vec<u8>, String> {
+    let mut out = Vec::new();
+    let mut encoder = png::Encoder::new(&mut out, width, height);
+    encoder.set_color(png::ColorType::Rgb);
+    encoder.set_depth(png::BitDepth::Eight);
+    encoder.set_compression(png::Compression::Fast);
+    let mut writer = encoder.write_header().map_err(|e| e.to_string())?;
+    writer.write_image_data(rgb).map_err(|e| e.to_string())?;
+    writer.finish().map_err(|e| e.to_string())?;
+    Ok(out)
+}
+
+impl DemoWriter {
+    /// Starts `path` (written as `path.partial` until [`DemoWriter::finish`]).
+    pub fn create(
+        path: &Path,
+        cameras: &[String],
+        width: u32,
+        height: u32,
+        encoding: ImageEncoding,
+        with_robot: bool,
+    ) -> Result<Self, DataError> {
+        if width == 0 || height == 0 {
+            return Err(DataError::InvalidInput(format!(
+                "image size {width}x{height}"
+            )));
+        }
+        let partial = path.with_extension("mcap.partial");
+        let file = File::create(&partial).map_err(|e| DataError::io(&partial, e))?;
+        let mcap_error = |e: mcap::McapError| DataError::corrupt(&partial, e);
+        let mut writer = mcap::WriteOptions::new()
+            .compression(Some(mcap::Compression::Zstd))
+            .chunk_size(Some(CHUNK_SIZE))
+            .profile("")
+            .library(format!("clfd-data {}", env!("CARGO_PKG_VERSION")))
+            .create(BufWriter::new(file))
+            .map_err(mcap_error)?;
+        let mut channels = HashMap::new();
+        let mut add = |writer: &mut mcap::Writer<_>, topic: String, name: &str, data: &[u8]| {
+            let schema = writer.add_schema(name, "protobuf", data)?;
+            let id = writer.add_channel(schema, &topic, "protobuf", &BTreeMap::new())?;
+            channels.insert(topic, id);
+            Ok::<_, mcap::McapError>(())
+        };
+        let schema_of = |s: Option<foxglove::Schema>| s.map(|s| (s.name, s.data.into_owned()));
+        let (image_name, image_schema) = match encoding {
+            ImageEncoding::Raw => schema_of(RawImage::get_schema()),
+            ImageEncoding::Png => schema_of(CompressedImage::get_schema()),
+        }
+        .unwrap_or_default();
+        for camera in cameras {
+            add(
+                &mut writer,
+                Topics::camera(camera),
+                &image_name,
+                &image_schema,
+            )
+            .map_err(mcap_error)?;
+        }
+        if with_robot {
+            let (joints_name, joints_schema) =
+                schema_of(JointStates::get_schema()).unwrap_or_default();
+            add(
+                &mut writer,
+                Topics::JOINT_STATES.into(),
+                &joints_name,
+                &joints_schema,
+            )
+            .map_err(mcap_error)?;
+            let (pose_name, pose_schema) = schema_of(PoseInFrame::get_schema()).unwrap_or_default();
+            for topic in [Topics::TCP_POSE, Topics::BOX_POSE, Topics::GOAL_POSE] {
+                add(&mut writer, topic.into(), &pose_name, &pose_schema).map_err(mcap_error)?;
+            }
+            add(
+                &mut writer,
+                Topics::TASK_STATE.into(),
+                TaskState::SCHEMA_NAME,
+                &TaskState::schema(),
+            )
+            .map_err(mcap_error)?;
+        }
+        Ok(Self {
+            path: path.into(),
+            partial,
+            writer: Some(writer),
+            channels,
+            cameras: cameras.to_vec(),
+            width,
+            height,
+            encoding,
+            sequence: 0,
+            steps: 0,
+        })
+    }
+
+    fn write(&mut self, topic: &str, time_ns: u64, data: &[u8]) -> Result<(), DataError> {
+        let (Some(writer), Some(&channel_id)) = (self.writer.as_mut(), self.channels.get(topic))
+        else {
+            return Err(DataError::InvalidInput(format!(
+                "{}: no channel {topic}",
+                self.partial.display()
+            )));
+        };
+        self.sequence += 1;
+        let header = mcap::records::MessageHeader {
+            channel_id,
+            sequence: self.sequence,
+            log_time: time_ns,
+            publish_time: time_ns,
+        };
+        writer
+            .write_to_known_channel(&header, data)
+            .map_err(|e| DataError::corrupt(&self.partial, e))
+    }
+
+    /// Appends one control step.
+    pub fn write_step(&mut self, record: &StepRecord<'_>) -> Result<(), DataError> {
+        if record.images.len() != self.cameras.len() {
+            return Err(DataError::InvalidInput(format!(
+                "step {}: {} images for {} cameras",
+                record.step,
+                record.images.len(),
+                self.cameras.len()
+            )));
+        }
+        let expected = (self.width * self.height * 3) as usize;
+        let time = Timestamp::new(
+            (record.time_ns / 1_000_000_000) as u32,
+            (record.time_ns % 1_000_000_000) as u32,
+        );
+        for (camera, rgb) in self.cameras.clone().iter().zip(record.images) {
+            if rgb.len() != expected {
+                return Err(DataError::InvalidInput(format!(
+                    "step {}, camera {camera}: {} bytes, expected {}x{}x3 = {expected}",
+                    record.step,
+                    rgb.len(),
+                    self.height,
+                    self.width
+                )));
+            }
+            let data = match self.encoding {
+                ImageEncoding::Raw => RawImage {
+                    timestamp: Some(time),
+                    frame_id: camera.clone(),
+                    width: self.width,
+                    height: self.height,
+                    encoding: "rgb8".into(),
+                    step: self.width * 3,
+                    data: rgb.to_vec().into(),
+                }
+                .encode_to_vec(),
+                ImageEncoding::Png => CompressedImage {
+                    timestamp: Some(time),
+                    frame_id: camera.clone(),
+                    data: encode_png(rgb, self.width, self.height)
+                        .map_err(|e| DataError::corrupt(&self.partial, e))?
+                        .into(),
+                    format: "png".into(),
+                }
+                .encode_to_vec(),
+            };
+            self.write(&Topics::camera(camera), record.time_ns, &data)?;
+        }
+        if let Some(robot) = &record.robot {
+            let joint = |name: &str, position: f32, velocity: f32| JointState {
+                name: name.into(),
+                position: Some(position as f64),
+                velocity: Some(velocity as f64),
+                ..Default::default()
+            };
+            let mut joints: Vec<JointState> = (0..7)
+                .map(|j| {
+                    joint(
+                        JOINT_NAMES[j],
+                        robot.joint_positions[j],
+                        robot.joint_velocities[j],
+                    )
+                })
+                .collect();
+            joints.push(joint(JOINT_NAMES[7], robot.finger_positions[0], 0.0));
+            joints.push(joint(JOINT_NAMES[8], robot.finger_positions[1], 0.0));
+            let states = JointStates {
+                timestamp: Some(time),
+                joints,
+            };
+            self.write(
+                Topics::JOINT_STATES,
+                record.time_ns,
+                &states.encode_to_vec(),
+            )?;
+            for (topic, pose) in [
+                (Topics::TCP_POSE, robot.tcp),
+                (Topics::BOX_POSE, robot.box_pose),
+                (Topics::GOAL_POSE, robot.goal_pose),
+            ] {
+                self.write(
+                    topic,
+                    record.time_ns,
+                    &pose_in_frame(time, pose).encode_to_vec(),
+                )?;
+            }
+            self.write(
+                Topics::TASK_STATE,
+                record.time_ns,
+                &robot.task.encode_to_vec(),
+            )?;
+        }
+        self.steps += 1;
+        Ok(())
+    }
+
+    /// Steps written so far.
+    pub fn steps(&self) -> usize {
+        self.steps
+    }
+
+    /// Writes the metadata record, the summary and the indexes, syncs, and renames the file
+    /// to its final name.
+    pub fn finish(mut self, metadata: &DemoMetadata) -> Result<PathBuf, DataError> {
+        let Some(mut writer) = self.writer.take() else {
+            return Err(DataError::InvalidInput("demo already finished".into()));
+        };
+        let partial = self.partial.clone();
+        let mcap_error = |e: mcap::McapError| DataError::corrupt(&partial, e);
+        writer
+            .write_metadata(&mcap::records::Metadata {
+                name: DemoMetadata::RECORD.into(),
+                metadata: metadata.to_map(),
+            })
+            .map_err(mcap_error)?;
+        writer.finish().map_err(mcap_error)?;
+        let file = writer
+            .into_inner()
+            .into_inner()
+            .map_err(|e| DataError::io(&partial, e.into_error()))?;
+        file.sync_all().map_err(|e| DataError::io(&partial, e))?;
+        std::fs::rename(&partial, &self.path).map_err(|e| DataError::io(&self.path, e))?;
+        Ok(self.path.clone())
+    }
+}
+
+impl Drop for DemoWriter {
+    fn drop(&mut self) {
+        if self.writer.take().is_some() {
+            let _ = std::fs::remove_file(&self.partial);
+        }
+    }
+}

@@ -1,0 +1,283 @@
+//! The store on synthetic frames: round trip, bad files, missing cameras and steps.
+
+use std::path::PathBuf;
+
+use clfd_data::writer_support::robot_record;
+use clfd_data::{
+    DataError, Dataset, DemoFile, DemoMetadata, DemoWriter, ImageEncoding, Manifest, StepRecord,
+    TaskState,
+};
+
+fn temp_dir(name: &str) -> PathBuf {
+    let dir = std::env::temp_dir().join(format!("clfd-data-{name}-{}", std::process::id()));
+    let _ = std::fs::remove_dir_all(&dir);
+    std::fs::create_dir_all(&dir).unwrap();
+    dir
+}
+
+const W: u32 = 16;
+const H: u32 = 12;
+
+fn frame(step: usize, camera: usize) -> Vec<u8> {
+    (0..(W * H * 3) as usize)
+        .map(|i| ((i * 7 + step * 13 + camera * 101) % 251) as u8)
+        .collect()
+}
+
+fn cameras() -> Vec<String> {
+    vec!["front".into(), "wrist".into()]
+}
+
+fn write_demo(
+    dir: &std::path::Path,
+    index: usize,
+    steps: usize,
+    encoding: ImageEncoding,
+) -> PathBuf {
+    let path = Dataset::demo_path(dir, index);
+    let mut writer = DemoWriter::create(&path, &cameras(), W, H, encoding, true).unwrap();
+    for step in 0..steps {
+        let images = [frame(step, 0), frame(step, 1)];
+        let refs: Vec<&[u8]> = images.iter().map(Vec::as_slice).collect();
+        writer
+            .write_step(&StepRecord {
+                step: step as u32,
+                time_ns: step as u64 * 50_000_000,
+                images: &refs,
+                robot: Some(robot_record(step)),
+            })
+            .unwrap();
+    }
+    writer
+        .finish(&DemoMetadata {
+            format_version: clfd_data::FORMAT_VERSION,
+            index,
+            seed: 100 + index as u64,
+            split: "train".into(),
+            success: true,
+            cameras: cameras(),
+            width: W,
+            height: H,
+            image_encoding: encoding,
+            steps,
+            stage_boundary: Some(steps / 2),
+            control_hz: 20.0,
+            has_robot_state: true,
+            software: "test".into(),
+        })
+        .unwrap()
+}
+
+#[test]
+fn what_is_written_is_read_bit_for_bit_raw_and_png() {
+    for encoding in [ImageEncoding::Raw, ImageEncoding::Png] {
+        let dir = temp_dir(&format!("roundtrip-{encoding:?}"));
+        let path = write_demo(&dir, 0, 30, encoding);
+        let demo = DemoFile::open(&path).unwrap();
+        assert_eq!(demo.steps(), 30);
+        for step in [0, 1, 17, 29] {
+            for (c, camera) in cameras().iter().enumerate() {
+                assert_eq!(
+                    demo.read_image(step, camera).unwrap(),
+                    frame(step, c),
+                    "{encoding:?} step {step} {camera}"
+                );
+            }
+        }
+        let states = demo.states().unwrap();
+        for step in [0usize, 29] {
+            let want = robot_record(step);
+            assert_eq!(states.joint_positions[step], want.joint_positions);
+            assert_eq!(states.box_position[step], want.box_pose.0);
+            assert_eq!(states.stage[step], u8::from(want.task.stage == "place"));
+        }
+        demo.verify().unwrap();
+    }
+}
+
+#[test]
+fn a_data_set_reads_batches_across_demos() {
+    let dir = temp_dir("batch");
+    let manifest = Manifest::new(
+        cameras(),
+        W,
+        H,
+        ImageEncoding::Raw,
+        20.0,
+        3,
+        [1, 1, 1],
+        100,
+        "test",
+    );
+    Dataset::create(&dir, &manifest).unwrap();
+    for i in 0..3 {
+        write_demo(&dir, i, 10 + i, ImageEncoding::Raw);
+    }
+    let set = Dataset::open(&dir).unwrap();
+    assert_eq!(set.demos().len(), 3);
+    let frames = [(0, 3, "front"), (2, 11, "wrist"), (1, 0, "front")];
+    let mut out = vec![0u8; frames.len() * (W * H * 3) as usize];
+    set.read_batch(&frames, &mut out).unwrap();
+    let n = (W * H * 3) as usize;
+    assert_eq!(&out[..n], frame(3, 0).as_slice());
+    assert_eq!(&out[n..2 * n], frame(11, 1).as_slice());
+    assert!(Dataset::verify(&dir).is_empty());
+}
+
+#[test]
+fn a_manifest_with_other_settings_is_refused() {
+    let dir = temp_dir("manifest");
+    let manifest = Manifest::new(
+        cameras(),
+        W,
+        H,
+        ImageEncoding::Raw,
+        20.0,
+        3,
+        [1, 1, 1],
+        0,
+        "test",
+    );
+    Dataset::create(&dir, &manifest).unwrap();
+    Dataset::create(&dir, &manifest).unwrap();
+    let other = Manifest::new(
+        cameras(),
+        W * 2,
+        H,
+        ImageEncoding::Raw,
+        20.0,
+        3,
+        [1, 1, 1],
+        0,
+        "test",
+    );
+    assert!(matches!(
+        Dataset::create(&dir, &other),
+        Err(DataError::Manifest { .. })
+    ));
+}
+
+#[test]
+fn missing_camera_and_step_are_clear_errors() {
+    let dir = temp_dir("missing");
+    let demo = DemoFile::open(&write_demo(&dir, 0, 5, ImageEncoding::Raw)).unwrap();
+    let err = demo.read_image(0, "top").unwrap_err();
+    assert!(matches!(err, DataError::MissingCamera { .. }), "{err}");
+    assert!(err.to_string().contains("front, wrist"), "{err}");
+    let err = demo.read_image(5, "front").unwrap_err();
+    assert!(
+        matches!(
+            err,
+            DataError::MissingStep {
+                step: 5,
+                steps: 5,
+                ..
+            }
+        ),
+        "{err}"
+    );
+}
+
+#[test]
+fn truncated_corrupt_and_foreign_files_are_errors_naming_the_file() {
+    let dir = temp_dir("corrupt");
+    let path = write_demo(&dir, 0, 8, ImageEncoding::Raw);
+    let bytes = std::fs::read(&path).unwrap();
+
+    let truncated = dir.join("truncated.mcap");
+    std::fs::write(&truncated, &bytes[..bytes.len() / 2]).unwrap();
+    let err = DemoFile::open(&truncated).err().unwrap();
+    assert!(
+        err.to_string().contains("truncated.mcap") && err.to_string().contains("truncated"),
+        "{err}"
+    );
+
+    let foreign = dir.join("foreign.mcap");
+    std::fs::write(&foreign, b"hello, this is not an mcap file at all").unwrap();
+    let err = DemoFile::open(&foreign).err().unwrap();
+    assert!(err.to_string().contains("not an MCAP file"), "{err}");
+
+    // Flip bytes inside the first chunk's compressed data: decompression or the CRC fails.
+    let flipped = dir.join("flipped.mcap");
+    let mut damaged = bytes.clone();
+    for b in &mut damaged[400..420] {
+        *b ^= 0x5a;
+    }
+    std::fs::write(&flipped, &damaged).unwrap();
+    let result = DemoFile::open(&flipped).and_then(|f| f.verify());
+    let err = result.err().expect("damage is detected");
+    assert!(err.to_string().contains("flipped.mcap"), "{err}");
+
+    let problems = Dataset::verify(&dir);
+    let bad: Vec<String> = problems
+        .iter()
+        .map(|(p, _)| p.file_name().unwrap().to_string_lossy().into_owned())
+        .collect();
+    for name in [
+        "truncated.mcap",
+        "foreign.mcap",
+        "flipped.mcap",
+        "manifest.json",
+    ] {
+        assert!(
+            bad.iter().any(|b| b == name),
+            "{name} not reported: {bad:?}"
+        );
+    }
+    assert!(
+        !bad.iter().any(|b| b == "demo_00000.mcap"),
+        "a sound file was reported: {bad:?}"
+    );
+}
+
+#[test]
+fn an_unfinished_writer_leaves_no_file_behind() {
+    let dir = temp_dir("unfinished");
+    let path = Dataset::demo_path(&dir, 0);
+    {
+        let mut writer =
+            DemoWriter::create(&path, &cameras(), W, H, ImageEncoding::Raw, false).unwrap();
+        let images = [frame(0, 0), frame(0, 1)];
+        let refs: Vec<&[u8]> = images.iter().map(Vec::as_slice).collect();
+        writer
+            .write_step(&StepRecord {
+                step: 0,
+                time_ns: 0,
+                images: &refs,
+                robot: None,
+            })
+            .unwrap();
+    }
+    assert!(!path.exists());
+    assert!(
+        std::fs::read_dir(&dir).unwrap().next().is_none(),
+        "a partial file was left"
+    );
+    assert!(Dataset::completed(&dir).unwrap().is_empty());
+}
+
+#[test]
+fn wrong_image_sizes_are_refused_on_write() {
+    let dir = temp_dir("sizes");
+    let mut writer = DemoWriter::create(
+        &Dataset::demo_path(&dir, 0),
+        &cameras(),
+        W,
+        H,
+        ImageEncoding::Raw,
+        false,
+    )
+    .unwrap();
+    let small = vec![0u8; 10];
+    let refs: Vec<&[u8]> = vec![&small, &small];
+    let err = writer
+        .write_step(&StepRecord {
+            step: 0,
+            time_ns: 0,
+            images: &refs,
+            robot: None,
+        })
+        .unwrap_err();
+    assert!(err.to_string().contains("expected 12x16x3"), "{err}");
+    let _ = TaskState::default();
+}
