@@ -13,6 +13,9 @@ import numpy.typing as npt
 __all__ = [
     "ClfdError",
     "DataError",
+    "DemoStore",
+    "generate_demos",
+    "verify_demos",
     "InvalidInputError",
     "alignment_error",
     "alignment_error_set",
@@ -76,3 +79,63 @@ def cosine_similarity(a: F32Matrix, b: F32Matrix) -> F32Matrix:
 
 def metrics_instruction_set() -> str:
     """``"avx512f"``, ``"avx2+fma"`` or ``"baseline"``: what the metric kernels run with here."""
+
+@final
+class DemoStore:
+    """A demo data set opened for reading (see ``clfd.data``). Pickles as its path.
+
+    Raises:
+        FileNotFoundError: no manifest at ``path``.
+        DataError: a corrupt manifest or demo file (the message names it).
+    """
+
+    def __init__(self, path: str) -> None: ...
+    @property
+    def path(self) -> str: ...
+    @property
+    def cameras(self) -> list[str]: ...
+    @property
+    def width(self) -> int: ...
+    @property
+    def height(self) -> int: ...
+    def manifest_json(self) -> str: ...
+    def __len__(self) -> int: ...
+    def demos(self) -> list[dict[str, object]]:
+        """index, split, seed, steps, success, stage_boundary, has_robot_state per demo."""
+    def read_frame(self, demo: int, step: int, camera: str) -> npt.NDArray[np.uint8]:
+        """H x W x 3 image; ``demo`` is a position in ``demos()``.
+
+        Raises:
+            InvalidInputError: no such demo, step or camera.
+        """
+    def read_batch(
+        self, demos: list[int], steps: list[int], cameras: list[str]
+    ) -> npt.NDArray[np.uint8]:
+        """B x H x W x 3 images, read in parallel with the GIL released."""
+    def states(self, demo: int) -> dict[str, npt.NDArray[np.generic]]:
+        """Per-step arrays: joint_positions (L x 7), joint_velocities, finger_positions,
+        tcp_position, box_position, box_rotation, goal_position, action (L x 8),
+        gripper_command, stage (0 pick / 1 place), success, grasped.
+
+        Raises:
+            InvalidInputError: the demo has images only.
+        """
+
+def generate_demos(
+    out: str,
+    *,
+    demos: int = 150,
+    resolution: int = 128,
+    cameras: list[str] | None = None,
+    seed: int = 0,
+    jobs: int = 0,
+    shard: tuple[int, int] = (0, 1),
+    png: bool = False,
+    splits: tuple[int, int, int] = (100, 25, 25),
+    config: str | None = None,
+    progress: bool = True,
+) -> dict[str, object]:
+    """Generates (or resumes) a data set; returns the run's report."""
+
+def verify_demos(path: str) -> list[tuple[str, str]]:
+    """Every problem in a data set as (file, problem)."""

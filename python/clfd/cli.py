@@ -13,9 +13,7 @@ from clfd import metrics
 
 # Stages of the pipeline (DESIGN.md) that this build does not have yet.
 NOT_BUILT_YET = [
-    "clfd-sim in Python: the world is in Rust (cargo bench -p clfd-sim) but not yet in _native",
-    "clfd-sim: headless wgpu rendering of the five cameras",
-    "clfd-data: the MCAP demonstration store and clfd-gen-demos",
+    "the simulated world in Python (Gymnasium environment): only through gen-demos so far",
     "training (CLfD, TCN, CMC), evaluation, the reproduction report, RL",
 ]
 
@@ -47,13 +45,61 @@ def demo() -> None:
         print(f"  - {stage}")
 
 
-def main(argv: list[str] | None = None) -> None:
+def gen_demos(args: argparse.Namespace) -> int:
+    """Generates (or resumes) a demo data set, or checks one with --check."""
+    from clfd import data
+
+    if args.check:
+        problems = data.verify(args.out)
+        for path, problem in problems:
+            print(f"BAD {path}: {problem}")
+        print(f"{args.out}: {len(problems)} problem(s)")
+        return 1 if problems else 0
+    cameras = None if args.cameras == "all" else args.cameras.split(",")
+    shard = tuple(int(x) for x in args.shard.split("/"))
+    splits = tuple(int(x) for x in args.splits.split("/"))
+    report = data.generate(
+        args.out,
+        demos=args.demos,
+        resolution=args.res,
+        cameras=cameras,
+        seed=args.seed,
+        jobs=args.jobs,
+        shard=shard,  # type: ignore[arg-type]
+        png=args.png,
+        splits=splits,  # type: ignore[arg-type]
+        config=args.config,
+    )
+    print(
+        f"{args.out}: wrote {report['written']} demos ({report['skipped']} already there), "
+        f"{len(report['failed_seeds'])} failed seeds retried, {report['frames']} frames in "
+        f"{report['seconds']:.1f} s"
+    )
+    return 1 if report["given_up"] else 0
+
+
+def main(argv: list[str] | None = None) -> int:
     parser = argparse.ArgumentParser(prog="clfd", description=__doc__)
     commands = parser.add_subparsers(dest="command", required=True)
     commands.add_parser("info", help=info.__doc__)
     commands.add_parser("demo", help=demo.__doc__)
+    gen = commands.add_parser("gen-demos", help=gen_demos.__doc__)
+    gen.add_argument("--out", required=True, help="data set directory")
+    gen.add_argument("--demos", type=int, default=150)
+    gen.add_argument("--res", type=int, default=128, help="image side in pixels")
+    gen.add_argument("--cameras", default="all", help="all, or a comma-separated list")
+    gen.add_argument("--seed", type=int, default=0)
+    gen.add_argument("--jobs", type=int, default=0, help="worker threads (0 = one per core)")
+    gen.add_argument("--shard", default="0/1", help="i/n: generate every n-th demo from i")
+    gen.add_argument("--png", action="store_true", help="store PNG instead of raw RGB")
+    gen.add_argument("--splits", default="100/25/25", help="train/val/test proportions")
+    gen.add_argument("--config", default=None, help="scene config (TOML)")
+    gen.add_argument("--check", action="store_true", help="verify the data set at --out")
     args = parser.parse_args(argv)
+    if args.command == "gen-demos":
+        return gen_demos(args)
     {"info": info, "demo": demo}[args.command]()
+    return 0
 
 
 if __name__ == "__main__":

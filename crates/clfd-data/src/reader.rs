@@ -109,8 +109,11 @@ pub struct DemoFile {
     metadata: DemoMetadata,
     /// Per topic, the location of each step's message.
     locations: HashMap<String, Vec<Location>>,
-    cache: Mutex<(HashMap<usize, Arc<Vec<u8>>>, VecDeque<usize>)>,
+    cache: Mutex<ChunkCache>,
 }
+
+/// Decompressed chunks by chunk number, and their insertion order for eviction.
+type ChunkCache = (HashMap<usize, Arc<Vec<u8>>>, VecDeque<usize>);
 
 impl DemoFile {
     /// Opens a demo and reads its summary, metadata and message indexes.

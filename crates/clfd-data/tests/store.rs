@@ -205,7 +205,7 @@ fn truncated_corrupt_and_foreign_files_are_errors_naming_the_file() {
     }
     std::fs::write(&flipped, &damaged).unwrap();
     let result = DemoFile::open(&flipped).and_then(|f| f.verify());
-    let err = result.err().expect("damage is detected");
+    let err = result.err().unwrap_or_else(|| panic!("damage was not detected"));
     assert!(err.to_string().contains("flipped.mcap"), "{err}");
 
     let problems = Dataset::verify(&dir);

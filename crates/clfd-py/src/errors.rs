@@ -69,9 +69,16 @@ pub(crate) fn invalid_input(message: impl Into<String>) -> PyErr {
     Python::attach(|py| raise(py, &INVALID_INPUT_ERROR, message.into()))
 }
 
+/// A corrupt or missing file: becomes `clfd.DataError` (an `OSError`).
+pub(crate) fn data_error(message: impl Into<String>) -> PyErr {
+    Python::attach(|py| raise(py, &DATA_ERROR, message.into()))
+}
+
 /// Everything the Rust core can fail with, mapped in one place.
 pub(crate) enum Error {
     Metrics(clfd_metrics::MetricsError),
+    Data(clfd_data::DataError),
+    Sim(clfd_sim::SimError),
 }
 
 impl From<clfd_metrics::MetricsError> for Error {
@@ -80,10 +87,58 @@ impl From<clfd_metrics::MetricsError> for Error {
     }
 }
 
+impl From<clfd_data::DataError> for Error {
+    fn from(e: clfd_data::DataError) -> Self {
+        Error::Data(e)
+    }
+}
+
+impl From<clfd_sim::SimError> for Error {
+    fn from(e: clfd_sim::SimError) -> Self {
+        Error::Sim(e)
+    }
+}
+
 impl From<Error> for PyErr {
     fn from(e: Error) -> PyErr {
+        use clfd_data::DataError as D;
+        use clfd_sim::SimError as S;
+        let message = match &e {
+            Error::Metrics(e) => e.to_string(),
+            Error::Data(e) => e.to_string(),
+            Error::Sim(e) => e.to_string(),
+        };
         match e {
-            Error::Metrics(e) => invalid_input(e.to_string()),
+            Error::Sim(S::Data(inner)) => Error::Data(inner).into(),
+            Error::Metrics(_) => invalid_input(message),
+            Error::Data(D::Io { source, .. }) if source.kind() == std::io::ErrorKind::NotFound => {
+                pyo3::exceptions::PyFileNotFoundError::new_err(message)
+            }
+            Error::Data(D::Io { .. } | D::Corrupt { .. } | D::Manifest { .. }) => {
+                data_error(message)
+            }
+            Error::Data(
+                D::MissingCamera { .. }
+                | D::MissingStep { .. }
+                | D::MissingDemo { .. }
+                | D::InvalidInput(_),
+            ) => invalid_input(message),
+            Error::Sim(S::Urdf { .. } | S::Mesh { .. } | S::ConfigFile { .. } | S::Snapshot(_)) => {
+                data_error(message)
+            }
+            Error::Sim(
+                S::InvalidAction(_)
+                | S::Config(_)
+                | S::UnknownCamera { .. }
+                | S::Resolution { .. }
+                | S::NotPandaLike { .. },
+            ) => invalid_input(message),
+            Error::Sim(S::NoAdapter { .. } | S::Render(_)) => clfd_error(message),
         }
     }
+}
+
+/// Anything else that went wrong inside clfd: `clfd.ClfdError`.
+pub(crate) fn clfd_error(message: impl Into<String>) -> PyErr {
+    Python::attach(|py| raise(py, &CLFD_ERROR, message.into()))
 }

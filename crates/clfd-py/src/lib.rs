@@ -3,8 +3,10 @@
 //! Python code should import from `clfd` (which re-exports and documents this module, see
 //! `python/clfd/_native.pyi`), not from here.
 
+mod data;
 mod errors;
 mod metrics;
+mod pool;
 
 use pyo3::prelude::*;
 
@@ -13,5 +15,6 @@ fn _native(m: &Bound<'_, PyModule>) -> PyResult<()> {
     m.add("__version__", env!("CARGO_PKG_VERSION"))?;
     errors::register(m)?;
     metrics::register(m)?;
+    data::register(m)?;
     Ok(())
 }

@@ -7,6 +7,7 @@ use numpy::{PyUntypedArrayMethods, ToPyArray};
 use pyo3::prelude::*;
 
 use crate::errors::{invalid_input, Error};
+use crate::pool::in_process_pool;
 
 /// Borrows a C-contiguous 2-d float32 array, or says which argument is wrong and why.
 fn borrow_matrix<'py>(name: &str, obj: &Bound<'py, PyAny>) -> PyResult<PyReadonlyArray2<'py, f32>> {
@@ -60,7 +61,7 @@ fn nearest_neighbours<'py>(
     );
     let (q, r) = (embeddings("query", &qa)?, embeddings("reference", &ra)?);
     let found = py
-        .detach(|| clfd_metrics::nearest_neighbours(&q, &r))
+        .detach(|| in_process_pool(|| clfd_metrics::nearest_neighbours(&q, &r)))
         .map_err(Error::from)?;
     let index: Vec<i64> = found.index.iter().map(|&j| j as i64).collect();
     Ok((index.into_pyarray(py), found.distance.into_pyarray(py)))
@@ -72,7 +73,7 @@ fn alignment_error(py: Python<'_>, a: &Bound<'_, PyAny>, b: &Bound<'_, PyAny>) -
     let (aa, ba) = (borrow_matrix("a", a)?, borrow_matrix("b", b)?);
     let (ea, eb) = (embeddings("a", &aa)?, embeddings("b", &ba)?);
     Ok(py
-        .detach(|| clfd_metrics::alignment_error(&ea, &eb))
+        .detach(|| in_process_pool(|| clfd_metrics::alignment_error(&ea, &eb)))
         .map_err(Error::from)?)
 }
 
@@ -102,7 +103,7 @@ fn alignment_error_set<'py>(
         .map(|views| views.iter().map(|(n, a)| embeddings(n, a)).collect())
         .collect::<PyResult<_>>()?;
     let AlignmentSet { mean, pairs } = py
-        .detach(|| clfd_metrics::alignment_error_set(&demos))
+        .detach(|| in_process_pool(|| clfd_metrics::alignment_error_set(&demos)))
         .map_err(Error::from)?;
     let table = Array2::from_shape_fn((pairs.len(), 4), |(i, c)| {
         let p = &pairs[i];
@@ -126,7 +127,7 @@ fn cosine_similarity<'py>(
     let (aa, ba) = (borrow_matrix("a", a)?, borrow_matrix("b", b)?);
     let (ea, eb) = (embeddings("a", &aa)?, embeddings("b", &ba)?);
     let values = py
-        .detach(|| clfd_metrics::cosine_similarity(&ea, &eb))
+        .detach(|| in_process_pool(|| clfd_metrics::cosine_similarity(&ea, &eb)))
         .map_err(Error::from)?;
     let matrix = Array2::from_shape_vec((ea.len(), eb.len()), values)
         .map_err(|e| invalid_input(e.to_string()))?;

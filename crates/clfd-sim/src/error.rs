@@ -33,6 +33,8 @@ pub enum SimError {
     Resolution { width: u32, height: u32, max: u32 },
     #[error("rendering failed: {0}")]
     Render(String),
+    #[error(transparent)]
+    Data(#[from] clfd_data::DataError),
     #[error("snapshot cannot be restored: {0}")]
     Snapshot(String),
 }

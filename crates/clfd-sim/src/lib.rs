@@ -9,6 +9,7 @@
 mod config;
 mod demonstrator;
 mod error;
+mod generate;
 mod render;
 mod robot;
 mod scene;
@@ -20,6 +21,7 @@ pub use config::{
 };
 pub use demonstrator::{record_demo, DemoSummary, Demonstrator};
 pub use error::SimError;
+pub use generate::{generate, GenerateOptions, GenerateReport};
 pub use render::{contact_sheet, Image, PendingFrame, Renderer, MAX_RESOLUTION};
 pub use robot::{bundled_panda_urdf, ARM_JOINTS};
 pub use scene::{Attachment, Lod, Scene, Visual, VisualShape};

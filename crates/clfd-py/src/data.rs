@@ -1,0 +1,261 @@
+//! `DemoStore` (reading a data set into numpy) and `generate_demos`, for Python.
+
+use std::path::PathBuf;
+
+use clfd_data::{Dataset, ImageEncoding};
+use numpy::ndarray::{Array2, Array4};
+use numpy::{IntoPyArray, PyArray1, PyArray2};
+use pyo3::prelude::*;
+use pyo3::types::{PyDict, PyList, PyTuple};
+
+use crate::errors::{invalid_input, Error};
+use crate::pool::in_process_pool;
+
+/// A demo data set opened for reading: any frame, a batch of frames, a demo's state arrays.
+#[pyclass(frozen, module = "clfd._native")]
+pub(crate) struct DemoStore {
+    path: PathBuf,
+    dataset: Dataset,
+}
+
+fn rows<'py, const N: usize>(
+    py: Python<'py>,
+    values: &[[f32; N]],
+) -> PyResult<Bound<'py, PyArray2<f32>>> {
+    let flat: Vec<f32> = values.iter().flatten().copied().collect();
+    let array = Array2::from_shape_vec((values.len(), N), flat)
+        .map_err(|e| invalid_input(e.to_string()))?;
+    Ok(array.into_pyarray(py))
+}
+
+#[pymethods]
+impl DemoStore {
+    #[new]
+    fn new(py: Python<'_>, path: PathBuf) -> PyResult<Self> {
+        let dataset = py
+            .detach(|| in_process_pool(|| Dataset::open(&path)))
+            .map_err(Error::from)?;
+        Ok(Self { path, dataset })
+    }
+
+    /// The data set's directory.
+    #[getter]
+    fn path(&self) -> PathBuf {
+        self.path.clone()
+    }
+
+    #[getter]
+    fn cameras(&self) -> Vec<String> {
+        self.dataset.manifest().cameras.clone()
+    }
+
+    #[getter]
+    fn width(&self) -> u32 {
+        self.dataset.manifest().width
+    }
+
+    #[getter]
+    fn height(&self) -> u32 {
+        self.dataset.manifest().height
+    }
+
+    /// The manifest as JSON text.
+    fn manifest_json(&self) -> PyResult<String> {
+        serde_json::to_string(self.dataset.manifest()).map_err(|e| invalid_input(e.to_string()))
+    }
+
+    fn __len__(&self) -> usize {
+        self.dataset.demos().len()
+    }
+
+    /// One dict per completed demo: index, split, seed, steps, success, stage_boundary,
+    /// has_robot_state.
+    fn demos<'py>(&self, py: Python<'py>) -> PyResult<Bound<'py, PyList>> {
+        let list = PyList::empty(py);
+        for demo in self.dataset.demos() {
+            let m = demo.file.metadata();
+            let d = PyDict::new(py);
+            d.set_item("index", demo.index)?;
+            d.set_item("split", demo.split.name())?;
+            d.set_item("seed", m.seed)?;
+            d.set_item("steps", m.steps)?;
+            d.set_item("success", m.success)?;
+            d.set_item("stage_boundary", m.stage_boundary)?;
+            d.set_item("has_robot_state", m.has_robot_state)?;
+            list.append(d)?;
+        }
+        Ok(list)
+    }
+
+    /// The image of `camera` at `step` of demo `demo` (a position in `demos()`): H x W x 3 uint8.
+    fn read_frame<'py>(
+        &self,
+        py: Python<'py>,
+        demo: usize,
+        step: usize,
+        camera: &str,
+    ) -> PyResult<Bound<'py, numpy::PyArray3<u8>>> {
+        let (w, h) = (self.width() as usize, self.height() as usize);
+        let rgb = py
+            .detach(|| self.dataset.demo(demo)?.file.read_image(step, camera))
+            .map_err(Error::from)?;
+        let array = numpy::ndarray::Array3::from_shape_vec((h, w, 3), rgb)
+            .map_err(|e| invalid_input(e.to_string()))?;
+        Ok(array.into_pyarray(py))
+    }
+
+    /// Frames `(demos[i], steps[i], cameras[i])` as one B x H x W x 3 uint8 array, read in
+    /// parallel with the GIL released.
+    fn read_batch<'py>(
+        &self,
+        py: Python<'py>,
+        demos: Vec<usize>,
+        steps: Vec<usize>,
+        cameras: Vec<String>,
+    ) -> PyResult<Bound<'py, numpy::PyArray4<u8>>> {
+        if demos.len() != steps.len() || demos.len() != cameras.len() {
+            return Err(invalid_input(format!(
+                "demos, steps and cameras differ in length ({}, {}, {})",
+                demos.len(),
+                steps.len(),
+                cameras.len()
+            )));
+        }
+        let (w, h) = (self.width() as usize, self.height() as usize);
+        let mut out = vec![0u8; demos.len() * h * w * 3];
+        py.detach(|| {
+            let frames: Vec<(usize, usize, &str)> = demos
+                .iter()
+                .zip(&steps)
+                .zip(&cameras)
+                .map(|((&d, &s), c)| (d, s, c.as_str()))
+                .collect();
+            in_process_pool(|| self.dataset.read_batch(&frames, &mut out))
+        })
+        .map_err(Error::from)?;
+        let array = Array4::from_shape_vec((demos.len(), h, w, 3), out)
+            .map_err(|e| invalid_input(e.to_string()))?;
+        Ok(array.into_pyarray(py))
+    }
+
+    /// The state arrays of demo `demo`: joint_positions (L x 7), joint_velocities (L x 7),
+    /// finger_positions (L x 2), tcp_position, box_position, goal_position (L x 3),
+    /// box_rotation (L x 4), action (L x 8), gripper_command (L), stage (L, 0 pick / 1 place),
+    /// success, grasped (L, bool).
+    fn states<'py>(&self, py: Python<'py>, demo: usize) -> PyResult<Bound<'py, PyDict>> {
+        let s = py
+            .detach(|| self.dataset.demo(demo)?.file.states())
+            .map_err(Error::from)?;
+        let d = PyDict::new(py);
+        d.set_item("joint_positions", rows(py, &s.joint_positions)?)?;
+        d.set_item("joint_velocities", rows(py, &s.joint_velocities)?)?;
+        d.set_item("finger_positions", rows(py, &s.finger_positions)?)?;
+        d.set_item("tcp_position", rows(py, &s.tcp_position)?)?;
+        d.set_item("box_position", rows(py, &s.box_position)?)?;
+        d.set_item("box_rotation", rows(py, &s.box_rotation)?)?;
+        d.set_item("goal_position", rows(py, &s.goal_position)?)?;
+        d.set_item("action", rows(py, &s.action)?)?;
+        d.set_item("gripper_command", PyArray1::from_vec(py, s.gripper_command))?;
+        d.set_item("stage", PyArray1::from_vec(py, s.stage))?;
+        d.set_item("success", PyArray1::from_vec(py, s.success))?;
+        d.set_item("grasped", PyArray1::from_vec(py, s.grasped))?;
+        Ok(d)
+    }
+
+    /// Pickles as its path, so DataLoader workers (spawned or forked) reopen it.
+    fn __reduce__<'py>(slf: &Bound<'py, Self>) -> PyResult<Bound<'py, PyTuple>> {
+        let py = slf.py();
+        let path = slf.get().path.clone();
+        PyTuple::new(
+            py,
+            [
+                slf.get_type().into_any(),
+                PyTuple::new(py, [path])?.into_any(),
+            ],
+        )
+    }
+
+    fn __repr__(&self) -> String {
+        format!(
+            "DemoStore({:?}: {} demos, cameras {:?}, {}x{})",
+            self.path,
+            self.dataset.demos().len(),
+            self.dataset.manifest().cameras,
+            self.width(),
+            self.height()
+        )
+    }
+}
+
+/// Generates (or resumes) a data set; returns the run's report as a dict.
+#[pyfunction]
+#[pyo3(signature = (out, *, demos = 150, resolution = 128, cameras = None, seed = 0, jobs = 0,
+    shard = (0, 1), png = false, splits = (100, 25, 25), config = None, progress = true))]
+#[allow(clippy::too_many_arguments)]
+fn generate_demos<'py>(
+    py: Python<'py>,
+    out: PathBuf,
+    demos: usize,
+    resolution: u32,
+    cameras: Option<Vec<String>>,
+    seed: u64,
+    jobs: usize,
+    shard: (usize, usize),
+    png: bool,
+    splits: (usize, usize, usize),
+    config: Option<PathBuf>,
+    progress: bool,
+) -> PyResult<Bound<'py, PyDict>> {
+    let scene = match config {
+        Some(path) => clfd_sim::SceneConfig::from_toml_file(&path).map_err(Error::from)?,
+        None => clfd_sim::SceneConfig::default(),
+    };
+    let options = clfd_sim::GenerateOptions {
+        out,
+        demos,
+        resolution,
+        cameras: cameras.unwrap_or_default(),
+        seed,
+        jobs: if jobs == 0 {
+            std::thread::available_parallelism().map_or(1, |n| n.get())
+        } else {
+            jobs
+        },
+        shard,
+        encoding: if png {
+            ImageEncoding::Png
+        } else {
+            ImageEncoding::Raw
+        },
+        splits: [splits.0, splits.1, splits.2],
+        scene,
+        progress,
+    };
+    let report = py
+        .detach(|| clfd_sim::generate(&options))
+        .map_err(Error::from)?;
+    let d = PyDict::new(py);
+    d.set_item("written", report.written)?;
+    d.set_item("skipped", report.skipped)?;
+    d.set_item("failed_seeds", report.failed_seeds)?;
+    d.set_item("given_up", report.given_up)?;
+    d.set_item("frames", report.frames)?;
+    d.set_item("seconds", report.seconds)?;
+    Ok(d)
+}
+
+/// Checks every file of a data set; returns `(path, problem)` pairs (empty when sound).
+#[pyfunction]
+fn verify_demos(py: Python<'_>, path: PathBuf) -> Vec<(PathBuf, String)> {
+    py.detach(|| in_process_pool(|| Dataset::verify(&path)))
+        .into_iter()
+        .map(|(p, e)| (p, e.to_string()))
+        .collect()
+}
+
+pub(crate) fn register(m: &Bound<'_, PyModule>) -> PyResult<()> {
+    m.add_class::<DemoStore>()?;
+    m.add_function(wrap_pyfunction!(generate_demos, m)?)?;
+    m.add_function(wrap_pyfunction!(verify_demos, m)?)?;
+    Ok(())
+}

@@ -1,0 +1,138 @@
+//! Generates a demo data set, or checks one.
+//!
+//!     clfd-gen-demos --out DIR [--demos 150] [--res 128] [--cameras all|wrist,front,...]
+//!                    [--seed 0] [--jobs N] [--shard i/n] [--png] [--splits 100/25/25]
+//!                    [--config scene.toml]
+//!     clfd-gen-demos --check DIR
+//!
+//! A rerun with the same settings resumes: completed demos are kept, a partial one redone.
+
+use std::path::PathBuf;
+use std::process::ExitCode;
+
+use clfd_data::{Dataset, ImageEncoding};
+use clfd_sim::{generate, GenerateOptions, SceneConfig};
+
+fn usage() -> &'static str {
+    "usage: clfd-gen-demos --out DIR [--demos N] [--res R] [--cameras all|a,b] [--seed S] \
+     [--jobs N] [--shard i/n] [--png] [--splits 100/25/25] [--config F]\n       clfd-gen-demos --check DIR"
+}
+
+fn run() -> Result<ExitCode, String> {
+    let mut it = std::env::args().skip(1);
+    let mut out: Option<PathBuf> = None;
+    let mut check: Option<PathBuf> = None;
+    let mut options = GenerateOptions {
+        out: PathBuf::new(),
+        demos: 150,
+        resolution: 128,
+        cameras: Vec::new(),
+        seed: 0,
+        jobs: std::thread::available_parallelism().map_or(1, |n| n.get()),
+        shard: (0, 1),
+        encoding: ImageEncoding::Raw,
+        splits: [100, 25, 25],
+        scene: SceneConfig::default(),
+        progress: true,
+    };
+    while let Some(flag) = it.next() {
+        let mut value = || {
+            it.next()
+                .ok_or(format!("{flag} needs a value\n{}", usage()))
+        };
+        let number = |s: String, what: &str| s.parse::<usize>().map_err(|e| format!("{what}: {e}"));
+        match flag.as_str() {
+            "--out" => out = Some(value()?.into()),
+            "--check" => check = Some(value()?.into()),
+            "--demos" => options.demos = number(value()?, "--demos")?,
+            "--res" => options.resolution = number(value()?, "--res")? as u32,
+            "--seed" => options.seed = number(value()?, "--seed")? as u64,
+            "--jobs" => options.jobs = number(value()?, "--jobs")?.max(1),
+            "--png" => options.encoding = ImageEncoding::Png,
+            "--cameras" => {
+                let v = value()?;
+                options.cameras = if v == "all" {
+                    Vec::new()
+                } else {
+                    v.split(',').map(str::to_owned).collect()
+                };
+            }
+            "--shard" => {
+                let v = value()?;
+                let (i, n) = v
+                    .split_once('/')
+                    .ok_or(format!("--shard {v}: expected i/n"))?;
+                options.shard = (number(i.into(), "--shard")?, number(n.into(), "--shard")?);
+            }
+            "--splits" => {
+                let v = value()?;
+                let parts: Vec<usize> = v
+                    .split('/')
+                    .map(|p| p.parse())
+                    .collect::<Result<_, _>>()
+                    .map_err(|e| format!("--splits {v}: {e}"))?;
+                options.splits = parts
+                    .try_into()
+                    .map_err(|_| format!("--splits {v}: expected train/val/test"))?;
+            }
+            "--config" => {
+                options.scene = SceneConfig::from_toml_file(&PathBuf::from(value()?))
+                    .map_err(|e| e.to_string())?
+            }
+            "-h" | "--help" => {
+                println!("{}", usage());
+                return Ok(ExitCode::SUCCESS);
+            }
+            other => return Err(format!("unknown argument {other}\n{}", usage())),
+        }
+    }
+    if let Some(dir) = check {
+        let problems = Dataset::verify(&dir);
+        for (path, problem) in &problems {
+            println!("BAD {}: {problem}", path.display());
+        }
+        let demos = Dataset::completed(&dir).map(|d| d.len()).unwrap_or(0);
+        println!(
+            "{}: {demos} demo files, {} problem(s)",
+            dir.display(),
+            problems.len()
+        );
+        return Ok(if problems.is_empty() {
+            ExitCode::SUCCESS
+        } else {
+            ExitCode::FAILURE
+        });
+    }
+    options.out = out.ok_or(format!("--out is required\n{}", usage()))?;
+    let report = generate(&options).map_err(|e| e.to_string())?;
+    println!(
+        "{}: wrote {} demos ({} already there), {} failed seeds retried, {} frames in {:.1} s \
+         ({:.2} demos/s, {:.0} frames/s)",
+        options.out.display(),
+        report.written,
+        report.skipped,
+        report.failed_seeds.len(),
+        report.frames,
+        report.seconds,
+        report.written as f64 / report.seconds,
+        report.frames as f64 / report.seconds,
+    );
+    if !report.given_up.is_empty() {
+        println!(
+            "gave up on demo indexes {:?} after every seed failed",
+            report.given_up
+        );
+        return Ok(ExitCode::FAILURE);
+    }
+    Ok(ExitCode::SUCCESS)
+}
+
+fn main() -> ExitCode {
+    match run() {
+        Ok(code) => code,
+        Err(e) => {
+            eprintln!("clfd-gen-demos: {e}");
+            ExitCode::FAILURE
+        }
+    }
+}

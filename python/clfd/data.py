@@ -1,0 +1,69 @@
+"""The demo store from Python: generate a data set, open it, read frames and states.
+
+    >>> from clfd import data
+    >>> data.generate("data/demos", demos=6, resolution=64)      # or `clfd gen-demos ...`
+    >>> store = data.DemoStore("data/demos")
+    >>> store.read_batch([0, 1], [5, 9], ["front", "wrist"]).shape
+    (2, 64, 64, 3)
+
+A store pickles as its path, so it can be handed to torch ``DataLoader`` workers.
+"""
+
+from __future__ import annotations
+
+import json
+import os
+from collections.abc import Sequence
+from typing import Any
+
+from clfd._native import DemoStore, generate_demos, verify_demos
+
+__all__ = ["DemoStore", "generate", "manifest", "verify"]
+
+
+def generate(
+    out: str | os.PathLike[str],
+    *,
+    demos: int = 150,
+    resolution: int = 128,
+    cameras: Sequence[str] | None = None,
+    seed: int = 0,
+    jobs: int = 0,
+    shard: tuple[int, int] = (0, 1),
+    png: bool = False,
+    splits: tuple[int, int, int] = (100, 25, 25),
+    config: str | os.PathLike[str] | None = None,
+    progress: bool = True,
+) -> dict[str, Any]:
+    """Generates (or resumes) a data set of scripted demos; see ``clfd-gen-demos --help``.
+
+    Returns the run's report: written, skipped (already there), failed_seeds, given_up,
+    frames, seconds.
+
+    Raises:
+        InvalidInputError: an unknown camera, a bad resolution or shard.
+        DataError: the output exists with other settings, or a file cannot be written.
+    """
+    return generate_demos(
+        os.fspath(out),
+        demos=demos,
+        resolution=resolution,
+        cameras=list(cameras) if cameras else None,
+        seed=seed,
+        jobs=jobs,
+        shard=shard,
+        png=png,
+        splits=splits,
+        config=os.fspath(config) if config else None,
+        progress=progress,
+    )
+
+
+def manifest(store: DemoStore) -> dict[str, Any]:
+    """The data set's manifest (cameras, resolution, splits, format version, ...)."""
+    return json.loads(store.manifest_json())
+
+
+def verify(path: str | os.PathLike[str]) -> list[tuple[str, str]]:
+    """Every problem found in the data set at ``path`` as ``(file, problem)``; empty if sound."""
+    return [(os.fspath(p), problem) for p, problem in verify_demos(os.fspath(path))]

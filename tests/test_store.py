@@ -1,0 +1,146 @@
+"""The demo store from Python: reading, interop with the official MCAP reader, resume, workers."""
+
+from __future__ import annotations
+
+import os
+import pathlib
+import shutil
+import signal
+import subprocess
+import sys
+import time
+
+import clfd
+import numpy as np
+import pytest
+from clfd import data
+from mcap.reader import make_reader
+from mcap_protobuf.decoder import DecoderFactory
+
+from .conftest import TINY
+
+
+def test_store_lists_demos_splits_and_reads_frames(tiny_demos):
+    store = data.DemoStore(tiny_demos)
+    assert len(store) == 3
+    assert store.cameras == TINY["cameras"]
+    demos = store.demos()
+    assert [d["split"] for d in demos] == ["train", "val", "test"]
+    assert all(d["success"] and d["has_robot_state"] for d in demos)
+    frame = store.read_frame(0, 0, "front")
+    assert frame.shape == (32, 32, 3) and frame.dtype == np.uint8
+    batch = store.read_batch([0, 1, 2, 0], [0, 5, 7, 0], ["front", "wrist", "top", "front"])
+    assert batch.shape == (4, 32, 32, 3)
+    np.testing.assert_array_equal(batch[0], frame)
+    np.testing.assert_array_equal(batch[3], frame)
+    assert data.manifest(store)["format_version"] == 1
+
+
+def test_states_have_one_row_per_step_and_label_pick_then_place(tiny_demos):
+    store = data.DemoStore(tiny_demos)
+    for i, demo in enumerate(store.demos()):
+        states = store.states(i)
+        steps = demo["steps"]
+        assert states["joint_positions"].shape == (steps, 7)
+        assert states["action"].shape == (steps, 8)
+        stage = states["stage"]
+        boundary = demo["stage_boundary"]
+        assert (stage[:boundary] == 0).all() and (stage[boundary:] == 1).all()
+        assert states["success"][-1]
+
+
+def test_every_message_decodes_with_the_official_mcap_reader(tiny_demos):
+    store = data.DemoStore(tiny_demos)
+    path = pathlib.Path(tiny_demos) / "demo_00000.mcap"
+    counts: dict[str, int] = {}
+    schemas: dict[str, str] = {}
+    with open(path, "rb") as f:
+        reader = make_reader(f, decoder_factories=[DecoderFactory()])
+        for schema, channel, message, decoded in reader.iter_decoded_messages():
+            counts[channel.topic] = counts.get(channel.topic, 0) + 1
+            schemas[channel.topic] = schema.name
+            if channel.topic == "/camera/front/image" and message.log_time == 0:
+                assert decoded.encoding == "rgb8" and (decoded.width, decoded.height) == (32, 32)
+                ours = store.read_frame(0, 0, "front")
+                assert bytes(decoded.data) == ours.tobytes()
+            if channel.topic == "/robot/joint_states" and message.log_time == 0:
+                assert [j.name for j in decoded.joints][:2] == ["panda_joint1", "panda_joint2"]
+        metadata = {m.name: m.metadata for m in reader.iter_metadata()}
+    steps = store.demos()[0]["steps"]
+    assert schemas["/camera/front/image"] == "foxglove.RawImage"
+    assert schemas["/robot/joint_states"] == "foxglove.JointStates"
+    assert schemas["/box/pose"] == "foxglove.PoseInFrame"
+    assert schemas["/task/state"] == "clfd.TaskState"
+    assert all(n == steps for n in counts.values()), counts
+    assert metadata["clfd.demo"]["split"] == "train"
+
+
+def test_frames_are_read_the_same_from_dataloader_workers(tiny_demos):
+    import torch
+
+    store = data.DemoStore(tiny_demos)
+
+    class Frames(torch.utils.data.Dataset):
+        def __len__(self):
+            return 8
+
+        def __getitem__(self, i):
+            return torch.from_numpy(store.read_batch([i % 3], [i], ["front"])[0])
+
+    # Touch the native pool in the parent first: forked workers must not inherit it.
+    store.read_batch([0, 1], [0, 1], ["front", "top"])
+    loader = torch.utils.data.DataLoader(Frames(), batch_size=4, num_workers=2)
+    got = torch.cat(list(loader)).numpy()
+    want = np.stack([store.read_frame(i % 3, i, "front") for i in range(8)])
+    np.testing.assert_array_equal(got, want)
+
+
+def test_missing_camera_step_and_demo_are_value_errors(tiny_demos):
+    store = data.DemoStore(tiny_demos)
+    with pytest.raises(clfd.InvalidInputError, match='no camera "right"'):
+        store.read_frame(0, 0, "right")
+    with pytest.raises(clfd.InvalidInputError, match="step 100000 is out of range"):
+        store.read_frame(0, 100_000, "front")
+    with pytest.raises(clfd.InvalidInputError, match="demo 7 is out of range"):
+        store.read_batch([7], [0], ["front"])
+    with pytest.raises(FileNotFoundError):
+        data.DemoStore("/nonexistent/data/set")
+
+
+def test_a_corrupt_file_is_a_data_error_naming_it_and_verify_reports_it(tiny_demos, tmp_path):
+    copy = tmp_path / "copy"
+    shutil.copytree(tiny_demos, copy)
+    victim = copy / "demo_00001.mcap"
+    victim.write_bytes(victim.read_bytes()[:5000])
+    with pytest.raises(clfd.DataError, match="demo_00001.mcap.*truncated"):
+        data.DemoStore(copy)
+    problems = data.verify(copy)
+    assert [pathlib.Path(p).name for p, _ in problems] == ["demo_00001.mcap"]
+    assert data.verify(tiny_demos) == []
+
+
+def test_a_killed_generation_resumes_and_matches_an_uninterrupted_one(tmp_path):
+    args = ["--demos", "3", "--res", "24", "--cameras", "front,top", "--jobs", "1"]
+    cli = [sys.executable, "-m", "clfd.cli", "gen-demos"]
+    whole = tmp_path / "whole"
+    subprocess.run([*cli, "--out", str(whole), *args], check=True, capture_output=True)
+
+    killed = tmp_path / "killed"
+    proc = subprocess.Popen([*cli, "--out", str(killed), *args], stderr=subprocess.DEVNULL)
+    deadline = time.time() + 120
+    while not (killed / "demo_00000.mcap").exists() and time.time() < deadline:
+        time.sleep(0.02)
+    os.kill(proc.pid, signal.SIGKILL)
+    proc.wait()
+    done_before = sorted(p.name for p in killed.glob("demo_*.mcap"))
+    assert done_before and len(done_before) < 3, done_before
+    subprocess.run([*cli, "--out", str(killed), *args], check=True, capture_output=True)
+    assert not list(killed.glob("*.partial"))
+    for name in ["demo_00000.mcap", "demo_00001.mcap", "demo_00002.mcap"]:
+        assert (killed / name).read_bytes() == (whole / name).read_bytes(), name
+    assert data.verify(killed) == []
+
+
+def test_generation_with_other_settings_into_the_same_directory_is_refused(tiny_demos):
+    with pytest.raises(clfd.DataError, match="other settings"):
+        data.generate(tiny_demos, demos=3, resolution=64, progress=False)
