@@ -4,10 +4,14 @@ import subprocess
 import sys
 
 
-def test_demo_prints_alignment_errors_that_grow_with_view_noise():
+def test_demo_generates_demos_and_prints_alignment_errors(tmp_path):
     out = subprocess.run(
-        [sys.executable, "-m", "clfd.cli", "demo"], capture_output=True, text=True, check=True
+        [sys.executable, "-m", "clfd.cli", "demo", "--out", str(tmp_path / "demo")],
+        capture_output=True,
+        text=True,
+        check=True,
     ).stdout
+    assert "6 demos (6 new)" in out, out
     errors = [
         float(line.split(":")[1].split()[0])
         for line in out.splitlines()

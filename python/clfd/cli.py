@@ -13,7 +13,7 @@ from clfd import metrics
 
 # Stages of the pipeline (DESIGN.md) that this build does not have yet.
 NOT_BUILT_YET = [
-    "the simulated world in Python (Gymnasium environment): only through gen-demos so far",
+    "the simulated world in Python (Gymnasium environment, RL): only through gen-demos so far",
     "training (CLfD, TCN, CMC), evaluation, the reproduction report, RL",
 ]
 
@@ -27,19 +27,44 @@ def info() -> None:
     print(f"metric kernels: {metrics.instruction_set()}")
 
 
-def demo() -> None:
+def demo(out: str = "data/demo") -> None:
     """Runs what exists of the pipeline on a small default and says what is not built yet."""
+    from clfd import data
+
     info()
+    print(f"\ngenerating 6 scripted demos at 64x64, all five cameras, into {out} (resumable):")
+    report = data.generate(out, demos=6, resolution=64, splits=(4, 1, 1), progress=True)
+    store = data.DemoStore(out)
+    print(
+        f"  {len(store)} demos ({report['written']} new), {report['frames']} frames in "
+        f"{report['seconds']:.1f} s; cameras {', '.join(store.cameras)}"
+    )
+    for i, d in enumerate(store.demos()):
+        states = store.states(i)
+        print(
+            f"  demo {d['index']} ({d['split']}): seed {d['seed']}, {d['steps']} steps, "
+            f"place from step {d['stage_boundary']}, box ends at "
+            f"({', '.join(f'{v:.3f}' for v in states['box_position'][-1])})"
+        )
+    print("\nalignment error of the demos' joint-angle trajectories (a stand-in for embeddings")
+    print("until the encoders exist), each demo against a time-warped copy of itself:")
+    demos = []
+    for i in range(len(store)):
+        q = store.states(i)["joint_positions"]
+        t = np.linspace(0, 1, len(q)) ** 1.5 * (len(q) - 1)
+        warped = np.stack([np.interp(t, np.arange(len(q)), q[:, j]) for j in range(7)], 1)
+        demos.append([q, warped.astype(np.float32)])
+    print(f"  {metrics.alignment_error_set(demos):.2f} %")
     print("\nalignment error of synthetic two-view demos (embeddings = trajectory + view noise):")
     rng = np.random.default_rng(0)
     for noise in (0.0, 0.1, 0.5, 2.0):
-        demos = []
+        synthetic = []
         for _ in range(8):
             t = np.linspace(0, 1, 120, dtype=np.float32)[:, None]
             path = np.concatenate([np.sin(6 * t + k) for k in range(32)], axis=1)
             views = [path + noise * rng.standard_normal(path.shape, np.float32) for _ in range(3)]
-            demos.append(views)
-        print(f"  view noise {noise:>4}: {metrics.alignment_error_set(demos):6.2f} %")
+            synthetic.append(views)
+        print(f"  view noise {noise:>4}: {metrics.alignment_error_set(synthetic):6.2f} %")
     print("\nnot built yet:")
     for stage in NOT_BUILT_YET:
         print(f"  - {stage}")
@@ -82,7 +107,8 @@ def main(argv: list[str] | None = None) -> int:
     parser = argparse.ArgumentParser(prog="clfd", description=__doc__)
     commands = parser.add_subparsers(dest="command", required=True)
     commands.add_parser("info", help=info.__doc__)
-    commands.add_parser("demo", help=demo.__doc__)
+    demo_parser = commands.add_parser("demo", help=demo.__doc__)
+    demo_parser.add_argument("--out", default="data/demo", help="where the demo data set goes")
     gen = commands.add_parser("gen-demos", help=gen_demos.__doc__)
     gen.add_argument("--out", required=True, help="data set directory")
     gen.add_argument("--demos", type=int, default=150)
@@ -98,7 +124,10 @@ def main(argv: list[str] | None = None) -> int:
     args = parser.parse_args(argv)
     if args.command == "gen-demos":
         return gen_demos(args)
-    {"info": info, "demo": demo}[args.command]()
+    if args.command == "demo":
+        demo(args.out)
+    else:
+        info()
     return 0
 
 

@@ -205,7 +205,9 @@ fn truncated_corrupt_and_foreign_files_are_errors_naming_the_file() {
     }
     std::fs::write(&flipped, &damaged).unwrap();
     let result = DemoFile::open(&flipped).and_then(|f| f.verify());
-    let err = result.err().unwrap_or_else(|| panic!("damage was not detected"));
+    let err = result
+        .err()
+        .unwrap_or_else(|| panic!("damage was not detected"));
     assert!(err.to_string().contains("flipped.mcap"), "{err}");
 
     let problems = Dataset::verify(&dir);
@@ -280,4 +282,45 @@ fn wrong_image_sizes_are_refused_on_write() {
         .unwrap_err();
     assert!(err.to_string().contains("expected 12x16x3"), "{err}");
     let _ = TaskState::default();
+}
+
+/// Not cargo-fuzz (that needs a nightly toolchain this machine cannot fetch), but the same
+/// contract: arbitrary damage to a demo file gives an error or frames, never a panic.
+#[test]
+fn randomly_damaged_files_never_panic_the_reader() {
+    let dir = temp_dir("damage");
+    let good = std::fs::read(write_demo(&dir, 0, 6, ImageEncoding::Raw)).unwrap();
+    let mut state = 0x2545_f491_4f6c_dd1du64;
+    let mut next = move || {
+        state ^= state << 13;
+        state ^= state >> 7;
+        state ^= state << 17;
+        state
+    };
+    let path = dir.join("damaged.mcap");
+    for round in 0..400 {
+        let mut bytes = good.clone();
+        match round % 3 {
+            0 => {
+                for _ in 0..1 + next() % 8 {
+                    let at = (next() as usize) % bytes.len();
+                    bytes[at] = next() as u8;
+                }
+            }
+            1 => bytes.truncate((next() as usize) % bytes.len()),
+            _ => {
+                let at = (next() as usize) % bytes.len();
+                let len = ((next() as usize) % 64).min(bytes.len() - at);
+                bytes.drain(at..at + len);
+            }
+        }
+        std::fs::write(&path, &bytes).unwrap();
+        let outcome = std::panic::catch_unwind(|| {
+            if let Ok(file) = DemoFile::open(&path) {
+                let _ = file.verify();
+                let _ = file.read_image(0, "front");
+            }
+        });
+        assert!(outcome.is_ok(), "round {round}: the reader panicked");
+    }
 }
