@@ -23,15 +23,21 @@ pub const MAX_RESOLUTION: u32 = 4096;
 const CAMERA_SLOT: u64 = 256;
 const COLOR_FORMAT: wgpu::TextureFormat = wgpu::TextureFormat::Rgba8Unorm;
 const DEPTH_FORMAT: wgpu::TextureFormat = wgpu::TextureFormat::Depth32Float;
+/// Linear view depth, written beside the colour so that every backend can read it back
+/// (GL cannot copy depth textures).
+const DISTANCE_FORMAT: wgpu::TextureFormat = wgpu::TextureFormat::R32Float;
 const SEGMENTS: usize = 8;
 
 /// One rendered view: `height x width x 3` RGB bytes, row-major, top row first.
-#[derive(Debug, Clone, PartialEq, Eq)]
+#[derive(Debug, Clone, PartialEq)]
 pub struct Image {
     pub camera: String,
     pub width: u32,
     pub height: u32,
     pub rgb: Vec<u8>,
+    /// With [`Renderer::set_depth`]: `height x width` distances along the camera's view axis,
+    /// metres; 0 where nothing was drawn.
+    pub depth: Option<Vec<f32>>,
 }
 
 #[repr(C)]
@@ -68,6 +74,12 @@ struct VsOut {
     @builtin(position) position: vec4<f32>,
     @location(0) normal: vec3<f32>,
     @location(1) colour: vec3<f32>,
+    @location(2) distance: f32,
+};
+
+struct FsOut {
+    @location(0) colour: vec4<f32>,
+    @location(1) distance: f32,
 };
 
 @vertex
@@ -76,15 +88,19 @@ fn vs_main(@location(0) position: vec3<f32>, @location(1) normal: vec3<f32>,
     let v = visuals[visual];
     var out: VsOut;
     out.position = camera.view_proj * v.model * vec4<f32>(position, 1.0);
+    out.distance = out.position.w;
     out.normal = (v.model * vec4<f32>(normal, 0.0)).xyz;
     out.colour = v.colour.rgb;
     return out;
 }
 
 @fragment
-fn fs_main(in: VsOut) -> @location(0) vec4<f32> {
+fn fs_main(in: VsOut) -> FsOut {
     let lambert = max(dot(normalize(in.normal), -normalize(camera.light_direction.xyz)), 0.0);
-    return vec4<f32>(in.colour * (camera.light.x + camera.light.y * lambert), 1.0);
+    var out: FsOut;
+    out.colour = vec4<f32>(in.colour * (camera.light.x + camera.light.y * lambert), 1.0);
+    out.distance = in.distance;
+    return out;
 }
 "#;
 
@@ -298,8 +314,11 @@ fn mat(pose: &Pose) -> [[f32; 4]; 4] {
 
 struct Target {
     colour: wgpu::Texture,
+    distance: wgpu::Texture,
     depth: wgpu::TextureView,
     readback: wgpu::Buffer,
+    distance_readback: wgpu::Buffer,
+    /// Bytes per row of both readbacks (colour and distance are 4 bytes per pixel).
     padded_row: u32,
 }
 
@@ -320,6 +339,7 @@ pub struct Renderer {
     targets: HashMap<(u32, u32, u32), Target>,
     adapter: String,
     settings: RenderConfig,
+    with_depth: bool,
 }
 
 /// Lighting, colours and camera offsets of one frame: the config's, or drawn from the reset
@@ -515,7 +535,7 @@ impl Renderer {
                 module: &shader,
                 entry_point: Some("fs_main"),
                 compilation_options: Default::default(),
-                targets: &[Some(COLOR_FORMAT.into())],
+                targets: &[Some(COLOR_FORMAT.into()), Some(DISTANCE_FORMAT.into())],
             }),
             multiview_mask: None,
             cache: None,
@@ -536,7 +556,13 @@ impl Renderer {
             targets: HashMap::new(),
             adapter: adapter_name,
             settings: config.render.clone(),
+            with_depth: false,
         })
+    }
+
+    /// Whether images also carry linear depth ([`Image::depth`]); off by default.
+    pub fn set_depth(&mut self, on: bool) {
+        self.with_depth = on;
     }
 
     /// The adapter in use, e.g. `llvmpipe (LLVM 15.0.6, 256 bits) (Vulkan, Cpu)`.
@@ -655,6 +681,16 @@ impl Renderer {
                     usage: wgpu::TextureUsages::RENDER_ATTACHMENT | wgpu::TextureUsages::COPY_SRC,
                     view_formats: &[],
                 });
+                let distance = self.device.create_texture(&wgpu::TextureDescriptor {
+                    label: Some("distance target"),
+                    size,
+                    mip_level_count: 1,
+                    sample_count: 1,
+                    dimension: wgpu::TextureDimension::D2,
+                    format: DISTANCE_FORMAT,
+                    usage: wgpu::TextureUsages::RENDER_ATTACHMENT | wgpu::TextureUsages::COPY_SRC,
+                    view_formats: &[],
+                });
                 let depth = self
                     .device
                     .create_texture(&wgpu::TextureDescriptor {
@@ -670,16 +706,20 @@ impl Renderer {
                     .create_view(&Default::default());
                 let padded_row = (width * 4).div_ceil(wgpu::COPY_BYTES_PER_ROW_ALIGNMENT)
                     * wgpu::COPY_BYTES_PER_ROW_ALIGNMENT;
-                let readback = self.device.create_buffer(&wgpu::BufferDescriptor {
-                    label: Some("readback"),
-                    size: padded_row as u64 * (height * views) as u64,
-                    usage: wgpu::BufferUsages::MAP_READ | wgpu::BufferUsages::COPY_DST,
-                    mapped_at_creation: false,
-                });
+                let buffer = |label| {
+                    self.device.create_buffer(&wgpu::BufferDescriptor {
+                        label: Some(label),
+                        size: padded_row as u64 * (height * views) as u64,
+                        usage: wgpu::BufferUsages::MAP_READ | wgpu::BufferUsages::COPY_DST,
+                        mapped_at_creation: false,
+                    })
+                };
                 Target {
                     colour,
+                    distance,
                     depth,
-                    readback,
+                    readback: buffer("colour readback"),
+                    distance_readback: buffer("distance readback"),
                     padded_row,
                 }
             })
@@ -745,12 +785,13 @@ impl Renderer {
         for (i, batch) in batches.iter().enumerate() {
             self.submit(world, &look, batch, width, height);
             if i + 1 < batches.len() {
-                done.extend(self.read(batch, width, height)?);
+                done.extend(self.read(batch, width, height, self.with_depth)?);
             }
         }
         Ok(PendingFrame {
             done,
             last: batches.into_iter().last().unwrap_or_default(),
+            with_depth: self.with_depth,
             width,
             height,
         })
@@ -760,7 +801,7 @@ impl Renderer {
     pub fn finish(&mut self, frame: PendingFrame) -> Result<Vec<Image>, SimError> {
         let mut images = frame.done;
         if !frame.last.is_empty() {
-            images.extend(self.read(&frame.last, frame.width, frame.height)?);
+            images.extend(self.read(&frame.last, frame.width, frame.height, frame.with_depth)?);
         }
         Ok(images)
     }
@@ -804,19 +845,35 @@ impl Renderer {
         self.target(width, height, views);
         let target = &self.targets[&(width, height, views)];
         let colour_view = target.colour.create_view(&Default::default());
+        let distance_view = target.distance.create_view(&Default::default());
         let mut encoder = self.device.create_command_encoder(&Default::default());
         {
             let mut pass = encoder.begin_render_pass(&wgpu::RenderPassDescriptor {
                 label: Some("cameras"),
-                color_attachments: &[Some(wgpu::RenderPassColorAttachment {
-                    view: &colour_view,
-                    depth_slice: None,
-                    resolve_target: None,
-                    ops: wgpu::Operations {
-                        load: wgpu::LoadOp::Clear(background),
-                        store: wgpu::StoreOp::Store,
-                    },
-                })],
+                color_attachments: &[
+                    Some(wgpu::RenderPassColorAttachment {
+                        view: &colour_view,
+                        depth_slice: None,
+                        resolve_target: None,
+                        ops: wgpu::Operations {
+                            load: wgpu::LoadOp::Clear(background),
+                            store: wgpu::StoreOp::Store,
+                        },
+                    }),
+                    Some(wgpu::RenderPassColorAttachment {
+                        view: &distance_view,
+                        depth_slice: None,
+                        resolve_target: None,
+                        ops: wgpu::Operations {
+                            load: wgpu::LoadOp::Clear(wgpu::Color::TRANSPARENT),
+                            store: if self.with_depth {
+                                wgpu::StoreOp::Store
+                            } else {
+                                wgpu::StoreOp::Discard
+                            },
+                        },
+                    }),
+                ],
                 depth_stencil_attachment: Some(wgpu::RenderPassDepthStencilAttachment {
                     view: &target.depth,
                     depth_ops: Some(wgpu::Operations {
@@ -865,14 +922,49 @@ impl Renderer {
                 depth_or_array_layers: 1,
             },
         );
+        if self.with_depth {
+            encoder.copy_texture_to_buffer(
+                wgpu::TexelCopyTextureInfo {
+                    texture: &target.distance,
+                    mip_level: 0,
+                    origin: wgpu::Origin3d::ZERO,
+                    aspect: wgpu::TextureAspect::All,
+                },
+                wgpu::TexelCopyBufferInfo {
+                    buffer: &target.distance_readback,
+                    layout: wgpu::TexelCopyBufferLayout {
+                        offset: 0,
+                        bytes_per_row: Some(target.padded_row),
+                        rows_per_image: None,
+                    },
+                },
+                wgpu::Extent3d {
+                    width,
+                    height: height * views,
+                    depth_or_array_layers: 1,
+                },
+            );
+        }
         self.queue.submit([encoder.finish()]);
         target
             .readback
             .slice(..)
             .map_async(wgpu::MapMode::Read, |_| {});
+        if self.with_depth {
+            target
+                .distance_readback
+                .slice(..)
+                .map_async(wgpu::MapMode::Read, |_| {});
+        }
     }
 
-    fn read(&mut self, cameras: &[usize], width: u32, height: u32) -> Result<Vec<Image>, SimError> {
+    fn read(
+        &mut self,
+        cameras: &[usize],
+        width: u32,
+        height: u32,
+        with_depth: bool,
+    ) -> Result<Vec<Image>, SimError> {
         self.device
             .poll(wgpu::PollType::wait_indefinitely())
             .map_err(|e| SimError::Render(format!("waiting for the GPU: {e}")))?;
@@ -882,6 +974,17 @@ impl Renderer {
             .slice(..)
             .get_mapped_range()
             .map_err(|e| SimError::Render(format!("reading the image back: {e}")))?;
+        let distances = if with_depth {
+            Some(
+                target
+                    .distance_readback
+                    .slice(..)
+                    .get_mapped_range()
+                    .map_err(|e| SimError::Render(format!("reading the depth back: {e}")))?,
+            )
+        } else {
+            None
+        };
         let images = cameras
             .iter()
             .enumerate()
@@ -893,16 +996,33 @@ impl Renderer {
                         rgb.extend_from_slice(&px[..3]);
                     }
                 }
+                let depth = distances.as_ref().map(|d| {
+                    let mut depth = Vec::with_capacity((width * height) as usize);
+                    for row in 0..height {
+                        let start = ((i as u32 * height + row) * target.padded_row) as usize;
+                        depth.extend(
+                            d[start..start + (width * 4) as usize]
+                                .chunks_exact(4)
+                                .map(|b| f32::from_le_bytes([b[0], b[1], b[2], b[3]])),
+                        );
+                    }
+                    depth
+                });
                 Image {
                     camera: self.cameras[camera].name.clone(),
                     width,
                     height,
                     rgb,
+                    depth,
                 }
             })
             .collect();
         drop(data);
         target.readback.unmap();
+        if let Some(d) = distances {
+            drop(d);
+            target.distance_readback.unmap();
+        }
         Ok(images)
     }
 }
@@ -912,6 +1032,7 @@ impl Renderer {
 pub struct PendingFrame {
     done: Vec<Image>,
     last: Vec<usize>,
+    with_depth: bool,
     width: u32,
     height: u32,
 }
@@ -958,6 +1079,7 @@ pub fn contact_sheet(images: &[Image]) -> Image {
         width,
         height,
         rgb,
+        depth: None,
     }
 }
 

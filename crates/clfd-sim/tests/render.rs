@@ -184,3 +184,23 @@ fn domain_randomization_is_seeded_and_off_by_default() {
         "the background corner changed without randomization"
     );
 }
+
+#[test]
+fn depth_is_the_distance_along_the_view_axis() {
+    let (mut world, mut renderer) = world_and_renderer(SceneConfig::default());
+    let state = world.reset(0);
+    assert!(renderer.render(&world, &["top"], 64, 64).unwrap()[0]
+        .depth
+        .is_none());
+    renderer.set_depth(true);
+    let top = renderer.render(&world, &["top"], 64, 64).unwrap().remove(0);
+    let depth = top.depth.expect("depth was asked for");
+    assert_eq!(depth.len(), 64 * 64);
+    // The top camera looks straight down from z = 1.45: the box top (z = 0.05) is 1.40 away.
+    let (col, row) = renderer
+        .project(&world, "top", state.box_position, 64, 64)
+        .unwrap();
+    let d = depth[(row * 64 + col) as usize];
+    assert!((d - 1.40).abs() < 0.01, "depth at the box is {d}");
+    assert!(depth.iter().all(|d| (0.0..5.0).contains(d)));
+}
