@@ -15,6 +15,8 @@ use crate::DataError;
 
 /// Decompressed chunks kept per open file.
 const CHUNK_CACHE: usize = 16;
+/// Largest chunk accepted (writers flush at 64 KiB plus one message).
+const MAX_CHUNK_BYTES: u64 = 1 << 30;
 
 /// What a demo file says about itself (the `clfd.demo` metadata record).
 #[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
@@ -231,11 +233,13 @@ impl DemoFile {
             }
         }
         let index = &self.summary.chunk_indexes[chunk];
-        let (start, end) = (
-            index.chunk_start_offset as usize,
-            (index.chunk_start_offset + index.chunk_length) as usize,
-        );
-        if end > self.mmap.len() || start + 9 > end {
+        // Offsets come from the file: overflow means damage, not a bug.
+        let start = index.chunk_start_offset as usize;
+        let end = index
+            .chunk_start_offset
+            .checked_add(index.chunk_length)
+            .map_or(usize::MAX, |e| e as usize);
+        if end > self.mmap.len() || start.saturating_add(9) > end {
             return Err(DataError::corrupt(
                 &self.path,
                 format!("chunk {chunk} lies outside the file"),
@@ -249,6 +253,13 @@ impl DemoFile {
                 format!("chunk {chunk}: not a chunk record"),
             ));
         };
+        // A size read from a damaged file must not become a huge allocation.
+        if header.uncompressed_size > MAX_CHUNK_BYTES {
+            return Err(DataError::corrupt(
+                &self.path,
+                format!("chunk {chunk} claims {} bytes uncompressed", header.uncompressed_size),
+            ));
+        }
         let decompressed = match header.compression.as_str() {
             "zstd" => zstd::bulk::decompress(&data, header.uncompressed_size as usize)
                 .map_err(|e| DataError::corrupt(&self.path, format!("chunk {chunk}: zstd: {e}")))?,
@@ -311,11 +322,13 @@ impl DemoFile {
                 format!("{topic} step {step}: bad message offset"),
             )
         };
-        if at + 9 > chunk.len() || chunk[at] != op::MESSAGE {
+        if at.saturating_add(9) > chunk.len() || chunk[at] != op::MESSAGE {
             return Err(bad());
         }
         let len = u64::from_le_bytes(chunk[at + 1..at + 9].try_into().map_err(|_| bad())?) as usize;
-        let body = chunk.get(at + 9..at + 9 + len).ok_or_else(bad)?;
+        let body = chunk
+            .get(at + 9..(at + 9).checked_add(len).ok_or_else(bad)?)
+            .ok_or_else(bad)?;
         match mcap::parse_record(op::MESSAGE, body) {
             Ok(Record::Message { data, .. }) => Ok(data.into_owned()),
             Ok(_) => Err(bad()),
