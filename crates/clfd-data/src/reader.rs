@@ -144,6 +144,18 @@ impl DemoFile {
             .iter()
             .find(|m| m.name == DemoMetadata::RECORD)
             .ok_or_else(|| DataError::corrupt(path, "no clfd.demo metadata record"))?;
+        // The mcap crate trusts these offsets (an overflow panics inside it): check them first.
+        let fits = |offset: u64, length: u64| {
+            offset
+                .checked_add(length)
+                .is_some_and(|end| end <= mmap.len() as u64)
+        };
+        if !fits(index.offset, index.length) {
+            return Err(DataError::corrupt(
+                path,
+                "metadata index points outside the file",
+            ));
+        }
         let record = mcap::read::metadata(&mmap, index)
             .map_err(|e| DataError::corrupt(path, format!("metadata: {e}")))?;
         let metadata = DemoMetadata::from_map(&record.metadata)
@@ -160,6 +172,17 @@ impl DemoFile {
         }
         let mut entries: HashMap<String, Vec<(u64, Location)>> = HashMap::new();
         for (chunk, chunk_index) in summary.chunk_indexes.iter().enumerate() {
+            let inside = fits(chunk_index.chunk_start_offset, chunk_index.chunk_length)
+                && chunk_index
+                    .message_index_offsets
+                    .values()
+                    .all(|&o| fits(o, 15));
+            if !inside {
+                return Err(DataError::corrupt(
+                    path,
+                    format!("chunk index {chunk} points outside the file"),
+                ));
+            }
             let indexes = summary
                 .read_message_indexes(&mmap, chunk_index)
                 .map_err(|e| {
@@ -257,7 +280,10 @@ impl DemoFile {
         if header.uncompressed_size > MAX_CHUNK_BYTES {
             return Err(DataError::corrupt(
                 &self.path,
-                format!("chunk {chunk} claims {} bytes uncompressed", header.uncompressed_size),
+                format!(
+                    "chunk {chunk} claims {} bytes uncompressed",
+                    header.uncompressed_size
+                ),
             ));
         }
         let decompressed = match header.compression.as_str() {

@@ -253,7 +253,60 @@ fn verify_demos(py: Python<'_>, path: PathBuf) -> Vec<(PathBuf, String)> {
         .collect()
 }
 
+/// Measures our simulator: physics-only control steps/s and five-view observations/s at
+/// `resolution` (pipelined), with the adapter and triangle count used.
+#[pyfunction]
+#[pyo3(signature = (resolution = 128, seconds = 3.0))]
+fn render_throughput<'py>(
+    py: Python<'py>,
+    resolution: u32,
+    seconds: f64,
+) -> PyResult<Bound<'py, PyDict>> {
+    let (physics, observations, adapter, triangles) = py
+        .detach(|| -> Result<_, clfd_sim::SimError> {
+            let mut world = clfd_sim::World::new(clfd_sim::SceneConfig::default())?;
+            let physics = clfd_sim::throughput::physics_steps_per_second(&mut world, seconds);
+            let mut renderer = clfd_sim::Renderer::new(&world)?;
+            renderer.render(&world, &[], resolution, resolution)?;
+            let observations = clfd_sim::throughput::observations_per_second(
+                &mut world,
+                &mut renderer,
+                resolution,
+                seconds,
+                true,
+            );
+            Ok((
+                physics,
+                observations,
+                renderer.adapter().to_owned(),
+                renderer.triangles(),
+            ))
+        })
+        .map_err(Error::from)?;
+    let d = PyDict::new(py);
+    d.set_item("physics_steps_per_s", physics)?;
+    d.set_item("observations_per_s", observations)?;
+    d.set_item("adapter", adapter)?;
+    d.set_item("triangles_per_view", triangles)?;
+    let cameras = PyList::empty(py);
+    for c in clfd_sim::CameraConfig::defaults() {
+        let cam = PyDict::new(py);
+        cam.set_item("name", &c.name)?;
+        cam.set_item("mount", format!("{:?}", c.mount).to_lowercase())?;
+        cam.set_item("eye", c.eye.to_vec())?;
+        cam.set_item("target", c.target.to_vec())?;
+        cam.set_item("up", c.up.to_vec())?;
+        cam.set_item("fov_y", c.fov_y)?;
+        cam.set_item("near", c.near)?;
+        cam.set_item("far", c.far)?;
+        cameras.append(cam)?;
+    }
+    d.set_item("cameras", cameras)?;
+    Ok(d)
+}
+
 pub(crate) fn register(m: &Bound<'_, PyModule>) -> PyResult<()> {
+    m.add_function(wrap_pyfunction!(render_throughput, m)?)?;
     m.add_class::<DemoStore>()?;
     m.add_function(wrap_pyfunction!(generate_demos, m)?)?;
     m.add_function(wrap_pyfunction!(verify_demos, m)?)?;

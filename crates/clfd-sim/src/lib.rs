@@ -13,6 +13,7 @@ mod generate;
 mod render;
 mod robot;
 mod scene;
+pub mod throughput;
 mod world;
 
 pub use config::{
