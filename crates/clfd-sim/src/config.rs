@@ -130,6 +130,9 @@ pub struct RenderConfig {
     /// wgpu backends to try, comma-separated (`vulkan`, `gl`, `metal`, `dx12`); `None` takes
     /// `WGPU_BACKEND` or, without it, Vulkan and GL.
     pub backends: Option<String>,
+    /// Antialiasing by 2x2 supersampling (four times the pixels; llvmpipe's cost is mostly
+    /// geometry, so it costs less than that).
+    pub antialias: bool,
     /// Direction the light travels (world frame).
     pub light_direction: [f32; 3],
     pub light_intensity: f32,
@@ -172,6 +175,7 @@ impl Default for RenderConfig {
         Self {
             lod: None,
             backends: None,
+            antialias: false,
             light_direction: [-0.4, 0.3, -1.0],
             light_intensity: 0.75,
             ambient: 0.35,

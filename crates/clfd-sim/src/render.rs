@@ -777,6 +777,9 @@ impl Renderer {
             .collect();
         self.queue
             .write_buffer(&self.visual_buffer, 0, bytemuck::cast_slice(&uniforms));
+        // Antialiasing renders `factor` times larger and averages factor x factor blocks.
+        let factor = if self.settings.antialias { 2 } else { 1 };
+        let (width, height) = (width * factor, height * factor);
         // Views are stacked in one target; beyond the adapter's texture size, in batches.
         let max_dim = self.device.limits().max_texture_dimension_2d;
         let per_batch = ((max_dim / height) as usize).clamp(1, self.max_cameras);
@@ -794,6 +797,7 @@ impl Renderer {
             with_depth: self.with_depth,
             width,
             height,
+            factor,
         })
     }
 
@@ -803,7 +807,10 @@ impl Renderer {
         if !frame.last.is_empty() {
             images.extend(self.read(&frame.last, frame.width, frame.height, frame.with_depth)?);
         }
-        Ok(images)
+        Ok(images
+            .into_iter()
+            .map(|i| downsample(i, frame.factor))
+            .collect())
     }
 
     /// Renders `cameras` (names from the config; empty = all) at `width x height`.
@@ -1035,6 +1042,45 @@ pub struct PendingFrame {
     with_depth: bool,
     width: u32,
     height: u32,
+    factor: u32,
+}
+
+/// Averages `f x f` blocks of colour; depth keeps each block's first sample.
+fn downsample(image: Image, f: u32) -> Image {
+    if f == 1 {
+        return image;
+    }
+    let (w, h) = (image.width / f, image.height / f);
+    let src_w = image.width as usize;
+    let mut rgb = vec![0u8; (w * h * 3) as usize];
+    for y in 0..h as usize {
+        for x in 0..w as usize {
+            for c in 0..3 {
+                let mut sum = 0u32;
+                for dy in 0..f as usize {
+                    for dx in 0..f as usize {
+                        sum += image.rgb
+                            [((y * f as usize + dy) * src_w + x * f as usize + dx) * 3 + c]
+                            as u32;
+                    }
+                }
+                rgb[(y * w as usize + x) * 3 + c] = ((sum + f * f / 2) / (f * f)) as u8;
+            }
+        }
+    }
+    let depth = image.depth.map(|d| {
+        (0..h as usize)
+            .flat_map(|y| (0..w as usize).map(move |x| (y, x)))
+            .map(|(y, x)| d[y * f as usize * src_w + x * f as usize])
+            .collect()
+    });
+    Image {
+        camera: image.camera,
+        width: w,
+        height: h,
+        rgb,
+        depth,
+    }
 }
 
 impl Image {

@@ -204,3 +204,27 @@ fn depth_is_the_distance_along_the_view_axis() {
     assert!((d - 1.40).abs() < 0.01, "depth at the box is {d}");
     assert!(depth.iter().all(|d| (0.0..5.0).contains(d)));
 }
+
+#[test]
+fn antialiasing_blends_edges_and_keeps_the_size() {
+    let mut config = SceneConfig::default();
+    config.render.antialias = true;
+    let (world, mut smooth) = world_and_renderer(config);
+    let (plain_world, mut plain) = world_and_renderer(SceneConfig::default());
+    let a = smooth.render(&world, &["front"], 64, 64).unwrap().remove(0);
+    let b = plain
+        .render(&plain_world, &["front"], 64, 64)
+        .unwrap()
+        .remove(0);
+    assert_eq!((a.width, a.height, a.rgb.len()), (64, 64, 64 * 64 * 3));
+    let colours = |i: &clfd_sim::Image| {
+        i.rgb
+            .chunks(3)
+            .collect::<std::collections::HashSet<_>>()
+            .len()
+    };
+    assert!(
+        colours(&a) > colours(&b),
+        "supersampling should add blended edge colours"
+    );
+}
