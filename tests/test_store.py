@@ -144,3 +144,19 @@ def test_a_killed_generation_resumes_and_matches_an_uninterrupted_one(tmp_path):
 def test_generation_with_other_settings_into_the_same_directory_is_refused(tiny_demos):
     with pytest.raises(clfd.DataError, match="other settings"):
         data.generate(tiny_demos, demos=3, resolution=64, progress=False)
+
+
+def test_the_default_robot_is_example_robot_data_s_panda_when_installed(monkeypatch):
+    monkeypatch.delenv("CLFD_PANDA_URDF", raising=False)
+    path = data.panda_urdf()
+    assert path is not None and path.endswith("panda_description/urdf/panda.urdf")
+    assert pathlib.Path(path).is_file()
+    monkeypatch.setenv("CLFD_PANDA_URDF", "/somewhere/else.urdf")
+    assert data.panda_urdf() == "/somewhere/else.urdf"
+
+
+def test_an_unreadable_urdf_is_a_data_error_naming_it(tmp_path):
+    with pytest.raises(clfd.DataError, match="no-such-robot.urdf"):
+        data.generate(
+            tmp_path / "x", demos=1, resolution=8, robot_urdf="/no-such-robot.urdf", progress=False
+        )

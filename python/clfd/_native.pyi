@@ -133,6 +133,7 @@ def generate_demos(
     png: bool = False,
     splits: tuple[int, int, int] = (100, 25, 25),
     config: str | None = None,
+    robot_urdf: str | None = None,
     progress: bool = True,
 ) -> dict[str, object]:
     """Generates (or resumes) a data set; returns the run's report."""

@@ -13,12 +13,34 @@ from __future__ import annotations
 
 import json
 import os
+import pathlib
+import sys
 from collections.abc import Sequence
 from typing import Any
 
 from clfd._native import DemoStore, generate_demos, verify_demos
 
-__all__ = ["DemoStore", "generate", "manifest", "verify"]
+__all__ = ["DemoStore", "generate", "manifest", "panda_urdf", "verify"]
+
+_EXAMPLE_ROBOT_DATA_PANDA = (
+    "cmeel.prefix/share/example-robot-data/robots/panda_description/urdf/panda.urdf"
+)
+
+
+def panda_urdf() -> str | None:
+    """The Panda the simulator loads by default from Python.
+
+    ``CLFD_PANDA_URDF`` if set, else the real Panda of the installed PyPI package
+    ``example-robot-data`` (STL collision meshes, DAE visuals), else ``None``: the low-poly
+    Panda bundled in the Rust crate (what ``cargo test`` and the Rust binaries use).
+    """
+    if os.environ.get("CLFD_PANDA_URDF"):
+        return os.environ["CLFD_PANDA_URDF"]
+    for entry in sys.path:
+        candidate = pathlib.Path(entry) / _EXAMPLE_ROBOT_DATA_PANDA
+        if candidate.is_file():
+            return str(candidate)
+    return None
 
 
 def generate(
@@ -33,9 +55,14 @@ def generate(
     png: bool = False,
     splits: tuple[int, int, int] = (100, 25, 25),
     config: str | os.PathLike[str] | None = None,
+    robot_urdf: str | os.PathLike[str] | None = "auto",
     progress: bool = True,
 ) -> dict[str, Any]:
     """Generates (or resumes) a data set of scripted demos; see ``clfd-gen-demos --help``.
+
+    ``robot_urdf="auto"`` takes :func:`panda_urdf` (the real Panda when example-robot-data
+    is installed); ``None`` the bundled low-poly Panda; a path, any Panda-like URDF. A robot
+    set in ``config`` is overridden unless ``robot_urdf`` is ``None``.
 
     Returns the run's report: written, skipped (already there), failed_seeds, given_up,
     frames, seconds.
@@ -55,6 +82,7 @@ def generate(
         png=png,
         splits=splits,
         config=os.fspath(config) if config else None,
+        robot_urdf=panda_urdf() if robot_urdf == "auto" else robot_urdf and os.fspath(robot_urdf),
         progress=progress,
     )
 

@@ -190,7 +190,8 @@ impl DemoStore {
 /// Generates (or resumes) a data set; returns the run's report as a dict.
 #[pyfunction]
 #[pyo3(signature = (out, *, demos = 150, resolution = 128, cameras = None, seed = 0, jobs = 0,
-    shard = (0, 1), png = false, splits = (100, 25, 25), config = None, progress = true))]
+    shard = (0, 1), png = false, splits = (100, 25, 25), config = None, robot_urdf = None,
+    progress = true))]
 #[allow(clippy::too_many_arguments)]
 fn generate_demos<'py>(
     py: Python<'py>,
@@ -204,12 +205,16 @@ fn generate_demos<'py>(
     png: bool,
     splits: (usize, usize, usize),
     config: Option<PathBuf>,
+    robot_urdf: Option<PathBuf>,
     progress: bool,
 ) -> PyResult<Bound<'py, PyDict>> {
-    let scene = match config {
+    let mut scene = match config {
         Some(path) => clfd_sim::SceneConfig::from_toml_file(&path).map_err(Error::from)?,
         None => clfd_sim::SceneConfig::default(),
     };
+    if robot_urdf.is_some() {
+        scene.robot.urdf = robot_urdf;
+    }
     let options = clfd_sim::GenerateOptions {
         out,
         demos,

@@ -24,6 +24,9 @@ const SLOW_SPEED: f32 = 0.08;
 const REACHED: f32 = 0.004;
 /// Control steps spent closing and opening the gripper.
 const GRIP_STEPS: u32 = 12;
+/// Fraction of the IK correction commanded per control step: a full correction overshoots
+/// on arms whose motors lag (the real Panda's inertias), and the carry then circles its goal.
+const IK_GAIN: f32 = 0.8;
 /// Give up after this many control steps.
 pub const MAX_DEMO_STEPS: u64 = 400;
 
@@ -168,7 +171,7 @@ impl Demonstrator {
         let mut velocities = [0.0; ARM_JOINTS];
         let mut scale: f32 = 1.0;
         for j in 0..ARM_JOINTS {
-            velocities[j] = displacement[j] / dt;
+            velocities[j] = IK_GAIN * displacement[j] / dt;
             scale = scale.max(velocities[j].abs() / limits[j]);
         }
         Action {
