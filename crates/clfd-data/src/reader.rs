@@ -2,10 +2,11 @@
 
 use std::collections::{BTreeMap, HashMap, VecDeque};
 use std::fs::File;
+use std::ops::Range;
 use std::path::{Path, PathBuf};
 use std::sync::{Arc, Mutex};
 
-use foxglove::messages::{CompressedImage, JointStates, PoseInFrame, RawImage};
+use foxglove::messages::{CompressedImage, JointStates, PoseInFrame};
 use mcap::records::{op, Record};
 use prost::Message as _;
 use serde::{Deserialize, Serialize};
@@ -17,6 +18,58 @@ use crate::DataError;
 const CHUNK_CACHE: usize = 16;
 /// Largest chunk accepted (writers flush at 64 KiB plus one message).
 const MAX_CHUNK_BYTES: u64 = 1 << 30;
+
+/// Bytes of a message record's header before its payload.
+const MESSAGE_HEADER_BYTES: usize = 2 + 4 + 8 + 8;
+
+fn varint(buf: &[u8]) -> Option<(u64, usize)> {
+    let mut value = 0u64;
+    for (i, &b) in buf.iter().enumerate().take(10) {
+        value |= u64::from(b & 0x7f) << (7 * i);
+        if b & 0x80 == 0 {
+            return Some((value, i + 1));
+        }
+    }
+    None
+}
+
+/// Width, height and pixel bytes of a serialized `foxglove.RawImage`, read in place: the hot
+/// path of training reads, where decoding with prost would copy every image twice.
+fn raw_image_fields(buf: &[u8]) -> Option<(u32, u32, &[u8])> {
+    const WIDTH: u64 = 2;
+    const HEIGHT: u64 = 3;
+    const DATA: u64 = 6;
+    let (mut i, mut width, mut height, mut data) = (0usize, 0u32, 0u32, None);
+    while i < buf.len() {
+        let (key, n) = varint(&buf[i..])?;
+        i += n;
+        match key & 7 {
+            0 => i += varint(&buf[i..])?.1,
+            1 => i = i.checked_add(8)?,
+            2 => {
+                let (len, n) = varint(&buf[i..])?;
+                let start = i + n;
+                let end = start.checked_add(usize::try_from(len).ok()?)?;
+                let bytes = buf.get(start..end)?;
+                if key >> 3 == DATA {
+                    data = Some(bytes);
+                }
+                i = end;
+            }
+            5 => {
+                let v = u32::from_le_bytes(buf.get(i..i + 4)?.try_into().ok()?);
+                match key >> 3 {
+                    WIDTH => width = v,
+                    HEIGHT => height = v,
+                    _ => {}
+                }
+                i += 4;
+            }
+            _ => return None,
+        }
+    }
+    Some((width, height, data?))
+}
 
 /// What a demo file says about itself (the `clfd.demo` metadata record).
 #[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
@@ -319,8 +372,19 @@ impl DemoFile {
         Ok(data)
     }
 
-    /// The raw payload of the message of `topic` at `step`.
+    /// The raw payload of the message of `topic` at `step`, copied out.
     fn message(&self, topic: &str, step: usize) -> Result<Vec<u8>, DataError> {
+        let (chunk, range) = self.message_in_chunk(topic, step)?;
+        Ok(chunk[range].to_vec())
+    }
+
+    /// The decompressed chunk holding the message of `topic` at `step`, and where its payload
+    /// lies in it (read in place: no copy).
+    fn message_in_chunk(
+        &self,
+        topic: &str,
+        step: usize,
+    ) -> Result<(Arc<Vec<u8>>, Range<usize>), DataError> {
         let list = self
             .locations
             .get(topic)
@@ -352,17 +416,13 @@ impl DemoFile {
             return Err(bad());
         }
         let len = u64::from_le_bytes(chunk[at + 1..at + 9].try_into().map_err(|_| bad())?) as usize;
-        let body = chunk
-            .get(at + 9..(at + 9).checked_add(len).ok_or_else(bad)?)
-            .ok_or_else(bad)?;
-        match mcap::parse_record(op::MESSAGE, body) {
-            Ok(Record::Message { data, .. }) => Ok(data.into_owned()),
-            Ok(_) => Err(bad()),
-            Err(e) => Err(DataError::corrupt(
-                &self.path,
-                format!("{topic} step {step}: {e}"),
-            )),
+        // A message record body is channel id (2), sequence (4), log and publish time (8 + 8),
+        // then the payload.
+        let end = (at + 9).checked_add(len).ok_or_else(bad)?;
+        if len < MESSAGE_HEADER_BYTES || end > chunk.len() {
+            return Err(bad());
         }
+        Ok((chunk, at + 9 + MESSAGE_HEADER_BYTES..end))
     }
 
     /// Decodes the image of `camera` at `step` into `out` (`height x width x 3` bytes).
@@ -379,27 +439,23 @@ impl DemoFile {
                 out.len()
             )));
         }
-        let payload = self.message(&Topics::camera(camera), step)?;
+        let (chunk, range) = self.message_in_chunk(&Topics::camera(camera), step)?;
+        let payload = &chunk[range];
         let corrupt =
             |e: String| DataError::corrupt(&self.path, format!("{camera} step {step}: {e}"));
         match self.metadata.image_encoding {
             ImageEncoding::Raw => {
-                let image =
-                    RawImage::decode(payload.as_slice()).map_err(|e| corrupt(e.to_string()))?;
-                if image.width as usize != w
-                    || image.height as usize != h
-                    || image.data.len() != w * h * 3
-                {
+                let (width, height, data) = raw_image_fields(payload)
+                    .ok_or_else(|| corrupt("not a foxglove.RawImage".into()))?;
+                if width as usize != w || height as usize != h || data.len() != w * h * 3 {
                     return Err(corrupt(format!(
-                        "image is {}x{}, expected {w}x{h}",
-                        image.width, image.height
+                        "image is {width}x{height}, expected {w}x{h}"
                     )));
                 }
-                out.copy_from_slice(&image.data);
+                out.copy_from_slice(data);
             }
             ImageEncoding::Png => {
-                let image = CompressedImage::decode(payload.as_slice())
-                    .map_err(|e| corrupt(e.to_string()))?;
+                let image = CompressedImage::decode(payload).map_err(|e| corrupt(e.to_string()))?;
                 let decoder = png::Decoder::new(std::io::Cursor::new(image.data.as_ref()));
                 let mut reader = decoder.read_info().map_err(|e| corrupt(e.to_string()))?;
                 let info = reader.info();
@@ -498,5 +554,33 @@ impl DemoFile {
             self.states()?;
         }
         Ok(())
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use foxglove::messages::RawImage;
+    use prost::Message as _;
+
+    use super::raw_image_fields;
+
+    #[test]
+    fn reading_raw_image_fields_in_place_agrees_with_prost() {
+        let image = RawImage {
+            timestamp: Some(foxglove::messages::Timestamp::new(3, 500)),
+            frame_id: "front".into(),
+            width: 4,
+            height: 2,
+            encoding: "rgb8".into(),
+            step: 12,
+            data: (0..24u8).collect::<Vec<_>>().into(),
+        };
+        let bytes = image.encode_to_vec();
+        let (w, h, data) = raw_image_fields(&bytes).unwrap();
+        assert_eq!((w, h, data), (4, 2, &image.data[..]));
+        assert!(
+            raw_image_fields(&bytes[..bytes.len() - 1]).is_none(),
+            "a cut message must fail"
+        );
     }
 }
