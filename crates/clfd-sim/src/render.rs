@@ -908,48 +908,32 @@ impl Renderer {
                 pass.draw_indexed(0..self.index_count, 0, 0..1);
             }
         }
-        encoder.copy_texture_to_buffer(
-            wgpu::TexelCopyTextureInfo {
-                texture: &target.colour,
-                mip_level: 0,
-                origin: wgpu::Origin3d::ZERO,
-                aspect: wgpu::TextureAspect::All,
-            },
-            wgpu::TexelCopyBufferInfo {
-                buffer: &target.readback,
-                layout: wgpu::TexelCopyBufferLayout {
-                    offset: 0,
-                    bytes_per_row: Some(target.padded_row),
-                    rows_per_image: None,
-                },
-            },
-            wgpu::Extent3d {
-                width,
-                height: height * views,
-                depth_or_array_layers: 1,
-            },
-        );
+        let size = wgpu::Extent3d {
+            width,
+            height: height * views,
+            depth_or_array_layers: 1,
+        };
+        let mut copies = vec![(&target.colour, &target.readback)];
         if self.with_depth {
+            copies.push((&target.distance, &target.distance_readback));
+        }
+        for (texture, buffer) in copies {
             encoder.copy_texture_to_buffer(
                 wgpu::TexelCopyTextureInfo {
-                    texture: &target.distance,
+                    texture,
                     mip_level: 0,
                     origin: wgpu::Origin3d::ZERO,
                     aspect: wgpu::TextureAspect::All,
                 },
                 wgpu::TexelCopyBufferInfo {
-                    buffer: &target.distance_readback,
+                    buffer,
                     layout: wgpu::TexelCopyBufferLayout {
                         offset: 0,
                         bytes_per_row: Some(target.padded_row),
                         rows_per_image: None,
                     },
                 },
-                wgpu::Extent3d {
-                    width,
-                    height: height * views,
-                    depth_or_array_layers: 1,
-                },
+                size,
             );
         }
         self.queue.submit([encoder.finish()]);
