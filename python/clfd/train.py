@@ -1,0 +1,609 @@
+"""One trainer for CLfD, TCN and CMC: ``clfd train`` or ``python -m clfd.train``.
+
+Read it top to bottom: the config, the run directory, then :func:`train`, which builds the
+encoder, its loss and the optimiser, resumes from ``last.pt`` when there is one, and loops over
+epochs. Every ``eval_every`` epochs it computes the validation alignment error (Rust kernels),
+writes ``last.pt`` and, when the error is the lowest so far, ``best.pt`` (the paper reports the
+lowest value), and appends a row to ``metrics.jsonl``.
+
+A run directory holds::
+
+    config.json     the resolved config (a rerun with other settings is refused)
+    metrics.jsonl   epoch, loss, val alignment error, images/s, wall time
+    last.pt         everything needed to resume: a killed run continues where it stopped
+    best.pt         the checkpoint with the lowest validation alignment error
+
+Runs under ``torchrun --nproc-per-node N`` (DistributedDataParallel: NCCL on GPUs, gloo on
+CPUs); the global batch is ``N * batch_size`` and training matches one process with it.
+"""
+
+from __future__ import annotations
+
+import argparse
+import dataclasses
+import json
+import math
+import os
+import pathlib
+import sys
+import time
+import tomllib
+from collections.abc import Sequence
+from dataclasses import dataclass, field
+from typing import Any
+
+import numpy as np
+import torch
+import torch.distributed as dist
+from torch import nn
+
+import clfd
+from clfd import metrics
+from clfd.data import DemoStore
+from clfd.datasets import EpochPlan, FrameIndex, Preprocess, ViewPairs, batches, identity_collate
+from clfd.encoders import ENCODERS, ProjectionHead, build_encoder
+from clfd.losses import CMCLoss, nt_xent, triplet_loss
+
+__all__ = ["METHODS", "TrainConfig", "embed_frames", "load_checkpoint", "load_config", "train"]
+
+METHODS = ("clfd", "tcn", "cmc")
+
+
+@dataclass
+class TrainConfig:
+    """Every setting of a training run; each is also a command-line flag (``--batch-size``)."""
+
+    method: str = "clfd"  # clfd | tcn | cmc
+    encoder: str = "resnet18"  # resnet18 | tcn
+    data: str = ""  # demo store directory
+    out: str = ""  # run directory (default runs/<method>-<encoder>-s<seed>)
+    cameras: list[str] = field(default_factory=list)  # training cameras; empty = all
+    eval_cameras: list[str] = field(default_factory=list)  # empty = the training cameras
+    image_size: int = 0  # encoder input side; 0 = the store's resolution
+    embedding_dim: int = 32
+    batch_size: int = 32  # per process
+    epochs: int = 100
+    lr: float = 3e-4
+    seed: int = 0
+    weights: str = ""  # local torchvision backbone weights (ImageNet); empty = random init
+    normalization: str = "imagenet"  # imagenet | centered | unit
+    augment: bool = False
+    frame_stride: int = 1  # train on every n-th step per epoch (offset drawn per epoch)
+    temperature: float = 0.5  # CLfD NT-Xent
+    projection_dim: int = 64  # CLfD projection head output
+    margin: float = 0.2  # TCN triplet margin
+    triplet_normalize: bool = True  # TCN: L2-normalise before the triplet loss
+    negative: str = "random"  # TCN negatives: random (CLfD paper) | window (multi-view TCN)
+    negative_window: int = 10
+    cmc_negatives: int = 1024
+    cmc_temperature: float = 0.07
+    cmc_momentum: float = 0.5
+    eval_every: int = 1  # epochs between validation, checkpoints and log rows
+    precision: str = "auto"  # auto | fp32 | bf16 (auto: bf16 on GPUs and AMX/AVX512-BF16 CPUs)
+    device: str = "auto"  # auto | cpu | cuda
+    workers: int = 0  # DataLoader worker processes
+    progress: bool = True
+
+    def validate(self) -> None:
+        choices = {
+            "method": METHODS,
+            "encoder": ENCODERS,
+            "precision": ("auto", "fp32", "bf16"),
+            "negative": ("random", "window"),
+            "device": ("auto", "cpu", "cuda"),
+        }
+        for name, allowed in choices.items():
+            if getattr(self, name) not in allowed:
+                raise ValueError(
+                    f"{name} must be one of {', '.join(allowed)}, got {getattr(self, name)!r}"
+                )
+        if not self.data:
+            raise ValueError("no data set: pass --data DIR (a directory clfd gen-demos wrote)")
+        for name in ("batch_size", "epochs", "eval_every", "embedding_dim", "frame_stride"):
+            if getattr(self, name) < 1:
+                raise ValueError(f"{name} must be at least 1, got {getattr(self, name)}")
+        if not (self.lr > 0 and math.isfinite(self.lr)):
+            raise ValueError(f"lr must be a positive number, got {self.lr}")
+
+    def run_dir(self) -> pathlib.Path:
+        return pathlib.Path(self.out or f"runs/{self.method}-{self.encoder}-s{self.seed}")
+
+
+# Settings that may change when a run is resumed (the rest must match the run's config.json).
+RESUMABLE_CHANGES = {"epochs", "progress", "workers", "out", "device"}
+
+
+def load_config(path: str | os.PathLike[str] | None, overrides: dict[str, Any]) -> TrainConfig:
+    """A config from a TOML, JSON or YAML file (flat keys as in :class:`TrainConfig`), then
+    ``overrides`` on top. Unknown keys are errors, so typos do not pass silently."""
+    values: dict[str, Any] = {}
+    if path:
+        text = pathlib.Path(path).read_bytes()
+        suffix = pathlib.Path(path).suffix.lower()
+        if suffix == ".toml":
+            values = tomllib.loads(text.decode())
+        elif suffix == ".json":
+            values = json.loads(text)
+        elif suffix in (".yaml", ".yml"):
+            import yaml  # optional: pip install pyyaml
+
+            values = yaml.safe_load(text) or {}
+        else:
+            raise ValueError(f"config {path}: use a .toml, .json or .yaml file")
+    values.update({k: v for k, v in overrides.items() if v is not None})
+    known = {f.name for f in dataclasses.fields(TrainConfig)}
+    unknown = sorted(set(values) - known)
+    if unknown:
+        raise ValueError(f"unknown config keys: {', '.join(unknown)}")
+    config = TrainConfig(**values)
+    config.validate()
+    return config
+
+
+def add_config_arguments(parser: argparse.ArgumentParser) -> None:
+    """One flag per :class:`TrainConfig` field; an unset flag leaves the file's value."""
+    parser.add_argument("--config", default=None, help="TOML/JSON/YAML file of settings")
+    for f in dataclasses.fields(TrainConfig):
+        flag = "--" + f.name.replace("_", "-")
+        default = f.default if f.default is not dataclasses.MISSING else "[]"
+        if f.type == "bool":
+            parser.add_argument(flag, action=argparse.BooleanOptionalAction, default=None)
+        elif f.type == "list[str]":
+            parser.add_argument(
+                flag, default=None, type=lambda s: [c for c in s.split(",") if c],
+                help=f"comma-separated (default: {default or 'all'})",
+            )  # fmt: skip
+        else:
+            kind = {"int": int, "float": float}.get(str(f.type), str)
+            parser.add_argument(flag, type=kind, default=None, help=f"(default: {default})")
+
+
+def overrides_from(args: argparse.Namespace) -> dict[str, Any]:
+    return {f.name: getattr(args, f.name, None) for f in dataclasses.fields(TrainConfig)}
+
+
+# ----------------------------------------------------------------------------------------------
+# Devices, precision, processes
+
+
+def _cpu_has_fast_bf16() -> bool:
+    try:
+        flags = pathlib.Path("/proc/cpuinfo").read_text()
+    except OSError:
+        return False
+    return "amx_bf16" in flags or "avx512_bf16" in flags
+
+
+def resolve_device(config: TrainConfig) -> torch.device:
+    if config.device == "cuda" or (config.device == "auto" and torch.cuda.is_available()):
+        if not torch.cuda.is_available():
+            raise ValueError("device cuda was asked for, but torch sees no CUDA GPU")
+        local_rank = int(os.environ.get("LOCAL_RANK", "0"))
+        return torch.device("cuda", local_rank)
+    return torch.device("cpu")
+
+
+def resolve_bf16(config: TrainConfig, device: torch.device) -> bool:
+    """bf16 autocast pays only with hardware support: on a CPU without AMX or AVX512-BF16
+    (our Zen 1 machines) it makes ResNet18 ~8x slower, so ``auto`` leaves it off there."""
+    if config.precision == "auto":
+        if device.type == "cuda":
+            return torch.cuda.is_bf16_supported()
+        return _cpu_has_fast_bf16()
+    return config.precision == "bf16"
+
+
+def _init_distributed(device: torch.device) -> tuple[int, int]:
+    world = int(os.environ.get("WORLD_SIZE", "1"))
+    if world > 1 and not dist.is_initialized():
+        if device.type == "cuda":
+            torch.cuda.set_device(device)
+        dist.init_process_group("nccl" if device.type == "cuda" else "gloo")
+    return (dist.get_rank(), world) if world > 1 else (0, 1)
+
+
+# ----------------------------------------------------------------------------------------------
+# Checkpoints
+
+
+def _save_atomically(state: dict[str, Any], path: pathlib.Path) -> None:
+    """Write to a temporary file, fsync, then rename: a kill never leaves a half checkpoint."""
+    tmp = path.with_name(path.name + ".partial")
+    with open(tmp, "wb") as f:
+        torch.save(state, f)
+        f.flush()
+        os.fsync(f.fileno())
+    os.replace(tmp, path)
+
+
+def _read_checkpoint(path: str | os.PathLike[str]) -> dict[str, Any]:
+    try:
+        state = torch.load(path, map_location="cpu", weights_only=False)
+    except FileNotFoundError:
+        raise
+    except Exception as e:  # torch raises several types for truncated or foreign files
+        raise clfd.DataError(f"checkpoint {os.fspath(path)} is unreadable ({e})") from None
+    if not isinstance(state, dict) or "encoder" not in state or "config" not in state:
+        raise clfd.DataError(f"checkpoint {os.fspath(path)} is not a clfd training checkpoint")
+    return state
+
+
+def load_checkpoint(
+    path: str | os.PathLike[str], device: str | torch.device = "cpu"
+) -> tuple[nn.Module, TrainConfig]:
+    """The trained encoder (in eval mode) and the config it was trained with.
+
+    Raises:
+        FileNotFoundError: no such file.
+        DataError: the file is truncated, corrupt or not a clfd checkpoint.
+    """
+    state = _read_checkpoint(path)
+    config = TrainConfig(**state["config"])
+    encoder = build_encoder(config.encoder, embedding_dim=config.embedding_dim)
+    encoder.load_state_dict(state["encoder"])
+    return encoder.to(device).eval(), config
+
+
+# ----------------------------------------------------------------------------------------------
+# Embedding frames (validation, `clfd embed`, evaluation and RL use this)
+
+
+@torch.inference_mode()
+def embed_frames(
+    encoder: nn.Module,
+    store: DemoStore,
+    preprocess: Preprocess,
+    demos: Sequence[int],
+    cameras: Sequence[str],
+    *,
+    batch_size: int = 128,
+    bf16: bool = False,
+    progress: bool = False,
+) -> list[list[np.ndarray]]:
+    """``out[d][c]``: the ``L_d x D`` float32 embeddings of every step of ``demos[d]`` seen from
+    ``cameras[c]`` (positions in ``store.demos()``)."""
+    device = next(encoder.parameters()).device
+    all_demos = store.demos()
+    requests = [(d, s, c) for d in demos for c in cameras for s in range(all_demos[d]["steps"])]
+    out = np.empty((len(requests), 0), dtype=np.float32)
+    chunks = []
+    from tqdm import tqdm
+
+    for start in tqdm(
+        range(0, len(requests), batch_size), desc="embed", disable=not progress, leave=False
+    ):
+        part = requests[start : start + batch_size]
+        frames = store.read_batch([r[0] for r in part], [r[1] for r in part], [r[2] for r in part])
+        x = preprocess(frames).to(device)
+        with torch.autocast(device.type, dtype=torch.bfloat16, enabled=bf16):
+            chunks.append(encoder(x).float().cpu().numpy())
+    out = np.concatenate(chunks) if chunks else out
+    result: list[list[np.ndarray]] = []
+    offset = 0
+    for d in demos:
+        n = all_demos[d]["steps"]
+        views = []
+        for _ in cameras:
+            views.append(np.ascontiguousarray(out[offset : offset + n]))
+            offset += n
+        result.append(views)
+    return result
+
+
+def validation_error(
+    encoder: nn.Module,
+    store: DemoStore,
+    preprocess: Preprocess,
+    split: str,
+    cameras: Sequence[str],
+    *,
+    bf16: bool,
+) -> float:
+    """Alignment error (percent) over every ordered camera pair of every demo of ``split``."""
+    was_training = encoder.training
+    encoder.eval()
+    demos = FrameIndex(store, split).demos
+    embeddings = embed_frames(encoder, store, preprocess, demos, cameras, bf16=bf16)
+    encoder.train(was_training)
+    return float(metrics.alignment_error_set(embeddings))
+
+
+# ----------------------------------------------------------------------------------------------
+# Training
+
+
+@dataclass
+class TrainResult:
+    run_dir: pathlib.Path
+    best_alignment_error: float
+    best_epoch: int
+    epochs: int
+    history: list[dict[str, Any]]
+
+
+def _check_resumable(run_dir: pathlib.Path, config: TrainConfig) -> None:
+    saved_path = run_dir / "config.json"
+    if not saved_path.exists():
+        return
+    saved = json.loads(saved_path.read_text())
+    mine = dataclasses.asdict(config)
+    changed = {
+        k: (saved.get(k), v)
+        for k, v in mine.items()
+        if k not in RESUMABLE_CHANGES and saved.get(k) != v
+    }
+    if changed:
+        detail = ", ".join(f"{k}: {a!r} -> {b!r}" for k, (a, b) in changed.items())
+        raise ValueError(
+            f"{run_dir} holds a run with other settings ({detail}); use another --out "
+            "or delete the directory"
+        )
+
+
+def train(config: TrainConfig) -> TrainResult:
+    """Trains (or resumes) one run; returns its best validation alignment error."""
+    config.validate()
+    device = resolve_device(config)
+    rank, world = _init_distributed(device)
+    bf16 = resolve_bf16(config, device)
+    run_dir = config.run_dir()
+    store = DemoStore(config.data)
+    cameras = list(config.cameras or store.cameras)
+    eval_cameras = list(config.eval_cameras or cameras)
+    missing = sorted(set(cameras + eval_cameras) - set(store.cameras))
+    if missing:
+        raise ValueError(
+            f"{config.data} has no camera {', '.join(missing)} (it has {', '.join(store.cameras)})"
+        )
+    if rank == 0:
+        run_dir.mkdir(parents=True, exist_ok=True)
+        _check_resumable(run_dir, config)
+        (run_dir / "config.json").write_text(json.dumps(dataclasses.asdict(config), indent=2))
+
+    frames = FrameIndex(store, "train")
+    preprocess = Preprocess(
+        config.image_size or store.width, config.normalization, augment=config.augment
+    )
+    eval_preprocess = Preprocess(config.image_size or store.width, config.normalization)
+
+    torch.manual_seed(config.seed)
+    encoder = build_encoder(
+        config.encoder, embedding_dim=config.embedding_dim, weights=config.weights or None
+    )
+    head = ProjectionHead(config.embedding_dim, config.projection_dim)
+    cmc = CMCLoss(
+        len(cameras),
+        len(frames),
+        config.embedding_dim,
+        negatives=config.cmc_negatives,
+        temperature=config.cmc_temperature,
+        momentum=config.cmc_momentum,
+        seed=config.seed,
+    )
+    trainable = Trainable(encoder, head if config.method == "clfd" else None)
+    channels_last = bf16 or device.type == "cuda"
+    trainable.to(device)
+    if channels_last:
+        trainable.to(memory_format=torch.channels_last)  # type: ignore[call-overload]
+    optimizer = torch.optim.Adam(trainable.parameters(), lr=config.lr)
+
+    start_epoch, best_error, best_epoch, history = 0, math.inf, -1, []
+    last_path, best_path = run_dir / "last.pt", run_dir / "best.pt"
+    if last_path.exists():
+        state = _read_checkpoint(last_path)
+        encoder.load_state_dict(state["encoder"])
+        if trainable.head is not None:
+            trainable.head.load_state_dict(state["head"])
+        optimizer.load_state_dict(state["optimizer"])
+        cmc.load_state_dict(state["cmc"])
+        cmc.sampler.set_state(state["cmc_sampler"])
+        torch.set_rng_state(state["torch_rng"])
+        start_epoch, best_error, best_epoch = state["epoch"], state["best"], state["best_epoch"]
+        history = _read_history(run_dir, upto_epoch=start_epoch)
+    cmc.to(device)
+
+    model: nn.Module = trainable
+    if world > 1:
+        model = nn.parallel.DistributedDataParallel(
+            trainable, device_ids=[device.index] if device.type == "cuda" else None
+        )
+
+    def log(row: dict[str, Any]) -> None:
+        history.append(row)
+        if rank == 0:
+            with open(run_dir / "metrics.jsonl", "a") as f:
+                f.write(json.dumps(row) + "\n")
+        if config.progress and rank == 0:
+            ae = row.get("val_alignment_error")
+            print(
+                f"[{config.method}/{config.encoder} s{config.seed}] epoch {row['epoch']}: "
+                f"loss {row.get('loss', float('nan')):.4f}, val AE "
+                f"{ae if ae is None else f'{ae:.2f} %'}, {row.get('images_per_s', 0):.0f} img/s",
+                file=sys.stderr,
+            )
+
+    def checkpoint(epoch: int) -> None:
+        if rank != 0:
+            return
+        state = {
+            "clfd_version": clfd.__version__,
+            "config": dataclasses.asdict(config),
+            "epoch": epoch,
+            "encoder": encoder.state_dict(),
+            "head": trainable.head.state_dict() if trainable.head is not None else None,
+            "optimizer": optimizer.state_dict(),
+            "cmc": cmc.state_dict(),
+            "cmc_sampler": cmc.sampler.get_state(),
+            "torch_rng": torch.get_rng_state(),
+            "best": best_error,
+            "best_epoch": best_epoch,
+            "cameras": cameras,
+        }
+        _save_atomically(state, last_path)
+        if best_epoch == epoch:
+            _save_atomically(state, best_path)
+
+    started = time.perf_counter() - (history[-1]["wall_s"] if history else 0.0)
+    if start_epoch == 0 and rank == 0:
+        # The untrained encoder's error: the baseline every run improves on.
+        error = validation_error(encoder, store, eval_preprocess, "val", eval_cameras, bf16=bf16)
+        best_error, best_epoch = error, 0
+        checkpoint(0)
+        log({"epoch": 0, "val_alignment_error": error, "wall_s": time.perf_counter() - started})
+    if world > 1:
+        dist.barrier()
+
+    from tqdm import tqdm
+
+    views_per_sample = 3 if config.method == "tcn" else 2
+    for epoch in range(start_epoch + 1, config.epochs + 1):
+        plan = EpochPlan.draw(
+            frames,
+            cameras,
+            seed=config.seed,
+            epoch=epoch,
+            frame_stride=config.frame_stride,
+            negative=config.negative,  # type: ignore[arg-type]
+            negative_window=config.negative_window,
+        ).shard(rank, world, config.batch_size)
+        dataset = ViewPairs(
+            store, plan, preprocess, with_negative=config.method == "tcn", seed=config.seed + epoch
+        )
+        batch_list = batches(dataset, config.batch_size)
+        if not batch_list:
+            raise ValueError(
+                f"the training split has {len(plan)} samples per epoch, fewer than one batch "
+                f"of {config.batch_size} (x{world} processes): lower --batch-size"
+            )
+        loader = torch.utils.data.DataLoader(
+            dataset,
+            batch_sampler=batch_list,
+            collate_fn=identity_collate,
+            num_workers=config.workers,
+            persistent_workers=False,
+        )
+        model.train()
+        losses, images, epoch_start = [], 0, time.perf_counter()
+        bar = tqdm(
+            loader,
+            desc=f"{config.method}/{config.encoder} epoch {epoch}/{config.epochs}",
+            disable=not config.progress or rank != 0,
+            leave=False,
+        )
+        for batch in bar:
+            views = ["anchor", "positive"] + (["negative"] if config.method == "tcn" else [])
+            x = torch.cat([batch[v] for v in views]).to(device, non_blocking=True)
+            if channels_last:
+                x = x.contiguous(memory_format=torch.channels_last)
+            n = batch["anchor"].shape[0]
+            with torch.autocast(device.type, dtype=torch.bfloat16, enabled=bf16):
+                h, z = model(x)
+            loss = _loss(config, cmc, h.float(), None if z is None else z.float(), n, batch)
+            if not torch.isfinite(loss):
+                raise FloatingPointError(
+                    f"loss became {loss.item()} at epoch {epoch}; last good checkpoint: "
+                    f"{last_path} (try a lower --lr)"
+                )
+            optimizer.zero_grad(set_to_none=True)
+            loss.backward()
+            optimizer.step()
+            losses.append(loss.item())
+            images += n * views_per_sample * world
+            rate = images / (time.perf_counter() - epoch_start)
+            bar.set_postfix(loss=f"{losses[-1]:.4f}", img_s=f"{rate:.0f}")
+        epoch_seconds = time.perf_counter() - epoch_start
+        if epoch % config.eval_every == 0 or epoch == config.epochs:
+            row: dict[str, Any] = {
+                "epoch": epoch,
+                "loss": float(np.mean(losses)),
+                "images_per_s": images / epoch_seconds,
+            }
+            if rank == 0:
+                error = validation_error(
+                    encoder, store, eval_preprocess, "val", eval_cameras, bf16=bf16
+                )
+                row["val_alignment_error"] = error
+                if error < best_error:
+                    best_error, best_epoch = error, epoch
+                row["wall_s"] = time.perf_counter() - started
+                checkpoint(epoch)
+                log(row)
+            if world > 1:
+                dist.barrier()
+    return TrainResult(run_dir, best_error, best_epoch, config.epochs, history)
+
+
+class Trainable(nn.Module):
+    """What the optimiser trains: the encoder and, for CLfD, its projection head. One forward
+    returns ``(h, z)`` so that DistributedDataParallel sees every parameter used."""
+
+    def __init__(self, encoder: nn.Module, head: nn.Module | None) -> None:
+        super().__init__()
+        self.encoder = encoder
+        self.head = head
+
+    def forward(self, images: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor | None]:
+        h = self.encoder(images)
+        return h, (self.head(h) if self.head is not None else None)
+
+
+def _loss(
+    config: TrainConfig,
+    cmc: CMCLoss,
+    h: torch.Tensor,
+    z: torch.Tensor | None,
+    n: int,
+    batch: dict[str, torch.Tensor],
+) -> torch.Tensor:
+    """The method's loss on one batch; rows ``[0, n)`` are anchors, ``[n, 2n)`` positives and,
+    for TCN, ``[2n, 3n)`` negatives."""
+    h_anchor, h_positive = h[:n], h[n : 2 * n]
+    if config.method == "clfd":
+        assert z is not None
+        return nt_xent(z[:n], z[n : 2 * n], config.temperature)
+    if config.method == "tcn":
+        return triplet_loss(
+            h_anchor,
+            h_positive,
+            h[2 * n :],
+            margin=config.margin,
+            normalize=config.triplet_normalize,
+        )
+    return cmc(h_anchor, h_positive, batch["index"], batch["camera_a"], batch["camera_b"])
+
+
+def _read_history(run_dir: pathlib.Path, upto_epoch: int) -> list[dict[str, Any]]:
+    """The log rows up to the checkpointed epoch; rows a killed run wrote after it go."""
+    path = run_dir / "metrics.jsonl"
+    if not path.exists():
+        return []
+    rows = []
+    for line in path.read_text().splitlines():
+        try:
+            row = json.loads(line)
+        except json.JSONDecodeError:
+            continue  # a line cut by a kill
+        if row["epoch"] <= upto_epoch:
+            rows.append(row)
+    path.write_text("".join(json.dumps(r) + "\n" for r in rows))
+    return rows
+
+
+def main(argv: list[str] | None = None) -> int:
+    parser = argparse.ArgumentParser(prog="clfd train", description=__doc__.split("\n\n")[0])
+    add_config_arguments(parser)
+    args = parser.parse_args(argv)
+    config = load_config(args.config, overrides_from(args))
+    result = train(config)
+    if int(os.environ.get("RANK", "0")) == 0:
+        print(
+            f"{result.run_dir}: best val alignment error {result.best_alignment_error:.2f} % "
+            f"at epoch {result.best_epoch} (best.pt); last.pt after epoch {result.epochs}"
+        )
+    if dist.is_initialized():
+        dist.destroy_process_group()
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())
