@@ -14,3 +14,15 @@ def tiny_demos(tmp_path_factory: pytest.TempPathFactory) -> str:
     report = data.generate(out, splits=(1, 1, 1), progress=False, **TINY)
     assert report["written"] == TINY["demos"], report
     return str(out)
+
+
+SMALL = {"demos": 6, "resolution": 48, "cameras": ["front", "top", "overhead"], "jobs": 2}
+
+
+@pytest.fixture(scope="session")
+def small_demos(tmp_path_factory: pytest.TempPathFactory) -> str:
+    """Enough demos (4 train, 1 val, 1 test) for training to show what it learns."""
+    out = tmp_path_factory.mktemp("data") / "small"
+    report = data.generate(out, splits=(4, 1, 1), robot_urdf=None, progress=False, **SMALL)
+    assert report["written"] == SMALL["demos"], report
+    return str(out)

@@ -103,6 +103,20 @@ def gen_demos(args: argparse.Namespace) -> int:
     return 1 if report["given_up"] else 0
 
 
+def embed(args: argparse.Namespace) -> int:
+    """Writes the embeddings of every frame of every camera of a split (.npz)."""
+    from clfd.train import embed_split
+
+    out = args.out or f"{args.checkpoint.rsplit('.', 1)[0]}-{args.split}-embeddings.npz"
+    split = None if args.split == "all" else args.split
+    cameras = args.cameras.split(",") if args.cameras else None
+    path = embed_split(args.checkpoint, args.data, out, split=split, cameras=cameras)
+    with np.load(path) as f:
+        shape = f["embeddings"].shape
+    print(f"{path}: {shape[0]} steps x {shape[1]} cameras x {shape[2]}-d embeddings")
+    return 0
+
+
 def main(argv: list[str] | None = None) -> int:
     parser = argparse.ArgumentParser(prog="clfd", description=__doc__)
     commands = parser.add_subparsers(dest="command", required=True)
@@ -121,9 +135,25 @@ def main(argv: list[str] | None = None) -> int:
     gen.add_argument("--splits", default="100/25/25", help="train/val/test proportions")
     gen.add_argument("--config", default=None, help="scene config (TOML)")
     gen.add_argument("--check", action="store_true", help="verify the data set at --out")
+    from clfd import train
+
+    train_parser = commands.add_parser(
+        "train", help="train an encoder (CLfD, TCN or CMC); see python -m clfd.train -h"
+    )
+    train.add_config_arguments(train_parser)
+    emb = commands.add_parser("embed", help=embed.__doc__)
+    emb.add_argument("--checkpoint", required=True, help="best.pt or last.pt of a run")
+    emb.add_argument("--data", required=True, help="data set directory")
+    emb.add_argument("--split", default="test", help="train, val, test or all")
+    emb.add_argument("--cameras", default=None, help="comma-separated (default: all)")
+    emb.add_argument("--out", default=None, help="output .npz (default: beside the checkpoint)")
     args = parser.parse_args(argv)
     if args.command == "gen-demos":
         return gen_demos(args)
+    if args.command == "train":
+        return train.main(argv[1:] if argv else sys.argv[2:])
+    if args.command == "embed":
+        return embed(args)
     if args.command == "demo":
         demo(args.out)
     else:

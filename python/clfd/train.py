@@ -513,9 +513,13 @@ def train(config: TrainConfig) -> TrainResult:
             bar.set_postfix(loss=f"{losses[-1]:.4f}", img_s=f"{rate:.0f}")
         epoch_seconds = time.perf_counter() - epoch_start
         if epoch % config.eval_every == 0 or epoch == config.epochs:
+            mean_loss = torch.tensor(float(np.mean(losses)), dtype=torch.float64)
+            if world > 1:  # each rank's mean over its slices; ranks run equal batch counts
+                dist.all_reduce(mean_loss)
+                mean_loss /= world
             row: dict[str, Any] = {
                 "epoch": epoch,
-                "loss": float(np.mean(losses)),
+                "loss": float(mean_loss),
                 "images_per_s": images / epoch_seconds,
             }
             if rank == 0:
@@ -587,6 +591,46 @@ def _read_history(run_dir: pathlib.Path, upto_epoch: int) -> list[dict[str, Any]
             rows.append(row)
     path.write_text("".join(json.dumps(r) + "\n" for r in rows))
     return rows
+
+
+def embed_split(
+    checkpoint: str | os.PathLike[str],
+    data: str | os.PathLike[str],
+    out: str | os.PathLike[str],
+    *,
+    split: str | None = "test",
+    cameras: Sequence[str] | None = None,
+    batch_size: int = 128,
+    progress: bool = True,
+) -> pathlib.Path:
+    """Writes ``out`` (.npz): ``embeddings`` (frames x cameras x D, float32), ``demo`` and
+    ``step`` per frame, ``cameras``, ``split``: every step of every demo of ``split`` (``None``:
+    all demos) from every camera of the store, or of ``cameras``."""
+    encoder, config = load_checkpoint(checkpoint, resolve_device(TrainConfig(data="-")))
+    store = DemoStore(os.fspath(data))
+    cameras = list(cameras or store.cameras)
+    missing = sorted(set(cameras) - set(store.cameras))
+    if missing:
+        raise ValueError(f"{data} has no camera {', '.join(missing)} (it has {store.cameras})")
+    demos = FrameIndex(store, split).demos
+    preprocess = Preprocess(config.image_size or store.width, config.normalization)
+    per_demo = embed_frames(
+        encoder, store, preprocess, demos, cameras, batch_size=batch_size, progress=progress
+    )
+    infos = store.demos()
+    path = pathlib.Path(out)
+    path.parent.mkdir(parents=True, exist_ok=True)
+    tmp = path.with_name(path.name + ".partial.npz")
+    np.savez(
+        tmp,
+        embeddings=np.concatenate([np.stack(views, axis=1) for views in per_demo]),
+        demo=np.concatenate([np.full(infos[d]["steps"], infos[d]["index"]) for d in demos]),
+        step=np.concatenate([np.arange(infos[d]["steps"]) for d in demos]),
+        cameras=np.array(cameras),
+        split=np.array(split or "all"),
+    )
+    os.replace(tmp, path)
+    return path
 
 
 def main(argv: list[str] | None = None) -> int:

@@ -1,0 +1,320 @@
+"""Encoders, losses, data sets over the store, and the trainer (resume, DDP, embed)."""
+
+from __future__ import annotations
+
+import json
+import os
+import subprocess
+import sys
+import time
+
+import numpy as np
+import pytest
+import torch
+import torchvision
+from clfd import DataError, data
+from clfd.datasets import EpochPlan, FrameIndex, Preprocess, ViewPairs
+from clfd.encoders import ProjectionHead, build_encoder
+from clfd.losses import CMCLoss, nt_xent, triplet_loss
+from clfd.train import TrainConfig, load_checkpoint, load_config, train
+
+
+@pytest.mark.parametrize("name", ["resnet18", "tcn"])
+def test_encoders_give_32d_embeddings_and_gradients_reach_every_layer(name):
+    torch.manual_seed(0)
+    encoder = build_encoder(name)
+    h = encoder(torch.randn(4, 3, 64, 64))
+    assert h.shape == (4, 32)
+    h.pow(2).sum().backward()
+    no_grad = [n for n, p in encoder.named_parameters() if p.grad is None or not p.grad.any()]
+    assert not no_grad, no_grad[:5]
+    assert ProjectionHead()(h).shape == (4, 64)
+
+
+def test_encoder_loads_a_local_torchvision_weights_file(tmp_path):
+    torch.manual_seed(1)
+    reference = torchvision.models.resnet18(weights=None)
+    path = tmp_path / "resnet18.pth"
+    torch.save(reference.state_dict(), path)
+    encoder = build_encoder("resnet18", weights=path)
+    torch.testing.assert_close(encoder.net.conv1.weight, reference.conv1.weight)
+    assert encoder.net.fc.out_features == 32
+    torch.save({"something": torch.zeros(3)}, tmp_path / "other.pth")
+    with pytest.raises(ValueError, match="not a torchvision ResNet18"):
+        build_encoder("resnet18", weights=tmp_path / "other.pth")
+    with pytest.raises(FileNotFoundError, match="nope.pth"):
+        build_encoder("tcn", weights=tmp_path / "nope.pth")
+    with pytest.raises(ValueError, match="unknown encoder"):
+        build_encoder("vgg")
+
+
+def test_nt_xent_is_lowest_when_the_two_views_of_a_step_are_paired():
+    # The public implementation's bug compared each positive with itself, which makes the loss
+    # blind to the pairing. Ours must see it: correct pairs low, shuffled positives high.
+    g = torch.Generator().manual_seed(0)
+    view_a = torch.randn(32, 64, generator=g)
+    view_b = view_a + 0.3 * torch.randn(32, 64, generator=g)
+    paired = nt_xent(view_a, view_b)
+    shuffled = nt_xent(view_a, view_b[torch.randperm(32, generator=g)])
+    assert paired < shuffled - 1.0, (paired, shuffled)
+    # A gradient step pulls the two views of one step together and pushes other steps apart.
+    a, b = view_a.clone().requires_grad_(), view_b.clone().requires_grad_()
+    nt_xent(a, b).backward()
+    with torch.no_grad():
+        a2, b2 = a - 0.5 * a.grad, b - 0.5 * b.grad
+        cos = torch.nn.functional.cosine_similarity
+        assert (cos(a2, b2) > cos(view_a, view_b)).float().mean() > 0.9
+        assert cos(a2, b2.roll(1, 0)).mean() < cos(view_a, view_b.roll(1, 0)).mean()
+
+
+def test_nt_xent_and_triplet_and_cmc_refuse_or_score_as_specified():
+    with pytest.raises(ValueError, match="N x D"):
+        nt_xent(torch.zeros(4, 8), torch.zeros(3, 8))
+    a = torch.tensor([[1.0, 0.0]])
+    assert triplet_loss(a, a, -a).item() == 0.0  # negative 4 away, margin 0.2
+    assert triplet_loss(a, -a, a).item() == pytest.approx(4.2)
+    assert triplet_loss(a * 3, a * 3, a * 3, normalize=False, margin=2.0).item() == 2.0
+
+    cmc = CMCLoss(num_cameras=2, num_steps=50, embedding_dim=8, negatives=16, seed=0)
+    features = torch.nn.functional.normalize(torch.randn(10, 8), dim=1)
+    index = torch.arange(10)
+    cams_a, cams_b = torch.zeros(10, dtype=torch.long), torch.ones(10, dtype=torch.long)
+    old = cmc.banks[0, :10].clone()
+    h = features.clone().requires_grad_()
+    loss = cmc(h, features, index, cams_a, cams_b)
+    loss.backward()
+    assert torch.isfinite(loss) and h.grad is not None and h.grad.abs().sum() > 0
+    expected = torch.nn.functional.normalize(0.5 * old + 0.5 * features, dim=1)
+    torch.testing.assert_close(cmc.banks[0, :10], expected)
+    assert cmc.negatives == 16
+    # Once the banks hold the features, matching steps score far better than mismatched ones.
+    for _ in range(20):
+        cmc(features, features, index, cams_a, cams_b)
+    matched = cmc(features, features, index, cams_a, cams_b)
+    mismatched = cmc(features, features, index.roll(1), cams_a, cams_b)
+    assert matched < mismatched
+
+
+def test_epoch_plan_pairs_different_cameras_and_is_a_function_of_seed_and_epoch(tiny_demos):
+    store = data.DemoStore(tiny_demos)
+    frames = FrameIndex(store, "train")
+    assert len(frames) == store.demos()[0]["steps"]
+    cams = store.cameras
+    plan = EpochPlan.draw(frames, cams, seed=3, epoch=1)
+    again = EpochPlan.draw(frames, cams, seed=3, epoch=1)
+    other = EpochPlan.draw(frames, cams, seed=3, epoch=2)
+    np.testing.assert_array_equal(plan.index, again.index)
+    np.testing.assert_array_equal(plan.negative_step, again.negative_step)
+    assert not np.array_equal(plan.index, other.index)
+    assert sorted(plan.index) == list(range(len(frames)))
+    assert (plan.anchor != plan.positive).all()
+    assert (plan.negative_step != plan.step).all()
+    window = EpochPlan.draw(frames, cams, seed=3, epoch=1, negative="window", negative_window=20)
+    assert (np.abs(window.negative_step - window.step) >= 20).all()
+    strided = EpochPlan.draw(frames, cams, seed=3, epoch=1, frame_stride=4)
+    assert abs(len(strided) - len(frames) / 4) <= 1
+    # DDP shards: rank r's b-th batch is the r-th slice of global batch b.
+    shards = [plan.shard(r, 2, 8) for r in range(2)]
+    assert len(shards[0]) == len(shards[1]) == len(plan) // 16 * 8
+    np.testing.assert_array_equal(
+        np.stack([s.index[:8] for s in shards]).reshape(-1), plan.index[:16]
+    )
+
+
+def test_view_pairs_read_the_planned_frames_from_two_cameras(tiny_demos):
+    store = data.DemoStore(tiny_demos)
+    plan = EpochPlan.draw(FrameIndex(store, "train"), store.cameras, seed=0, epoch=1)
+    pairs = ViewPairs(store, plan, Preprocess(32, "unit"), with_negative=True)
+    batch = pairs.__getitems__([0, 1, 2])
+    assert batch["anchor"].shape == batch["positive"].shape == batch["negative"].shape
+    assert batch["anchor"].shape == (3, 3, 32, 32)
+    for row in range(3):
+        demo, step = int(plan.demo[row]), int(plan.step[row])
+        expected = store.read_frame(demo, step, store.cameras[plan.positive[row]])
+        got = (batch["positive"][row].permute(1, 2, 0) * 255).round().byte().numpy()
+        np.testing.assert_array_equal(got, expected)
+        assert int(batch["index"][row]) == plan.index[row]
+    assert not torch.equal(batch["anchor"], batch["positive"])
+    resized = ViewPairs(store, plan, Preprocess(64), with_negative=False).__getitems__([0])
+    assert resized["anchor"].shape == (1, 3, 64, 64) and "negative" not in resized
+    with pytest.raises(ValueError, match="at least 2 training cameras"):
+        EpochPlan.draw(FrameIndex(store, "train"), ["front"], seed=0, epoch=0)
+    with pytest.raises(ValueError, match="no demos in split"):
+        FrameIndex(store, "holdout")
+
+
+def _config(tiny_demos, out, **changes) -> TrainConfig:
+    settings = dict(
+        data=tiny_demos,
+        out=str(out),
+        cameras=["front", "top"],
+        batch_size=16,
+        epochs=3,
+        lr=1e-3,
+        frame_stride=2,
+        progress=False,
+    )
+    settings.update(changes)
+    return TrainConfig(**settings)
+
+
+def test_training_lowers_validation_alignment_error_well_below_the_untrained_encoder(
+    small_demos, tmp_path
+):
+    # 5 short epochs: measured 35 % -> 14 % here (8 epochs: 11 %).
+    config = _config(small_demos, tmp_path / "run", epochs=5, lr=1e-4, frame_stride=3)
+    config.cameras = ["front", "top", "overhead"]
+    result = train(config)
+    rows = [json.loads(line) for line in (tmp_path / "run/metrics.jsonl").read_text().splitlines()]
+    untrained = rows[0]["val_alignment_error"]
+    assert [r["epoch"] for r in rows] == [0, 1, 2, 3, 4, 5]
+    assert result.best_alignment_error < 0.6 * untrained, rows
+    assert all(r["images_per_s"] > 0 and r["loss"] > 0 for r in rows[1:])
+    encoder, config = load_checkpoint(tmp_path / "run/best.pt")
+    assert config.method == "clfd" and not encoder.training
+
+
+@pytest.mark.parametrize("method", ["tcn", "cmc"])
+def test_baselines_train_and_resume_exactly(tiny_demos, tmp_path, method):
+    straight = train(_config(tiny_demos, tmp_path / "straight", method=method, epochs=2))
+    train(_config(tiny_demos, tmp_path / "resumed", method=method, epochs=1))
+    resumed = train(_config(tiny_demos, tmp_path / "resumed", method=method, epochs=2))
+    a = torch.load(tmp_path / "straight/last.pt", weights_only=False)
+    b = torch.load(tmp_path / "resumed/last.pt", weights_only=False)
+    for key, value in a["encoder"].items():
+        torch.testing.assert_close(b["encoder"][key], value, rtol=0, atol=0, msg=key)
+    torch.testing.assert_close(a["cmc"]["banks"], b["cmc"]["banks"], rtol=0, atol=0)
+    assert straight.history[-1]["val_alignment_error"] == resumed.history[-1]["val_alignment_error"]
+    assert [r["epoch"] for r in resumed.history] == [0, 1, 2]
+
+
+def test_a_killed_run_keeps_its_checkpoint_and_resumes(tiny_demos, tmp_path):
+    out = tmp_path / "killed"
+    cmd = [sys.executable, "-m", "clfd.train", "--data", tiny_demos, "--out", str(out)]
+    cmd += ["--cameras", "front,top", "--batch-size", "16", "--epochs", "50", "--no-progress"]
+    proc = subprocess.Popen(cmd, stdout=subprocess.DEVNULL, stderr=subprocess.PIPE)
+    try:
+        for _ in range(600):
+            if (out / "metrics.jsonl").exists() and len(
+                (out / "metrics.jsonl").read_text().splitlines()
+            ) >= 2:
+                break
+            if proc.poll() is not None:
+                pytest.fail(proc.stderr.read().decode())
+            time.sleep(0.1)
+    finally:
+        proc.kill()
+        proc.wait()
+    state = torch.load(out / "last.pt", weights_only=False)
+    assert state["epoch"] >= 1
+    result = train(_config(tiny_demos, out, epochs=state["epoch"] + 1, frame_stride=1, lr=3e-4))
+    assert result.history[-1]["epoch"] == state["epoch"] + 1
+    assert not list(out.glob("*.partial"))
+
+
+def test_bad_runs_and_checkpoints_get_clear_errors(tiny_demos, tmp_path):
+    train(_config(tiny_demos, tmp_path / "run", epochs=1))
+    with pytest.raises(ValueError, match="other settings.*lr"):
+        train(_config(tiny_demos, tmp_path / "run", epochs=2, lr=0.5))
+    with pytest.raises(ValueError, match="no camera overhead"):
+        train(_config(tiny_demos, tmp_path / "x", cameras=["front", "overhead"]))
+    with pytest.raises(ValueError, match="method must be one of"):
+        _config(tiny_demos, tmp_path / "y", method="simclr").validate()
+    with pytest.raises(ValueError, match="fewer than one batch"):
+        train(_config(tiny_demos, tmp_path / "z", batch_size=4096))
+    truncated = tmp_path / "truncated.pt"
+    truncated.write_bytes((tmp_path / "run/last.pt").read_bytes()[:5000])
+    with pytest.raises(DataError, match="truncated.pt is unreadable"):
+        load_checkpoint(truncated)
+
+
+def test_config_file_with_command_line_overrides(tmp_path):
+    path = tmp_path / "run.toml"
+    path.write_text('method = "tcn"\nencoder = "tcn"\ndata = "somewhere"\nbatch_size = 8\n')
+    config = load_config(path, {"batch_size": 4, "lr": None})
+    assert (config.method, config.encoder, config.batch_size, config.lr) == ("tcn", "tcn", 4, 3e-4)
+    path.write_text('data = "x"\nbatch_sise = 8\n')
+    with pytest.raises(ValueError, match="unknown config keys: batch_sise"):
+        load_config(path, {})
+
+
+def _ddp_gradients(rank: int, world: int, method: str, init_file: str, out: str) -> None:
+    """One training step's gradients (encoder frozen in eval mode, so batch norm does not
+    depend on the batch split) on rank ``rank``'s slice of a fixed global batch of 16."""
+    import torch.distributed as dist
+    from clfd.encoders import ProjectionHead
+    from clfd.train import Trainable, _loss
+
+    if world > 1:
+        dist.init_process_group("gloo", init_method=f"file://{init_file}", rank=rank,
+                                world_size=world)  # fmt: skip
+    torch.manual_seed(0)
+    model = Trainable(build_encoder("resnet18"), ProjectionHead() if method == "clfd" else None)
+    model.eval()
+    cmc = CMCLoss(3, 40, 32, negatives=8, seed=0)
+    g = torch.Generator().manual_seed(1)
+    images = torch.randn(3, 16, 3, 32, 32, generator=g)  # anchor, positive, negative
+    batch = {"index": torch.randperm(40, generator=g)[:16],
+             "camera_a": torch.randint(3, (16,), generator=g)}  # fmt: skip
+    batch["camera_b"] = (batch["camera_a"] + 1) % 3
+    n = 16 // world
+    rows = slice(rank * n, (rank + 1) * n)
+    local = {k: v[rows] for k, v in batch.items()}
+    ddp = torch.nn.parallel.DistributedDataParallel(model) if world > 1 else model
+    h, z = ddp(torch.cat([images[v, rows] for v in range(3)]))
+    config = TrainConfig(data="-", method=method)
+    _loss(config, cmc, h, z, n, local).backward()
+    if rank == 0:
+        grads = {k: p.grad.clone() for k, p in model.named_parameters() if p.grad is not None}
+        torch.save({"grads": grads, "banks": cmc.banks.clone()}, out)
+    if world > 1:
+        dist.destroy_process_group()
+
+
+@pytest.mark.parametrize("method", ["clfd", "tcn", "cmc"])
+def test_ddp_gradients_on_two_cpu_processes_equal_one_process(tmp_path, method):
+    torch.multiprocessing.spawn(
+        _ddp_gradients,
+        args=(2, method, str(tmp_path / "init"), str(tmp_path / "two.pt")),
+        nprocs=2,
+    )
+    _ddp_gradients(0, 1, method, "", str(tmp_path / "one.pt"))
+    one, two = torch.load(tmp_path / "one.pt"), torch.load(tmp_path / "two.pt")
+    assert one["grads"].keys() == two["grads"].keys() and len(one["grads"]) > 10
+    for key, grad in one["grads"].items():
+        torch.testing.assert_close(two["grads"][key], grad, rtol=1e-4, atol=1e-6, msg=key)
+    torch.testing.assert_close(two["banks"], one["banks"])
+
+
+def test_torchrun_with_two_cpu_processes_trains_like_one_process(tiny_demos, tmp_path):
+    common = ["--data", tiny_demos, "--cameras", "front,top", "--epochs", "1", "--no-progress"]
+    common += ["--method", "clfd", "--frame-stride", "2"]
+    env = {**os.environ, "OMP_NUM_THREADS": "1"}
+    single = [sys.executable, "-m", "clfd.train", "--out", str(tmp_path / "one")]
+    subprocess.run(single + common + ["--batch-size", "16"], check=True, env=env)
+    ddp = [sys.executable, "-m", "torch.distributed.run", "--nproc-per-node", "2"]
+    ddp += ["--master-port", "29517", "-m", "clfd.train", "--out", str(tmp_path / "two")]
+    subprocess.run(ddp + common + ["--batch-size", "8"], check=True, env=env)
+    one = [json.loads(x) for x in (tmp_path / "one/metrics.jsonl").read_text().splitlines()]
+    two = [json.loads(x) for x in (tmp_path / "two/metrics.jsonl").read_text().splitlines()]
+    assert [r["epoch"] for r in one] == [r["epoch"] for r in two] == [0, 1]
+    assert one[0]["val_alignment_error"] == two[0]["val_alignment_error"]
+    # The loss is averaged over both processes; batch norm statistics are per process on CPUs
+    # (SyncBatchNorm needs a GPU), so the two runs agree closely rather than bit for bit.
+    assert two[1]["loss"] == pytest.approx(one[1]["loss"], rel=0.05)
+    assert two[1]["images_per_s"] > 0
+
+
+def test_embed_writes_every_frame_of_every_camera(tiny_demos, tmp_path):
+    from clfd.cli import main
+
+    train(_config(tiny_demos, tmp_path / "run", epochs=1))
+    out = tmp_path / "emb.npz"
+    main(["embed", "--checkpoint", str(tmp_path / "run/best.pt"), "--data", tiny_demos,
+          "--split", "val", "--out", str(out)])  # fmt: skip
+    with np.load(out) as f:
+        steps = data.DemoStore(tiny_demos).demos()[1]["steps"]
+        assert f["embeddings"].shape == (steps, 3, 32)
+        assert list(f["cameras"]) == ["front", "wrist", "top"]
+        assert (f["step"] == np.arange(steps)).all() and (f["demo"] == 1).all()
+        assert np.isfinite(f["embeddings"]).all()
