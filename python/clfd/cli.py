@@ -1,4 +1,4 @@
-"""The ``clfd`` command line: one subcommand per pipeline stage that exists so far."""
+"""The ``clfd`` command line: one subcommand per pipeline stage, and ``reproduce`` for all."""
 
 from __future__ import annotations
 
@@ -11,12 +11,6 @@ import numpy as np
 import clfd
 from clfd import metrics
 
-# Stages of the pipeline (DESIGN.md) that this build does not have yet.
-NOT_BUILT_YET = [
-    "the simulated world in Python (Gymnasium environment, RL): only through gen-demos so far",
-    "training (CLfD, TCN, CMC), evaluation, the reproduction report, RL",
-]
-
 
 def info() -> None:
     """Prints versions and what the native kernels run with."""
@@ -27,47 +21,18 @@ def info() -> None:
     print(f"metric kernels: {metrics.instruction_set()}")
 
 
-def demo(out: str = "data/demo") -> None:
-    """Runs what exists of the pipeline on a small default and says what is not built yet."""
-    from clfd import data
+def demo(out: str) -> int:
+    """The main job on a small default: the quick reproduction (data, training, evaluation,
+    report), about 15 minutes on 2 CPU cores; prints the alignment table at the end."""
+    from clfd import reproduce
 
     info()
-    print(f"\ngenerating 6 scripted demos at 64x64, all five cameras, into {out} (resumable):")
-    report = data.generate(out, demos=6, resolution=64, splits=(4, 1, 1), progress=True)
-    store = data.DemoStore(out)
-    print(
-        f"  {len(store)} demos ({report['written']} new), {report['frames']} frames in "
-        f"{report['seconds']:.1f} s; cameras {', '.join(store.cameras)}"
-    )
-    for i, d in enumerate(store.demos()):
-        states = store.states(i)
-        print(
-            f"  demo {d['index']} ({d['split']}): seed {d['seed']}, {d['steps']} steps, "
-            f"place from step {d['stage_boundary']}, box ends at "
-            f"({', '.join(f'{v:.3f}' for v in states['box_position'][-1])})"
+    print(f"\nrunning the quick reproduction into {out} (resumable; see its report.md)\n")
+    return reproduce.run(
+        argparse.Namespace(
+            profile="quick", out=out, data=None, seeds=None, epochs=None, no_progress=False
         )
-    print("\nalignment error of the demos' joint-angle trajectories (a stand-in for embeddings")
-    print("until the encoders exist), each demo against a time-warped copy of itself:")
-    demos = []
-    for i in range(len(store)):
-        q = store.states(i)["joint_positions"]
-        t = np.linspace(0, 1, len(q)) ** 1.5 * (len(q) - 1)
-        warped = np.stack([np.interp(t, np.arange(len(q)), q[:, j]) for j in range(7)], 1)
-        demos.append([q, warped.astype(np.float32)])
-    print(f"  {metrics.alignment_error_set(demos):.2f} %")
-    print("\nalignment error of synthetic two-view demos (embeddings = trajectory + view noise):")
-    rng = np.random.default_rng(0)
-    for noise in (0.0, 0.1, 0.5, 2.0):
-        synthetic = []
-        for _ in range(8):
-            t = np.linspace(0, 1, 120, dtype=np.float32)[:, None]
-            path = np.concatenate([np.sin(6 * t + k) for k in range(32)], axis=1)
-            views = [path + noise * rng.standard_normal(path.shape, np.float32) for _ in range(3)]
-            synthetic.append(views)
-        print(f"  view noise {noise:>4}: {metrics.alignment_error_set(synthetic):6.2f} %")
-    print("\nnot built yet:")
-    for stage in NOT_BUILT_YET:
-        print(f"  - {stage}")
+    )
 
 
 def gen_demos(args: argparse.Namespace) -> int:
@@ -118,11 +83,13 @@ def embed(args: argparse.Namespace) -> int:
 
 
 def main(argv: list[str] | None = None) -> int:
+    from clfd import reproduce, train  # torch loads here, not on `import clfd.cli`
+
     parser = argparse.ArgumentParser(prog="clfd", description=__doc__)
     commands = parser.add_subparsers(dest="command", required=True)
     commands.add_parser("info", help=info.__doc__)
     demo_parser = commands.add_parser("demo", help=demo.__doc__)
-    demo_parser.add_argument("--out", default="data/demo", help="where the demo data set goes")
+    demo_parser.add_argument("--out", default="reports/quick", help="report directory")
     gen = commands.add_parser("gen-demos", help=gen_demos.__doc__)
     gen.add_argument("--out", required=True, help="data set directory")
     gen.add_argument("--demos", type=int, default=150)
@@ -135,8 +102,6 @@ def main(argv: list[str] | None = None) -> int:
     gen.add_argument("--splits", default="100/25/25", help="train/val/test proportions")
     gen.add_argument("--config", default=None, help="scene config (TOML)")
     gen.add_argument("--check", action="store_true", help="verify the data set at --out")
-    from clfd import train
-
     train_parser = commands.add_parser(
         "train", help="train an encoder (CLfD, TCN or CMC); see python -m clfd.train -h"
     )
@@ -147,7 +112,28 @@ def main(argv: list[str] | None = None) -> int:
     emb.add_argument("--split", default="test", help="train, val, test or all")
     emb.add_argument("--cameras", default=None, help="comma-separated (default: all)")
     emb.add_argument("--out", default=None, help="output .npz (default: beside the checkpoint)")
+    rep = commands.add_parser(
+        "reproduce", help="the whole chain: data, training, evaluation, report"
+    )
+    reproduce.add_arguments(rep)
     args = parser.parse_args(argv)
+    try:
+        return _dispatch(args, argv)
+    except (ValueError, OSError, FloatingPointError, RuntimeError) as e:
+        print(f"clfd {args.command}: error: {e}", file=sys.stderr)
+        return 2
+    except KeyboardInterrupt:
+        print(
+            f"clfd {args.command}: interrupted; rerun the same command to resume", file=sys.stderr
+        )
+        return 130
+
+
+def _dispatch(args: argparse.Namespace, argv: list[str] | None) -> int:
+    from clfd import reproduce, train
+
+    if args.command == "reproduce":
+        return reproduce.run(args)
     if args.command == "gen-demos":
         return gen_demos(args)
     if args.command == "train":
@@ -155,9 +141,8 @@ def main(argv: list[str] | None = None) -> int:
     if args.command == "embed":
         return embed(args)
     if args.command == "demo":
-        demo(args.out)
-    else:
-        info()
+        return demo(args.out)
+    info()
     return 0
 
 

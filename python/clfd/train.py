@@ -150,9 +150,11 @@ def add_config_arguments(parser: argparse.ArgumentParser) -> None:
             parser.add_argument(flag, action=argparse.BooleanOptionalAction, default=None)
         elif f.type == "list[str]":
             parser.add_argument(
-                flag, default=None, type=lambda s: [c for c in s.split(",") if c],
+                flag,
+                default=None,
+                type=lambda s: [c for c in s.split(",") if c],
                 help=f"comma-separated (default: {default or 'all'})",
-            )  # fmt: skip
+            )
         else:
             kind = {"int": int, "float": float}.get(str(f.type), str)
             parser.add_argument(flag, type=kind, default=None, help=f"(default: {default})")

@@ -7,6 +7,7 @@ mod data;
 mod errors;
 mod metrics;
 mod pool;
+mod sim;
 
 use pyo3::prelude::*;
 
@@ -16,5 +17,6 @@ fn _native(m: &Bound<'_, PyModule>) -> PyResult<()> {
     errors::register(m)?;
     metrics::register(m)?;
     data::register(m)?;
+    sim::register(m)?;
     Ok(())
 }

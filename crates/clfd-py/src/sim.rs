@@ -1,0 +1,180 @@
+//! The simulated world and its cameras from Python: `clfd._native.Sim`, what the Gymnasium
+//! environment (`clfd.rl`) steps and renders.
+
+use std::path::PathBuf;
+
+use numpy::{PyArray1, PyArray4, PyArrayMethods, PyReadonlyArray1};
+use pyo3::prelude::*;
+use pyo3::types::{PyBytes, PyDict};
+
+use crate::errors::{invalid_input, Error};
+
+/// One Panda world with its renderer (created on the first `render`).
+#[pyclass(module = "clfd._native")]
+pub struct Sim {
+    world: clfd_sim::World,
+    renderer: Option<clfd_sim::Renderer>,
+}
+
+fn state_dict<'py>(py: Python<'py>, s: &clfd_sim::State) -> PyResult<Bound<'py, PyDict>> {
+    let d = PyDict::new(py);
+    d.set_item("step", s.step)?;
+    d.set_item("time", s.time)?;
+    d.set_item(
+        "joint_positions",
+        PyArray1::from_slice(py, &s.joint_positions),
+    )?;
+    d.set_item(
+        "joint_velocities",
+        PyArray1::from_slice(py, &s.joint_velocities),
+    )?;
+    d.set_item(
+        "finger_positions",
+        PyArray1::from_slice(py, &s.finger_positions),
+    )?;
+    d.set_item("gripper_command", s.gripper_command)?;
+    d.set_item("grasped", s.grasped)?;
+    d.set_item("tcp_position", PyArray1::from_slice(py, &s.tcp_position))?;
+    d.set_item("box_position", PyArray1::from_slice(py, &s.box_position))?;
+    d.set_item("box_rotation", PyArray1::from_slice(py, &s.box_rotation))?;
+    d.set_item("goal_position", PyArray1::from_slice(py, &s.goal_position))?;
+    d.set_item(
+        "stage",
+        match s.stage {
+            clfd_sim::Stage::Pick => 0u8,
+            clfd_sim::Stage::Place => 1u8,
+        },
+    )?;
+    d.set_item("success", s.success)?;
+    Ok(d)
+}
+
+#[pymethods]
+impl Sim {
+    /// A world from a scene config (TOML; default: the built-in scene) and robot URDF
+    /// (default: the config's, else the bundled low-poly Panda), reset to `seed`.
+    #[new]
+    #[pyo3(signature = (*, config = None, robot_urdf = None, seed = 0))]
+    fn new(
+        py: Python<'_>,
+        config: Option<PathBuf>,
+        robot_urdf: Option<PathBuf>,
+        seed: u64,
+    ) -> PyResult<Self> {
+        let mut scene = match config {
+            Some(path) => clfd_sim::SceneConfig::from_toml_file(&path).map_err(Error::from)?,
+            None => clfd_sim::SceneConfig::default(),
+        };
+        if robot_urdf.is_some() {
+            scene.robot.urdf = robot_urdf;
+        }
+        let mut world = py
+            .detach(|| clfd_sim::World::new(scene))
+            .map_err(Error::from)?;
+        world.reset(seed);
+        Ok(Self {
+            world,
+            renderer: None,
+        })
+    }
+
+    /// Resets to the randomized box and goal of `seed`; returns the state.
+    fn reset<'py>(&mut self, py: Python<'py>, seed: u64) -> PyResult<Bound<'py, PyDict>> {
+        let state = self.world.reset(seed);
+        state_dict(py, &state)
+    }
+
+    /// Applies 8 values (7 joint velocities in rad/s, gripper in [-1, 1]) for one control
+    /// period; returns the state after it.
+    ///
+    /// Raises InvalidInputError for a wrong length or a NaN/inf value (the world is left as
+    /// it was).
+    fn step<'py>(
+        &mut self,
+        py: Python<'py>,
+        action: PyReadonlyArray1<'py, f32>,
+    ) -> PyResult<Bound<'py, PyDict>> {
+        let values = action.as_slice().map_err(|_| {
+            invalid_input("action: expected a contiguous float32 array of 8 values")
+        })?;
+        let action = clfd_sim::Action::from_slice(values).map_err(Error::from)?;
+        let world = &mut self.world;
+        let state = py.detach(|| world.step(&action)).map_err(Error::from)?;
+        state_dict(py, &state)
+    }
+
+    /// The current state.
+    fn state<'py>(&self, py: Python<'py>) -> PyResult<Bound<'py, PyDict>> {
+        state_dict(py, &self.world.state())
+    }
+
+    /// The exact world state as bytes (box, goal, robot, motors), for `restore`.
+    fn snapshot<'py>(&self, py: Python<'py>) -> Bound<'py, PyBytes> {
+        PyBytes::new(py, self.world.snapshot().as_bytes())
+    }
+
+    /// Restores a `snapshot` (also one taken in another `Sim` with the same config).
+    fn restore<'py>(&mut self, py: Python<'py>, snapshot: &[u8]) -> PyResult<Bound<'py, PyDict>> {
+        let snapshot = clfd_sim::Snapshot::from_bytes(snapshot.to_vec());
+        let state = self.world.restore(&snapshot).map_err(Error::from)?;
+        state_dict(py, &state)
+    }
+
+    /// `C x H x W x 3` uint8 images of `cameras` at `resolution` x `resolution`.
+    ///
+    /// Raises InvalidInputError for an unknown camera or resolution (the message lists the
+    /// cameras), ClfdError when no graphics adapter exists.
+    fn render<'py>(
+        &mut self,
+        py: Python<'py>,
+        cameras: Vec<String>,
+        resolution: u32,
+    ) -> PyResult<Bound<'py, PyArray4<u8>>> {
+        let world = &self.world;
+        let renderer = &mut self.renderer;
+        let images = py
+            .detach(|| -> Result<Vec<clfd_sim::Image>, clfd_sim::SimError> {
+                if renderer.is_none() {
+                    *renderer = Some(clfd_sim::Renderer::new(world)?);
+                }
+                let names: Vec<&str> = cameras.iter().map(String::as_str).collect();
+                renderer
+                    .as_mut()
+                    .expect("created above")
+                    .render(world, &names, resolution, resolution)
+            })
+            .map_err(Error::from)?;
+        let side = resolution as usize;
+        let mut pixels = Vec::with_capacity(images.len() * side * side * 3);
+        for image in &images {
+            pixels.extend_from_slice(&image.rgb);
+        }
+        let flat = PyArray1::from_vec(py, pixels);
+        flat.reshape([images.len(), side, side, 3])
+    }
+
+    /// Arm joint limits from the URDF: `(lower, upper, velocity)`, 7 values each.
+    fn joint_limits<'py>(&self, py: Python<'py>) -> [Bound<'py, PyArray1<f32>>; 3] {
+        let (lower, upper, velocity) = self.world.joint_limits();
+        [lower, upper, velocity].map(|v| PyArray1::from_slice(py, &v))
+    }
+
+    /// Camera names of the scene, in config order.
+    fn cameras(&self) -> Vec<String> {
+        self.world
+            .config()
+            .cameras
+            .iter()
+            .map(|c| c.name.clone())
+            .collect()
+    }
+
+    /// Control steps per second.
+    fn control_hz(&self) -> f64 {
+        f64::from(self.world.config().physics.control_hz)
+    }
+}
+
+pub fn register(m: &Bound<'_, PyModule>) -> PyResult<()> {
+    m.add_class::<Sim>()
+}

@@ -1,0 +1,309 @@
+"""DDPG with Hindsight Experience Replay on embedding rewards: ``clfd rl``.
+
+    clfd rl --encoder runs/clfd-tcn-s0/best.pt --data data/demos --stage pick --episodes 3000
+    clfd rl --goal box --data data/demos --stage pick       # the oracle: true box position
+
+Read top to bottom: the config, the environment, the agent (stable-baselines3's DDPG with its
+HerReplayBuffer, gamma 0.99), a callback that logs each episode's accumulated reward and task
+success, training, then evaluation of the final policy on ``eval_episodes`` episodes of the
+held-out *validation* demos (scenes the agent never trained on). A run directory holds::
+
+    config.json      the settings
+    episodes.csv     episode, steps, accumulated reward, success (the paper's curve)
+    rewards.png      accumulated reward per episode
+    checkpoint.zip   policy + replay buffer every checkpoint_every episodes (resume after a kill)
+    policy.zip       the final policy
+    result.json      success over the last 100 training episodes and in evaluation
+"""
+
+from __future__ import annotations
+
+import argparse
+import csv
+import dataclasses
+import json
+import os
+import pathlib
+import sys
+import time
+from dataclasses import dataclass
+from typing import Any
+
+import numpy as np
+
+__all__ = ["RLConfig", "evaluate_policy", "train_agent"]
+
+
+@dataclass
+class RLConfig:
+    data: str = ""  # demo store: goals and start states come from its held-out demos
+    encoder: str = ""  # checkpoint of `clfd train` (for goal=embedding)
+    out: str = ""  # run directory (default runs/rl-<goal>-<stage>-s<seed>)
+    stage: str = "pick"  # pick | place
+    goal: str = "embedding"  # embedding | box (oracle) | reach (easy: gripper to the box)
+    camera: str = "front"
+    reward: str = "dense"  # dense -||a - g|| | sparse
+    episodes: int = 3000
+    max_steps: int = 50  # steps per episode
+    seed: int = 0
+    robot_urdf: str = "auto"  # the robot the demos were made with ("" = bundled low-poly)
+    learning_starts: int = 200  # random-action steps before learning
+    train_every: int = 1  # env steps per gradient step
+    batch_size: int = 256
+    learning_rate: float = 1e-3
+    action_noise: float = 0.2
+    her_goals: int = 4  # relabelled goals per transition ("future" strategy)
+    eval_episodes: int = 100
+    checkpoint_every: int = 50  # episodes
+    progress: bool = True
+
+    def run_dir(self) -> pathlib.Path:
+        return pathlib.Path(self.out or f"runs/rl-{self.goal}-{self.stage}-s{self.seed}")
+
+
+def make_env(config: RLConfig, goal_split: str = "test"):
+    from clfd.env import PandaPickPlaceEnv
+
+    return PandaPickPlaceEnv(
+        config.data,
+        encoder=config.encoder or None,
+        stage=config.stage,
+        goal=config.goal,
+        camera=config.camera,
+        reward=config.reward,
+        max_steps=config.max_steps,
+        goal_split=goal_split,
+        robot_urdf=config.robot_urdf or None,
+    )
+
+
+def _episode_logger(path: pathlib.Path, total: int, progress: bool):
+    from stable_baselines3.common.callbacks import BaseCallback
+    from tqdm import tqdm
+
+    class EpisodeLog(BaseCallback):
+        """Appends one row per finished episode to episodes.csv; saves checkpoints."""
+
+        def __init__(self) -> None:
+            super().__init__()
+            self.rows: list[dict[str, Any]] = []
+            if path.exists():
+                with open(path) as f:
+                    self.rows = [
+                        {
+                            "episode": int(r["episode"]),
+                            "steps": int(r["steps"]),
+                            "reward": float(r["reward"]),
+                            "success": int(r["success"]),
+                        }
+                        for r in csv.DictReader(f)
+                    ]
+            self.reward = 0.0
+            self.steps = 0
+            self.bar = tqdm(
+                total=total,
+                initial=len(self.rows),
+                desc="episodes",
+                disable=not progress,
+                leave=False,
+            )
+            self.save_every: int = 0
+            self.checkpoint: pathlib.Path | None = None
+
+        def _on_step(self) -> bool:
+            self.reward += float(self.locals["rewards"][0])
+            self.steps += 1
+            if self.locals["dones"][0]:
+                info = self.locals["infos"][0]
+                self.rows.append(
+                    {
+                        "episode": len(self.rows),
+                        "steps": self.steps,
+                        "reward": self.reward,
+                        "success": int(info["is_success"]),
+                    }
+                )
+                recent = self.rows[-100:]
+                self.bar.update(1)
+                self.bar.set_postfix(
+                    reward=f"{self.reward:.1f}",
+                    success=f"{np.mean([r['success'] for r in recent]):.2f}",
+                )
+                self.reward, self.steps = 0.0, 0
+                if self.save_every and len(self.rows) % self.save_every == 0:
+                    self.save()
+            return len(self.rows) < total
+
+        def save(self) -> None:
+            tmp = path.with_name(path.name + ".partial")
+            with open(tmp, "w", newline="") as f:
+                writer = csv.DictWriter(f, ["episode", "steps", "reward", "success"])
+                writer.writeheader()
+                writer.writerows(self.rows)
+            if self.checkpoint is not None:
+                self.model.save(self.checkpoint.with_suffix(".partial.zip"))
+                self.model.save_replay_buffer(self.checkpoint.with_name("replay.partial.pkl"))
+                os.replace(self.checkpoint.with_suffix(".partial.zip"), self.checkpoint)
+                os.replace(
+                    self.checkpoint.with_name("replay.partial.pkl"),
+                    self.checkpoint.with_name("replay.pkl"),
+                )
+            os.replace(tmp, path)
+
+    return EpisodeLog()
+
+
+def evaluate_policy(model, env, episodes: int, seed: int) -> dict[str, float]:
+    """Success rate and mean accumulated reward of the deterministic policy; success is the
+    task's own test (box lifted and held / on the plane) at the episode's end."""
+    successes, rewards = [], []
+    for k in range(episodes):
+        obs, _ = env.reset(seed=seed + k)
+        total, done, info = 0.0, False, {}
+        while not done:
+            action, _ = model.predict(obs, deterministic=True)
+            obs, reward, terminated, truncated, info = env.step(action)
+            total += reward
+            done = terminated or truncated
+        successes.append(float(info["is_success"]))
+        rewards.append(total)
+    return {"success_rate": float(np.mean(successes)), "mean_reward": float(np.mean(rewards))}
+
+
+def plot_rewards(curves: dict[str, list[float]], path: pathlib.Path, title: str) -> None:
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    fig, ax = plt.subplots(figsize=(6, 4), dpi=110)
+    for k, (label, rewards) in enumerate(curves.items()):
+        rewards = np.asarray(rewards)
+        ax.plot(rewards, color=f"C{k}", alpha=0.25)
+        window = max(1, min(20, len(rewards) // 5))
+        smooth = np.convolve(rewards, np.ones(window) / window, mode="valid")
+        ax.plot(np.arange(window - 1, len(rewards)), smooth, color=f"C{k}", label=label)
+    ax.set_xlabel("episode")
+    ax.set_ylabel("accumulated reward")
+    ax.set_title(title)
+    ax.grid(alpha=0.3)
+    ax.legend()
+    fig.tight_layout()
+    fig.savefig(path)
+    plt.close(fig)
+
+
+def train_agent(config: RLConfig) -> dict[str, Any]:
+    """Trains (or resumes, or finds finished) one agent; returns its result."""
+    import torch
+
+    # The networks are small MLPs: more threads only add synchronisation (measured: a 256x256
+    # update took 88 ms with 2 threads on a busy 2-core machine).
+    threads = torch.get_num_threads()
+    torch.set_num_threads(1)
+    try:
+        return _train_agent(config)
+    finally:
+        torch.set_num_threads(threads)
+
+
+def _train_agent(config: RLConfig) -> dict[str, Any]:
+    from stable_baselines3 import DDPG, HerReplayBuffer
+    from stable_baselines3.common.noise import NormalActionNoise
+
+    run_dir = config.run_dir()
+    run_dir.mkdir(parents=True, exist_ok=True)
+    if (run_dir / "result.json").exists():
+        return json.loads((run_dir / "result.json").read_text())
+    (run_dir / "config.json").write_text(json.dumps(dataclasses.asdict(config), indent=2))
+    started = time.perf_counter()
+
+    env = make_env(config)
+    checkpoint = run_dir / "checkpoint.zip"
+    log = _episode_logger(run_dir / "episodes.csv", config.episodes, config.progress)
+    log.save_every, log.checkpoint = config.checkpoint_every, checkpoint
+    if checkpoint.exists() and (run_dir / "replay.pkl").exists():
+        model = DDPG.load(checkpoint, env=env, device="cpu")
+        model.load_replay_buffer(run_dir / "replay.pkl")
+    else:
+        log.rows = []
+        model = DDPG(
+            "MultiInputPolicy",
+            env,
+            replay_buffer_class=HerReplayBuffer,
+            replay_buffer_kwargs={
+                "n_sampled_goal": config.her_goals,
+                "goal_selection_strategy": "future",
+            },
+            gamma=0.99,
+            learning_rate=config.learning_rate,
+            batch_size=config.batch_size,
+            learning_starts=config.learning_starts,
+            train_freq=(config.train_every, "step"),
+            action_noise=NormalActionNoise(np.zeros(8), config.action_noise * np.ones(8)),
+            policy_kwargs={"net_arch": [256, 256]},
+            seed=config.seed,
+            device="cpu",
+            verbose=0,
+        )
+    remaining = config.episodes - len(log.rows)
+    if remaining > 0:
+        model.learn(
+            total_timesteps=remaining * config.max_steps + 1,
+            callback=log,
+            reset_num_timesteps=not checkpoint.exists(),
+        )
+    log.save()
+    model.save(run_dir / "policy.zip")
+    train_seconds = time.perf_counter() - started
+
+    eval_env = make_env(config, goal_split="val")
+    evaluation = evaluate_policy(model, eval_env, config.eval_episodes, seed=10_000)
+    rewards = [r["reward"] for r in log.rows]
+    result = {
+        "stage": config.stage,
+        "goal": config.goal,
+        "encoder": config.encoder,
+        "episodes": len(log.rows),
+        "train_success_last_100": float(np.mean([r["success"] for r in log.rows[-100:]])),
+        "eval_success_rate": evaluation["success_rate"],
+        "eval_mean_reward": evaluation["mean_reward"],
+        "eval_episodes": config.eval_episodes,
+        "train_wall_s": train_seconds,
+        "env_steps_per_s": sum(r["steps"] for r in log.rows) / max(train_seconds, 1e-9),
+        "rewards": rewards,
+    }
+    label = (
+        pathlib.Path(config.encoder).parent.name if config.encoder else f"oracle ({config.goal})"
+    )
+    plot_rewards({label: rewards}, run_dir / "rewards.png", f"{config.stage} stage")
+    (run_dir / "result.json").write_text(json.dumps(result, indent=2))
+    for leftover in (checkpoint, run_dir / "replay.pkl"):
+        leftover.unlink(missing_ok=True)  # the run is complete: policy.zip is what stays
+    return result
+
+
+def main(argv: list[str] | None = None) -> int:
+    parser = argparse.ArgumentParser(prog="clfd rl", description=__doc__.split("\n\n")[0])
+    for f in dataclasses.fields(RLConfig):
+        flag = "--" + f.name.replace("_", "-")
+        if f.type == "bool":
+            parser.add_argument(flag, action=argparse.BooleanOptionalAction, default=f.default)
+        else:
+            kind = {"int": int, "float": float}.get(str(f.type), str)
+            parser.add_argument(flag, type=kind, default=f.default, help=f"(default: {f.default})")
+    args = parser.parse_args(argv)
+    config = RLConfig(**{f.name: getattr(args, f.name) for f in dataclasses.fields(RLConfig)})
+    if not config.data:
+        parser.error("--data DIR is required (the demos the goals come from)")
+    result = train_agent(config)
+    print(
+        f"{config.run_dir()}: {result['episodes']} episodes, success over the last 100: "
+        f"{100 * result['train_success_last_100']:.0f} %, evaluation on "
+        f"{result['eval_episodes']} held-out episodes: {100 * result['eval_success_rate']:.0f} %"
+    )
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())
