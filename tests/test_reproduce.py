@@ -54,6 +54,9 @@ def test_reproduce_runs_the_whole_chain_and_resumes(tiny_demos, tmp_path):
         stage_test_images=12,
         stage_epochs=50,
         image_sizes={"resnet18": 32, "tcn": 64},
+        rl_episodes=2,
+        rl_max_steps=10,
+        rl_eval_episodes=1,
     )
     out = tmp_path / "report"
     path = reproduce(profile, out, data_dir=tiny_demos, progress=False)
@@ -65,6 +68,9 @@ def test_reproduce_runs_the_whole_chain_and_resumes(tiny_demos, tmp_path):
     stage = _table_rows(report, "| encoder | method | MLP seen")
     assert len(stage) == 6 and all(number.match(c) for r in stage for c in r[2:]), stage
     assert "Seen: front, top; unseen: wrist" in report
+    rl = _table_rows(report, "| agent | success")
+    assert [r[0] for r in rl] == ["clfd", "tcn", "cmc", "oracle"]
+    assert all(re.match(r"^-?\d+(\.\d+)?( %)?$", c) for r in rl for c in r[1:]), rl
     assert "paper's numbers" in report and "16.82" in report
     pictures = re.findall(r"!\[[^\]]*\]\(([^)]+)\)", report)
     assert len(pictures) >= 4

@@ -131,17 +131,17 @@ def test_ddpg_her_learns_to_reach_the_box_beyond_random(small_demos, tmp_path):
         goal="reach",
         robot_urdf="",
         out=str(tmp_path / "rl"),
-        episodes=40,
+        episodes=60,
         max_steps=25,
         learning_starts=100,
-        train_every=2,
+        train_every=1,
         batch_size=128,
         eval_episodes=6,
         checkpoint_every=20,
         progress=False,
     )
     result = train_agent(config)
-    assert result["episodes"] == 40 and len(result["rewards"]) == 40
+    assert result["episodes"] == 60 and len(result["rewards"]) == 60
     assert (tmp_path / "rl/rewards.png").read_bytes()[:4] == b"\x89PNG"
 
     class Random:

@@ -3,10 +3,11 @@
 1. generate the data set when absent (or take ``--data``),
 2. train every method x encoder x seed on the seen cameras (resumable runs),
 3. evaluate each run's best checkpoint: test-split alignment error and stage classification,
-4. write ``report.md`` with the tables beside the paper's numbers, the plots, the configs,
+4. train DDPG + HER agents on each method's embeddings and an oracle (box position goal),
+5. write ``report.md`` with the tables beside the paper's numbers, the plots, the configs,
    the software versions, the rendering adapter and the wall times.
 
-Every stage keeps its results in ``DIR`` (``runs/``, ``eval/``), so a rerun resumes where a
+Every stage keeps its results in ``DIR`` (``runs/``, ``eval/``, ``rl/``), so a rerun resumes where a
 kill stopped it and only redoes what is missing.
 """
 
@@ -36,6 +37,7 @@ from clfd.evaluate import (
     split_alignment_error,
     stage_classification,
 )
+from clfd.rl import RLConfig, plot_rewards, train_agent
 from clfd.train import METHODS, TrainConfig, embed_frames, load_checkpoint, train
 
 __all__ = ["PROFILES", "Profile", "reproduce"]
@@ -71,6 +73,11 @@ class Profile:
     stage_images: int = 4000
     stage_test_images: int = 200
     stage_epochs: int = 500
+    rl_encoder: str = "tcn"  # the paper's RL figure uses the TCN encoder
+    rl_stage: str = "pick"
+    rl_episodes: int = 3000
+    rl_max_steps: int = 50
+    rl_eval_episodes: int = 100
     notes: tuple[str, ...] = field(default_factory=tuple)
 
 
@@ -91,6 +98,8 @@ PROFILES = {
         eval_every=1,
         stage_images=1000,
         stage_test_images=100,
+        rl_episodes=20,
+        rl_eval_episodes=10,
         notes=(
             "quick profile: a smoke-sized run of the whole chain on a 2-core CPU (10 demos at "
             "64 px, 4 short epochs on every 3rd step, 1 seed); its numbers show the chain "
@@ -154,7 +163,7 @@ def reproduce(
     start = time.perf_counter()
     data_path = pathlib.Path(data_dir) if data_dir else out / "data"
     if data_dir is None:
-        say(f"[1/4] data set: {profile.demos} demos at {profile.resolution} px -> {data_path}")
+        say(f"[1/5] data set: {profile.demos} demos at {profile.resolution} px -> {data_path}")
         report = data.generate(
             data_path,
             demos=profile.demos,
@@ -176,7 +185,7 @@ def reproduce(
     runs = [(m, e, s) for e in profile.encoders for m in profile.methods for s in profile.seeds]
     for k, (method, encoder, seed) in enumerate(runs):
         name = _run_name(method, encoder, seed)
-        say(f"[2/4] training {k + 1}/{len(runs)}: {name}")
+        say(f"[2/5] training {k + 1}/{len(runs)}: {name}")
         train(
             TrainConfig(
                 method=method,
@@ -212,7 +221,7 @@ def reproduce(
         if cached.exists() and cached.stat().st_mtime >= best.stat().st_mtime:
             results[name] = json.loads(cached.read_text())
             continue
-        say(f"[3/4] evaluating {name}")
+        say(f"[3/5] evaluating {name}")
         model, config = load_checkpoint(best)
         history = _read_jsonl(out / "runs" / name / "metrics.jsonl")
         row: dict[str, Any] = {
@@ -234,13 +243,56 @@ def reproduce(
         results[name] = row
     wall["evaluation"] = time.perf_counter() - start
 
-    # 4. Report ------------------------------------------------------------------------------
+    # 4. Reinforcement learning ----------------------------------------------------------------
     start = time.perf_counter()
-    say("[4/4] report")
+    rl_results: dict[str, dict[str, Any]] = {}
+    rl_encoder = profile.rl_encoder if profile.rl_encoder in profile.encoders else None
+    if has_stages and profile.rl_episodes > 0:
+        agents = [
+            (m, _run_name(m, rl_encoder or profile.encoders[0], profile.seeds[0]))
+            for m in profile.methods
+        ] + [("oracle", "")]
+        for label, run in agents:
+            say(f"[4/5] DDPG + HER, {profile.rl_stage} stage: {label} {run}")
+            rl_results[label] = train_agent(
+                RLConfig(
+                    data=str(data_path),
+                    encoder=str(out / "runs" / run / "best.pt") if run else "",
+                    goal="embedding" if run else "box",
+                    stage=profile.rl_stage,
+                    out=str(out / "rl" / (run or "oracle")),
+                    episodes=profile.rl_episodes,
+                    max_steps=profile.rl_max_steps,
+                    eval_episodes=profile.rl_eval_episodes,
+                    camera=seen[0],
+                    progress=progress,
+                )
+            )
+        plot_rewards(
+            {k: v["rewards"] for k, v in rl_results.items()},
+            out / "rl-rewards.png",
+            f"DDPG + HER, {profile.rl_stage} stage",
+        )
+    wall["reinforcement learning"] = time.perf_counter() - start
+
+    # 5. Report ------------------------------------------------------------------------------
+    start = time.perf_counter()
+    say("[5/5] report")
     figures = _figures(profile, out, store, runs, seen)
     wall["report"] = time.perf_counter() - start
     path = _write_report(
-        profile, out, store, data_path, seen, unseen, runs, results, figures, wall, stages
+        profile,
+        out,
+        store,
+        data_path,
+        seen,
+        unseen,
+        runs,
+        results,
+        figures,
+        wall,
+        stages,
+        rl_results,
     )
     (out / "results.json").write_text(json.dumps(results, indent=2))
     return path
@@ -331,11 +383,11 @@ def _write_report(
     figures: dict[str, str],
     wall: dict[str, float],
     stages: StageSet | None,
+    rl_results: dict[str, dict[str, Any]],
 ) -> pathlib.Path:
     manifest = data.manifest(store)
-    dataset = (
-        "PickPlace" if manifest.get("source", "clfd-sim").startswith("clfd-sim") else "Pouring"
-    )
+    source = manifest.get("source", "clfd-sim")
+    dataset = "PickPlace" if source.startswith("clfd-sim") else source
     lines = [f"# CLfD reproduction: `{profile.name}` profile", ""]
     lines += [f"> {note}" for note in profile.notes] + [""]
     lines += [
@@ -436,6 +488,34 @@ def _write_report(
             "Skipped: the data set has no stage labels "
             "(demos without robot state, e.g. imported video).",
         ]
+
+    if rl_results:
+        lines += [
+            "",
+            f"## Reinforcement learning ({profile.rl_stage} stage)",
+            "",
+            f"DDPG + HER (stable-baselines3, gamma 0.99), {profile.rl_episodes} episodes of "
+            f"{profile.rl_max_steps} steps, reward -||f(s_t) - f(s_g)|| on the embeddings of "
+            f"camera {seen[0]}; the oracle's goal is the true box position. Success is the "
+            f"task's own test (box lifted and held); evaluation: {profile.rl_eval_episodes} "
+            "episodes on held-out validation demos, deterministic policy.",
+            "",
+            "| agent | success, last 100 training episodes | evaluation success | evaluation "
+            "mean reward | env steps/s |",
+            "|---|---|---|---|---|",
+        ]
+        for label, r in rl_results.items():
+            lines.append(
+                f"| {label} | {100 * r['train_success_last_100']:.0f} % | "
+                f"{100 * r['eval_success_rate']:.0f} % | {r['eval_mean_reward']:.2f} | "
+                f"{r['env_steps_per_s']:.0f} |"
+            )
+        lines += [
+            "",
+            "Rewards of different encoders live in different embedding spaces, so "
+            "compare success rates across agents, and reward curves only within one.",
+        ]
+        figures["Accumulated reward per episode (DDPG + HER)"] = "rl-rewards.png"
 
     lines += ["", "## Pictures", ""]
     for caption, name in figures.items():
