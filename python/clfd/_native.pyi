@@ -17,6 +17,9 @@ __all__ = [
     "generate_demos",
     "verify_demos",
     "InvalidInputError",
+    "ImageDemoWriter",
+    "Sim",
+    "create_image_dataset",
     "alignment_error",
     "alignment_error_set",
     "cosine_similarity",
@@ -140,3 +143,80 @@ def generate_demos(
 
 def verify_demos(path: str) -> list[tuple[str, str]]:
     """Every problem in a data set as (file, problem)."""
+
+@final
+class Sim:
+    """One Panda world and its renderer (made on the first ``render``); see ``clfd.env``.
+
+    Raises:
+        InvalidInputError: a bad scene config value.
+        DataError / FileNotFoundError: an unreadable config or URDF.
+    """
+
+    def __init__(
+        self, *, config: str | None = None, robot_urdf: str | None = None, seed: int = 0
+    ) -> None: ...
+    def reset(self, seed: int) -> dict[str, object]:
+        """Randomized box and goal of ``seed``; returns the state (as ``step``)."""
+    def step(self, action: npt.NDArray[np.float32]) -> dict[str, object]:
+        """8 values (7 joint velocities in rad/s, gripper in [-1, 1]) for one control period.
+
+        Returns step, time, joint_positions, joint_velocities, finger_positions,
+        gripper_command, grasped, tcp_position, box_position, box_rotation, goal_position,
+        stage (0 pick / 1 place), success.
+
+        Raises:
+            InvalidInputError: not 8 float32 values, or NaN/inf (the world is unchanged).
+        """
+    def state(self) -> dict[str, object]: ...
+    def snapshot(self) -> bytes:
+        """The exact world state, for ``restore``."""
+    def restore(self, snapshot: bytes) -> dict[str, object]: ...
+    def render(self, cameras: list[str], resolution: int) -> npt.NDArray[np.uint8]:
+        """``C x H x W x 3`` images.
+
+        Raises:
+            InvalidInputError: an unknown camera (the message lists them) or resolution.
+            ClfdError: no graphics adapter.
+        """
+    def joint_limits(
+        self,
+    ) -> list[npt.NDArray[np.float32]]:
+        """[lower, upper, velocity] limits of the 7 arm joints, from the URDF."""
+    def cameras(self) -> list[str]: ...
+    def control_hz(self) -> float: ...
+
+def create_image_dataset(
+    out: str,
+    *,
+    cameras: list[str],
+    width: int,
+    height: int,
+    demos: int,
+    splits: tuple[int, int, int],
+    fps: float,
+    source: str,
+    png: bool = False,
+) -> None:
+    """Writes (or checks) the manifest of an image-only data set (see ``clfd.video``).
+
+    Raises:
+        InvalidInputError: splits that do not add up, a bad fps or size.
+        DataError: a manifest with other settings exists.
+    """
+
+@final
+class ImageDemoWriter:
+    """One image-only demo of the data set at ``out``, written step by step; invisible to
+    readers until ``finish``."""
+
+    def __init__(self, out: str, index: int) -> None: ...
+    def write_step(self, images: npt.NDArray[np.uint8]) -> None:
+        """``C x H x W x 3`` images in the manifest's camera order.
+
+        Raises:
+            InvalidInputError: another shape, or not C-contiguous.
+        """
+    def steps(self) -> int: ...
+    def finish(self, split: str) -> str:
+        """Writes the metadata, syncs, renames into place; returns the file's path."""

@@ -83,7 +83,7 @@ def embed(args: argparse.Namespace) -> int:
 
 
 def main(argv: list[str] | None = None) -> int:
-    from clfd import reproduce, train  # torch loads here, not on `import clfd.cli`
+    from clfd import reproduce, video  # torch loads here, not on `import clfd.cli`
 
     parser = argparse.ArgumentParser(prog="clfd", description=__doc__)
     commands = parser.add_subparsers(dest="command", required=True)
@@ -102,10 +102,7 @@ def main(argv: list[str] | None = None) -> int:
     gen.add_argument("--splits", default="100/25/25", help="train/val/test proportions")
     gen.add_argument("--config", default=None, help="scene config (TOML)")
     gen.add_argument("--check", action="store_true", help="verify the data set at --out")
-    train_parser = commands.add_parser(
-        "train", help="train an encoder (CLfD, TCN or CMC); see python -m clfd.train -h"
-    )
-    train.add_config_arguments(train_parser)
+    commands.add_parser("train", help="train an encoder (CLfD, TCN or CMC); see clfd train -h")
     emb = commands.add_parser("embed", help=embed.__doc__)
     emb.add_argument("--checkpoint", required=True, help="best.pt or last.pt of a run")
     emb.add_argument("--data", required=True, help="data set directory")
@@ -116,9 +113,16 @@ def main(argv: list[str] | None = None) -> int:
         "reproduce", help="the whole chain: data, training, evaluation, report"
     )
     reproduce.add_arguments(rep)
-    args = parser.parse_args(argv)
+    imp = commands.add_parser("import-videos", help="convert multi-view recordings into a store")
+    video.add_arguments(imp)
+    commands.add_parser("rl", help="DDPG + HER on embedding rewards; see clfd rl -h")
+    tokens = sys.argv[1:] if argv is None else list(argv)
+    if tokens and tokens[0] in ("train", "rl"):  # they parse their own flags
+        args = argparse.Namespace(command=tokens[0], rest=tokens[1:])
+    else:
+        args = parser.parse_args(tokens)
     try:
-        return _dispatch(args, argv)
+        return _dispatch(args)
     except (ValueError, OSError, FloatingPointError, RuntimeError) as e:
         print(f"clfd {args.command}: error: {e}", file=sys.stderr)
         return 2
@@ -129,15 +133,19 @@ def main(argv: list[str] | None = None) -> int:
         return 130
 
 
-def _dispatch(args: argparse.Namespace, argv: list[str] | None) -> int:
-    from clfd import reproduce, train
+def _dispatch(args: argparse.Namespace) -> int:
+    from clfd import reproduce, rl, train, video
 
+    if args.command == "import-videos":
+        return video.run(args)
+    if args.command == "rl":
+        return rl.main(args.rest)
+    if args.command == "train":
+        return train.main(args.rest)
     if args.command == "reproduce":
         return reproduce.run(args)
     if args.command == "gen-demos":
         return gen_demos(args)
-    if args.command == "train":
-        return train.main(argv[1:] if argv else sys.argv[2:])
     if args.command == "embed":
         return embed(args)
     if args.command == "demo":

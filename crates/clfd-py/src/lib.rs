@@ -5,6 +5,7 @@
 
 mod data;
 mod errors;
+mod import;
 mod metrics;
 mod pool;
 mod sim;
@@ -18,5 +19,6 @@ fn _native(m: &Bound<'_, PyModule>) -> PyResult<()> {
     metrics::register(m)?;
     data::register(m)?;
     sim::register(m)?;
+    import::register(m)?;
     Ok(())
 }

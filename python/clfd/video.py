@@ -1,0 +1,319 @@
+"""Import synchronized multi-view recordings into the demo store: ``clfd import-videos``.
+
+    clfd import-videos ~/multiview-pouring --out data/pouring --layout pouring --res 128
+    clfd import-videos recordings/ --out data/mine --layout frames --fps 15
+    clfd import-videos recordings/ --out data/mine --layout videos --splits 8/1/1
+
+Layouts (``SRC`` is the folder given):
+
+- ``pouring``: the Multi-View Pouring release as its users have it: ``SRC/videos/<split>/``
+  (``train``, ``val`` or ``valid`` or ``validation``, ``test``) holding ``<sequence>_view<i>``
+  video files (``.mov``, ``.mp4``, ``.avi``), one per view. Splits come from the folders.
+- ``frames``: ``SRC/<sequence>/<view>/`` folders of numbered images (``.png``, ``.jpg``).
+- ``videos``: ``SRC/<sequence>/`` folders of one video per view (views sorted by file name).
+
+For ``frames`` and ``videos`` the splits are drawn by ``--seed`` in the proportions of
+``--splits``. Views of one sequence that differ in length are trimmed to the shortest with a
+warning, or refused when they differ by more than ``--tolerance`` (a fraction of the longest).
+Frames are resized (area-averaged) to ``--res`` x ``--res`` after a centre crop to a square;
+``--fps`` resamples videos in time (default: every frame). The imported demos have images only:
+training and alignment evaluation run on them unchanged; stage classification and RL refuse.
+Cameras are named ``view0``, ``view1``, ...
+"""
+
+from __future__ import annotations
+
+import argparse
+import pathlib
+import re
+import sys
+import warnings
+from collections.abc import Iterator, Sequence
+from dataclasses import dataclass
+
+import numpy as np
+
+from clfd import DataError, _native
+
+__all__ = ["LAYOUTS", "Recording", "find_sequences", "import_videos"]
+
+LAYOUTS = ("pouring", "frames", "videos")
+VIDEO_SUFFIXES = (".mov", ".mp4", ".avi", ".mkv", ".webm")
+IMAGE_SUFFIXES = (".png", ".jpg", ".jpeg")
+_POURING_SPLITS = {
+    "train": "train",
+    "val": "val",
+    "valid": "val",
+    "validation": "val",
+    "test": "test",
+}
+_VIEW_NAME = re.compile(r"^(?P<sequence>.+)_view(?P<view>\d+)$")
+
+
+@dataclass
+class Recording:
+    """One synchronized recording: a name, its views (video files or frame folders), and the
+    split it belongs to when the layout says (``None``: drawn at import)."""
+
+    name: str
+    views: list[pathlib.Path]
+    split: str | None = None
+
+
+def find_sequences(src: pathlib.Path, layout: str) -> list[Recording]:
+    """The sequences of ``src`` in ``layout``, sorted by name.
+
+    Raises:
+        DataError: no sequences, or sequences with different numbers of views.
+    """
+    if not src.is_dir():
+        raise DataError(f"{src}: not a directory")
+    sequences: list[Recording] = []
+    if layout == "pouring":
+        root = src / "videos" if (src / "videos").is_dir() else src
+        for split_dir in sorted(p for p in root.iterdir() if p.is_dir()):
+            split = _POURING_SPLITS.get(split_dir.name.lower())
+            if split is None:
+                continue
+            groups: dict[str, dict[int, pathlib.Path]] = {}
+            for f in sorted(split_dir.iterdir()):
+                match = _VIEW_NAME.match(f.stem)
+                if f.suffix.lower() in VIDEO_SUFFIXES and match:
+                    groups.setdefault(match["sequence"], {})[int(match["view"])] = f
+            for name, views in sorted(groups.items()):
+                sequences.append(Recording(name, [views[k] for k in sorted(views)], split))
+    elif layout == "frames":
+        for seq in sorted(p for p in src.iterdir() if p.is_dir()):
+            views = sorted(p for p in seq.iterdir() if p.is_dir())
+            if views:
+                sequences.append(Recording(seq.name, views))
+    elif layout == "videos":
+        for seq in sorted(p for p in src.iterdir() if p.is_dir()):
+            views = sorted(f for f in seq.iterdir() if f.suffix.lower() in VIDEO_SUFFIXES)
+            if views:
+                sequences.append(Recording(seq.name, views))
+    else:
+        raise ValueError(f"layout must be one of {', '.join(LAYOUTS)}, got {layout!r}")
+    if not sequences:
+        hint = {
+            "pouring": "videos/<train|val|test>/<sequence>_view<i>.mov files",
+            "frames": "<sequence>/<view>/ folders of numbered images",
+            "videos": "<sequence>/ folders of video files",
+        }[layout]
+        raise DataError(f"{src}: no sequences found for layout {layout!r} (expected {hint})")
+    counts = {len(s.views) for s in sequences}
+    if len(counts) > 1:
+        by_count = {n: [s.name for s in sequences if len(s.views) == n][:3] for n in counts}
+        raise DataError(f"{src}: sequences have different numbers of views: {by_count}")
+    if counts == {1}:
+        raise DataError(f"{src}: every sequence has one view; alignment needs at least two")
+    return sequences
+
+
+def _square(frame: np.ndarray, side: int) -> np.ndarray:
+    """Centre crop to a square, then area-average (or repeat) to ``side`` x ``side``."""
+    import torch
+    import torch.nn.functional as F
+
+    h, w = frame.shape[:2]
+    s = min(h, w)
+    top, left = (h - s) // 2, (w - s) // 2
+    crop = np.ascontiguousarray(frame[top : top + s, left : left + s, :3])
+    if s == side:
+        return crop
+    x = torch.from_numpy(crop).permute(2, 0, 1)[None].float()
+    x = F.interpolate(x, size=(side, side), mode="area" if s > side else "bilinear")
+    return x[0].permute(1, 2, 0).round().clamp(0, 255).byte().numpy()
+
+
+def _read_view(path: pathlib.Path, side: int, fps: float | None) -> list[np.ndarray]:
+    """All frames of one view (a video file or a folder of images), squared to ``side``."""
+    if path.is_dir():
+        files = sorted(f for f in path.iterdir() if f.suffix.lower() in IMAGE_SUFFIXES)
+        if not files:
+            raise DataError(f"{path}: no images ({', '.join(IMAGE_SUFFIXES)})")
+        import matplotlib.image
+
+        frames = []
+        for f in files:
+            try:
+                image = matplotlib.image.imread(f)
+            except Exception as e:
+                raise DataError(f"{f}: unreadable image ({e})") from None
+            if image.dtype != np.uint8:  # PNGs come back as floats in [0, 1]
+                image = (np.clip(image, 0, 1) * 255).round().astype(np.uint8)
+            if image.ndim == 2:
+                image = np.repeat(image[:, :, None], 3, axis=2)
+            frames.append(_square(image, side))
+        return frames
+    return list(_decode_video(path, side, fps))
+
+
+def _decode_video(path: pathlib.Path, side: int, fps: float | None) -> Iterator[np.ndarray]:
+    import av
+
+    try:
+        container = av.open(str(path))
+    except Exception as e:  # PyAV raises its own error types per failure
+        raise DataError(f"{path}: unreadable video ({e})") from None
+    with container:
+        if not container.streams.video:
+            raise DataError(f"{path}: no video stream")
+        stream = container.streams.video[0]
+        rate = float(stream.average_rate or 0) or None
+        keep_every = max(1.0, rate / fps) if fps and rate else 1.0
+        next_keep = 0.0
+        try:
+            for k, frame in enumerate(container.decode(stream)):
+                if k + 1e-9 >= next_keep:
+                    next_keep += keep_every
+                    yield _square(frame.to_ndarray(format="rgb24"), side)
+        except av.error.FFmpegError as e:
+            raise DataError(f"{path}: video decoding failed ({e})") from None
+
+
+def _video_fps(path: pathlib.Path) -> float | None:
+    if path.is_dir():
+        return None
+    import av
+
+    try:
+        with av.open(str(path)) as c:
+            rate = c.streams.video[0].average_rate if c.streams.video else None
+            return float(rate) if rate else None
+    except Exception:
+        return None
+
+
+def _assign_splits(sequences: list[Recording], ratios: Sequence[int], seed: int) -> None:
+    if all(s.split for s in sequences):
+        return
+    total = sum(ratios)
+    n = len(sequences)
+    n_train = round(n * ratios[0] / total)
+    n_val = round(n * (ratios[0] + ratios[1]) / total) - n_train
+    order = np.random.default_rng(seed).permutation(n)
+    for rank, i in enumerate(order):
+        sequences[i].split = (
+            "train" if rank < n_train else "val" if rank < n_train + n_val else "test"
+        )
+
+
+def import_videos(
+    src: str | pathlib.Path,
+    out: str | pathlib.Path,
+    *,
+    layout: str = "videos",
+    resolution: int = 128,
+    fps: float | None = None,
+    splits: Sequence[int] = (8, 1, 1),
+    seed: int = 0,
+    tolerance: float = 0.05,
+    png: bool = False,
+    progress: bool = True,
+) -> dict[str, object]:
+    """Converts the sequences of ``src`` into a demo store at ``out``; resumable (complete
+    demos are kept). Returns ``{"demos", "frames", "trimmed", "skipped"}``.
+
+    Raises:
+        DataError: unreadable videos or images, no sequences, mismatched view counts, views
+            whose lengths differ by more than ``tolerance`` (all naming the file or sequence).
+    """
+    from tqdm import tqdm
+
+    src, out = pathlib.Path(src), pathlib.Path(out)
+    if not 1 <= resolution <= 4096:
+        raise ValueError(f"resolution must be in 1..4096, got {resolution}")
+    sequences = find_sequences(src, layout)
+    _assign_splits(sequences, splits, seed)
+    order = {"train": 0, "val": 1, "test": 2}
+    sequences.sort(key=lambda s: (order[s.split or "train"], s.name))  # manifest order
+    counts = [sum(s.split == k for s in sequences) for k in order]
+    n_views = len(sequences[0].views)
+    cameras = [f"view{i}" for i in range(n_views)]
+    rate = fps or _video_fps(sequences[0].views[0]) or 30.0
+    _native.create_image_dataset(
+        str(out),
+        cameras=cameras,
+        width=resolution,
+        height=resolution,
+        demos=len(sequences),
+        splits=tuple(counts),
+        fps=float(rate),
+        source=f"import:{layout}:{src.name}",
+        png=png,
+    )
+    frames_written, trimmed, skipped = 0, [], 0
+    for index, seq in enumerate(tqdm(sequences, desc="import", disable=not progress)):
+        if (out / f"demo_{index:05d}.mcap").exists():
+            skipped += 1
+            continue
+        views = [_read_view(v, resolution, fps) for v in seq.views]
+        lengths = [len(v) for v in views]
+        if min(lengths) == 0:
+            empty = seq.views[lengths.index(0)]
+            raise DataError(f"{empty}: no frames")
+        if max(lengths) - min(lengths) > tolerance * max(lengths):
+            raise DataError(
+                f"sequence {seq.name}: its views have {lengths} frames, more than "
+                f"{tolerance:.0%} apart (raise --tolerance to trim them to the shortest)"
+            )
+        if len(set(lengths)) > 1:
+            warnings.warn(
+                f"sequence {seq.name}: views have {lengths} frames; trimmed to {min(lengths)}",
+                stacklevel=2,
+            )
+            trimmed.append(seq.name)
+        writer = _native.ImageDemoWriter(str(out), index)
+        for t in range(min(lengths)):
+            writer.write_step(np.ascontiguousarray(np.stack([v[t] for v in views])))
+        writer.finish(seq.split or "train")
+        frames_written += min(lengths) * n_views
+    return {
+        "demos": len(sequences),
+        "frames": frames_written,
+        "trimmed": trimmed,
+        "skipped": skipped,
+    }
+
+
+def add_arguments(parser: argparse.ArgumentParser) -> None:
+    parser.add_argument("src", help="folder of recordings")
+    parser.add_argument("--out", required=True, help="data set directory to write")
+    parser.add_argument("--layout", choices=LAYOUTS, default="videos")
+    parser.add_argument("--res", type=int, default=128, help="image side in pixels")
+    parser.add_argument("--fps", type=float, default=None, help="resample videos to this rate")
+    parser.add_argument("--splits", default="8/1/1", help="train/val/test proportions")
+    parser.add_argument("--seed", type=int, default=0, help="seed of the split draw")
+    parser.add_argument(
+        "--tolerance",
+        type=float,
+        default=0.05,
+        help="largest length difference between views, as a fraction",
+    )
+    parser.add_argument("--png", action="store_true", help="store PNG instead of raw RGB")
+
+
+def run(args: argparse.Namespace) -> int:
+    report = import_videos(
+        args.src,
+        args.out,
+        layout=args.layout,
+        resolution=args.res,
+        fps=args.fps,
+        splits=[int(x) for x in args.splits.split("/")],
+        seed=args.seed,
+        tolerance=args.tolerance,
+        png=args.png,
+    )
+    print(
+        f"{args.out}: {report['demos']} demos ({report['skipped']} already there), "
+        f"{report['frames']} frames; trimmed: {', '.join(report['trimmed']) or 'none'}"
+    )
+    return 0
+
+
+if __name__ == "__main__":
+    parser = argparse.ArgumentParser(prog="clfd import-videos", description=__doc__)
+    add_arguments(parser)
+    sys.exit(run(parser.parse_args()))
