@@ -117,7 +117,7 @@ class PandaPickPlaceEnv(gym.Env):
             raise ValueError(
                 f"camera {camera!r} is not in {demos} (it has {', '.join(self.store.cameras)})"
             )
-        infos = self.store.demos()
+        infos = self._infos = self.store.demos()
         self.goal_demos = FrameIndex(self.store, goal_split).demos
         no_state = [infos[d]["index"] for d in self.goal_demos if not infos[d]["has_robot_state"]]
         if no_state:
@@ -160,7 +160,7 @@ class PandaPickPlaceEnv(gym.Env):
         """(desired goal, start snapshot for place, box start height), cached per demo."""
         if demo in self._goals:
             return self._goals[demo]
-        info = self.store.demos()[demo]
+        info = self._infos[demo]
         states = self.store.states(demo)
         start, end = goal_frames(self.store, demo, self.stage)
         state = self.sim.reset(int(info["seed"]))
@@ -202,7 +202,7 @@ class PandaPickPlaceEnv(gym.Env):
         super().reset(seed=seed)
         demo = self.goal_demos[int(self.np_random.integers(len(self.goal_demos)))]
         self._desired, snapshot, self._box_start_z = self._goal_for(demo)
-        info = self.store.demos()[demo]
+        info = self._infos[demo]
         if snapshot is None:
             self._state = self.sim.reset(int(info["seed"]))
         else:

@@ -36,6 +36,7 @@ import numpy as np
 import torch
 import torch.distributed as dist
 from torch import nn
+from tqdm import tqdm
 
 import clfd
 from clfd import metrics
@@ -265,30 +266,22 @@ def embed_frames(
     """``out[d][c]``: the ``L_d x D`` float32 embeddings of every step of ``demos[d]`` seen from
     ``cameras[c]`` (positions in ``store.demos()``)."""
     device = next(encoder.parameters()).device
-    all_demos = store.demos()
-    requests = [(d, s, c) for d in demos for c in cameras for s in range(all_demos[d]["steps"])]
-    out = np.empty((len(requests), 0), dtype=np.float32)
+    infos = store.demos()
+    steps = [infos[d]["steps"] for d in demos]
+    requests = [(d, s, c) for d in demos for c in cameras for s in range(infos[d]["steps"])]
     chunks = []
-    from tqdm import tqdm
-
     for start in tqdm(
         range(0, len(requests), batch_size), desc="embed", disable=not progress, leave=False
     ):
         part = requests[start : start + batch_size]
         frames = store.read_batch([r[0] for r in part], [r[1] for r in part], [r[2] for r in part])
-        x = preprocess(frames).to(device)
         with torch.autocast(device.type, dtype=torch.bfloat16, enabled=bf16):
-            chunks.append(encoder(x).float().cpu().numpy())
-    out = np.concatenate(chunks) if chunks else out
-    result: list[list[np.ndarray]] = []
-    offset = 0
-    for d in demos:
-        n = all_demos[d]["steps"]
-        views = []
-        for _ in cameras:
-            views.append(np.ascontiguousarray(out[offset : offset + n]))
-            offset += n
-        result.append(views)
+            chunks.append(encoder(preprocess(frames).to(device)).float().cpu().numpy())
+    flat = np.concatenate(chunks)
+    result, offset = [], 0
+    for n in steps:
+        result.append([flat[offset + k * n : offset + (k + 1) * n] for k in range(len(cameras))])
+        offset += n * len(cameras)
     return result
 
 
@@ -454,8 +447,6 @@ def train(config: TrainConfig) -> TrainResult:
         log({"epoch": 0, "val_alignment_error": error, "wall_s": time.perf_counter() - started})
     if world > 1:
         dist.barrier()
-
-    from tqdm import tqdm
 
     views_per_sample = 3 if config.method == "tcn" else 2
     for epoch in range(start_epoch + 1, config.epochs + 1):
