@@ -256,10 +256,19 @@ def plot_embedding_projection(
     in 2-D, coloured by time, one marker per camera. Views that align fall on one curve."""
     plt = _pyplot()
     markers = "os^Dv"
+    columns = min(3, len(embeddings))
+    rows = -(-len(embeddings) // columns)
     fig, axes = plt.subplots(
-        1, len(embeddings), figsize=(4 * len(embeddings), 3.6), dpi=100, squeeze=False
+        rows,
+        columns,
+        figsize=(3.6 * columns + 1, 3.4 * rows),
+        dpi=100,
+        squeeze=False,
+        layout="constrained",
     )
-    for ax, (label, views) in zip(axes[0], embeddings.items(), strict=True):
+    for ax in axes.flat[len(embeddings) :]:
+        ax.axis("off")
+    for ax, (label, views) in zip(axes.flat, embeddings.items(), strict=False):
         stacked = np.concatenate(views)
         xy = _project_2d(stacked, method)
         offset = 0
@@ -279,7 +288,7 @@ def plot_embedding_projection(
         ax.set_xticks([])
         ax.set_yticks([])
     axes[0][0].legend(fontsize=7, loc="best")
-    fig.colorbar(sc, ax=axes[0].tolist(), label="time (fraction of the demo)")
+    fig.colorbar(sc, ax=axes.ravel().tolist(), label="time (fraction of the demo)")
     fig.suptitle(f"{method.upper()} of one test demo's embeddings", fontsize=10)
     fig.savefig(path)
     plt.close(fig)
