@@ -398,6 +398,11 @@ def train(config: TrainConfig) -> TrainResult:
     cmc.to(device)
 
     model: nn.Module = trainable
+    if world > 1 and device.type == "cuda":
+        # Batch statistics over the global batch, as one process would compute them (the
+        # converted layers keep the same parameters, so the optimizer stays valid). CPUs
+        # have no SyncBatchNorm: there each process normalises over its own slice.
+        nn.SyncBatchNorm.convert_sync_batchnorm(trainable)
     if world > 1:
         model = nn.parallel.DistributedDataParallel(
             trainable, device_ids=[device.index] if device.type == "cuda" else None
