@@ -21,6 +21,7 @@ from torch import nn
 from clfd import metrics
 from clfd.data import DemoStore
 from clfd.datasets import FrameIndex, Preprocess
+from clfd.plots import pyplot, save_curves
 from clfd.train import TrainConfig, embed_frames
 
 __all__ = [
@@ -200,20 +201,11 @@ def stage_classification(
 # Pictures
 
 
-def _pyplot():
-    import matplotlib
-
-    matplotlib.use("Agg")
-    import matplotlib.pyplot as plt
-
-    return plt
-
-
 def plot_alignment_curves(
     histories: Mapping[str, Sequence[Sequence[Mapping[str, Any]]]], path: pathlib.Path, title: str
 ) -> None:
     """Validation alignment error over epochs: one colour per method, one line per seed."""
-    plt = _pyplot()
+    plt = pyplot()
     fig, ax = plt.subplots(figsize=(6, 4), dpi=110)
     for k, (label, runs) in enumerate(histories.items()):
         for s, rows in enumerate(runs):
@@ -226,14 +218,7 @@ def plot_alignment_curves(
                 ms=3,
                 label=label if s == 0 else None,
             )
-    ax.set_xlabel("epoch")
-    ax.set_ylabel("validation alignment error [%]")
-    ax.set_title(title)
-    ax.grid(alpha=0.3)
-    ax.legend()
-    fig.tight_layout()
-    fig.savefig(path)
-    plt.close(fig)
+    save_curves(fig, ax, path, title=title, xlabel="epoch", ylabel="validation alignment error [%]")
 
 
 def _project_2d(points: np.ndarray, method: str) -> np.ndarray:
@@ -254,7 +239,7 @@ def plot_embedding_projection(
 ) -> None:
     """One panel per run: the embeddings of one test demo (``embeddings[run][camera]``, L x D)
     in 2-D, coloured by time, one marker per camera. Views that align fall on one curve."""
-    plt = _pyplot()
+    plt = pyplot()
     markers = "os^Dv"
     columns = min(3, len(embeddings))
     rows = -(-len(embeddings) // columns)
@@ -304,7 +289,7 @@ def plot_nearest_neighbours(
 ) -> None:
     """Top row: evenly spaced frames of ``demo`` from the query camera; bottom row: the frame
     of the reference camera nearest in embedding space, with its step."""
-    plt = _pyplot()
+    plt = pyplot()
     (query_cam, query_emb), (ref_cam, ref_emb) = query, reference
     nearest, _ = metrics.nearest_neighbours(query_emb, ref_emb)
     steps = np.linspace(0, len(query_emb) - 1, frames).astype(int)

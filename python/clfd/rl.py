@@ -171,26 +171,17 @@ def evaluate_policy(model, env, episodes: int, seed: int) -> dict[str, float]:
 
 
 def plot_rewards(curves: dict[str, list[float]], path: pathlib.Path, title: str) -> None:
-    import matplotlib
+    """Accumulated reward per episode: faint raw curves, solid running means."""
+    from clfd.plots import pyplot, save_curves
 
-    matplotlib.use("Agg")
-    import matplotlib.pyplot as plt
-
-    fig, ax = plt.subplots(figsize=(6, 4), dpi=110)
+    fig, ax = pyplot().subplots(figsize=(6, 4), dpi=110)
     for k, (label, rewards) in enumerate(curves.items()):
         rewards = np.asarray(rewards)
         ax.plot(rewards, color=f"C{k}", alpha=0.25)
         window = max(1, min(20, len(rewards) // 5))
         smooth = np.convolve(rewards, np.ones(window) / window, mode="valid")
         ax.plot(np.arange(window - 1, len(rewards)), smooth, color=f"C{k}", label=label)
-    ax.set_xlabel("episode")
-    ax.set_ylabel("accumulated reward")
-    ax.set_title(title)
-    ax.grid(alpha=0.3)
-    ax.legend()
-    fig.tight_layout()
-    fig.savefig(path)
-    plt.close(fig)
+    save_curves(fig, ax, path, title=title, xlabel="episode", ylabel="accumulated reward")
 
 
 def train_agent(config: RLConfig) -> dict[str, Any]:
