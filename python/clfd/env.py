@@ -152,7 +152,6 @@ class PandaPickPlaceEnv(gym.Env):
         self._desired = np.zeros(goal_dim, np.float32)
         self._box_start_z = 0.0
         self._steps = 0
-        self._frame: np.ndarray | None = None
 
     # -- goals ---------------------------------------------------------------------------------
 
@@ -215,21 +214,8 @@ class PandaPickPlaceEnv(gym.Env):
     def step(
         self, action: np.ndarray
     ) -> tuple[dict[str, np.ndarray], float, bool, bool, dict[str, Any]]:
-        action = np.asarray(action, dtype=np.float32)
-        if action.shape != (8,):
-            raise ValueError(f"action must have shape (8,), got {action.shape}")
-        if not np.isfinite(action).all():
-            raise ValueError(f"action has NaN or inf values: {action}")
-        action = np.clip(action, -1.0, 1.0)
-        command = np.empty(8, np.float32)
-        command[:7] = action[:7] * self.max_speed * self.velocity_limits
-        command[7] = action[7]
-        self._state = self.sim.step(command)
-        self._steps += 1
-        obs = self._observe()
-        info = self._info(obs)
-        reward = float(self.compute_reward(obs["achieved_goal"], obs["desired_goal"], info))
-        truncated = self._steps >= self.max_steps
+        self._advance(action)
+        obs, reward, truncated, info = self._outcome(*self._features())
         return obs, reward, False, truncated, info
 
     def compute_reward(
@@ -262,30 +248,58 @@ class PandaPickPlaceEnv(gym.Env):
     def _info(self, obs: dict[str, np.ndarray]) -> dict[str, Any]:
         return {"is_success": self._success(), "demo": self._demo, "step": self._steps}
 
+    def _advance(self, action: np.ndarray) -> None:
+        """Checks and scales one action and steps the physics with it."""
+        action = np.asarray(action, dtype=np.float32)
+        if action.shape != (8,):
+            raise ValueError(f"action must have shape (8,), got {action.shape}")
+        if not np.isfinite(action).all():
+            raise ValueError(f"action has NaN or inf values: {action}")
+        action = np.clip(action, -1.0, 1.0)
+        command = np.empty(8, np.float32)
+        command[:7] = action[:7] * self.max_speed * self.velocity_limits
+        command[7] = action[7]
+        self._state = self.sim.step(command)
+        self._steps += 1
+
+    def _frame(self) -> np.ndarray:
+        """``1 x H x W x 3``: the encoder's camera at the data set's resolution."""
+        return self.sim.render([self.camera], self.store.width)
+
     def _features(self) -> tuple[np.ndarray, np.ndarray]:
+        """(observation features, achieved goal) of the current state."""
         s = self._state
         if self.goal == "embedding":
             assert self.encoder is not None
-            resolution = self.store.width
-            frame = self.sim.render([self.camera], resolution)
-            embedding = self.encoder(frame)[0]
+            embedding = self.encoder(self._frame())[0]
             return embedding, embedding
         features = np.concatenate([s["box_position"], s["tcp_position"]]).astype(np.float32)
         achieved = s["tcp_position"] if self.goal == "reach" else s["box_position"]
         return features, np.asarray(achieved, np.float32)
 
     def _observe(self) -> dict[str, np.ndarray]:
+        return self._observation(*self._features())
+
+    def _observation(self, features: np.ndarray, achieved: np.ndarray) -> dict[str, np.ndarray]:
         s = self._state
-        features, achieved = self._features()
         gripper = np.float32([s["finger_positions"].sum()])
         observation = np.concatenate(
             [features, s["joint_positions"], s["joint_velocities"], gripper]
         ).astype(np.float32)
         return {
             "observation": observation,
-            "achieved_goal": achieved.astype(np.float32),
+            "achieved_goal": np.asarray(achieved, np.float32),
             "desired_goal": self._desired.copy(),
         }
+
+    def _outcome(
+        self, features: np.ndarray, achieved: np.ndarray
+    ) -> tuple[dict[str, np.ndarray], float, bool, dict[str, Any]]:
+        """(observation, reward, truncated, info) after a step, from the state's features."""
+        obs = self._observation(features, achieved)
+        info = self._info(obs)
+        reward = float(self.compute_reward(obs["achieved_goal"], obs["desired_goal"], info))
+        return obs, reward, self._steps >= self.max_steps, info
 
 
 def make_vector_env(demos: str | os.PathLike[str], num_envs: int, **kwargs: Any) -> VectorPandaEnv:
@@ -312,38 +326,18 @@ class VectorPandaEnv:
         actions = np.asarray(actions, dtype=np.float32)
         if actions.shape != (self.num_envs, 8):
             raise ValueError(f"actions must have shape ({self.num_envs}, 8), got {actions.shape}")
-        first = self.envs[0]
-        encoder = first.encoder
         # Physics for every env, then one render per env and one batched encoder call.
         for env, action in zip(self.envs, actions, strict=True):
-            if not np.isfinite(action).all():
-                raise ValueError(f"action has NaN or inf values: {action}")
-            command = np.empty(8, np.float32)
-            command[:7] = np.clip(action[:7], -1, 1) * env.max_speed * env.velocity_limits
-            command[7] = np.clip(action[7], -1, 1)
-            env._state = env.sim.step(command)
-            env._steps += 1
+            env._advance(action)
+        encoder = self.envs[0].encoder
         if encoder is not None:
-            frames = np.concatenate([e.sim.render([e.camera], e.store.width) for e in self.envs])
-            embeddings = encoder(frames)
+            embeddings = encoder(np.concatenate([env._frame() for env in self.envs]))
+            features = [(e, e) for e in embeddings]
+        else:
+            features = [env._features() for env in self.envs]
         results = []
-        for i, env in enumerate(self.envs):
-            s = env._state
-            if encoder is not None:
-                features = achieved = embeddings[i]
-            else:
-                features, achieved = env._features()
-            gripper = np.float32([s["finger_positions"].sum()])
-            obs = {
-                "observation": np.concatenate(
-                    [features, s["joint_positions"], s["joint_velocities"], gripper]
-                ).astype(np.float32),
-                "achieved_goal": np.asarray(achieved, np.float32),
-                "desired_goal": env._desired.copy(),
-            }
-            info = env._info(obs)
-            reward = float(env.compute_reward(obs["achieved_goal"], obs["desired_goal"], info))
-            truncated = env._steps >= env.max_steps
+        for env, (feature, achieved) in zip(self.envs, features, strict=True):
+            obs, reward, truncated, info = env._outcome(feature, achieved)
             if truncated:
                 info["final_observation"] = obs
                 obs, _ = env.reset()
