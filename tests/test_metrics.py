@@ -1,5 +1,9 @@
 """clfd.metrics against a plain numpy reference, on random data and on hand-made cases."""
 
+import os
+import subprocess
+import sys
+
 import clfd
 import numpy as np
 import pytest
@@ -145,3 +149,56 @@ def test_set_rejects_bad_structure():
         metrics.alignment_error_set([[one, one], [one]])
     with pytest.raises(clfd.InvalidInputError, match=r"demos\[0\]\[1\] has 2"):
         metrics.alignment_error_set([[one, one[:2]]])
+
+
+@pytest.mark.parametrize("length", [1, 47, 300, 1000])
+def test_every_supported_kernel_path_gives_the_baseline_indices(length):
+    rng = np.random.default_rng(length)
+    a = rng.standard_normal((length, 32), dtype=np.float32)
+    b = rng.standard_normal((length + 5, 32), dtype=np.float32)
+    want, _ = metrics.nearest_neighbours(a, b, isa="baseline")
+    assert metrics.instruction_sets()[-1] == "baseline"
+    for isa in metrics.instruction_sets():
+        index, distance = metrics.nearest_neighbours(a, b, isa=isa)
+        np.testing.assert_array_equal(index, want, err_msg=isa)
+        assert_same_neighbours(a, b, index, distance)
+        sim = metrics.cosine_similarity(a, b, isa=isa)
+        np.testing.assert_allclose(
+            sim, metrics.cosine_similarity(a, b, isa="baseline"), atol=1e-6, err_msg=isa
+        )
+
+
+def run_with_isa(value: str, code: str) -> subprocess.CompletedProcess[str]:
+    env = dict(os.environ, CLFD_ISA=value)
+    return subprocess.run(
+        [sys.executable, "-c", code], env=env, capture_output=True, text=True, timeout=120
+    )
+
+
+def test_clfd_isa_forces_every_supported_path():
+    code = (
+        "import numpy as np; from clfd import metrics; "
+        "a = np.random.default_rng(0).standard_normal((200, 32), dtype=np.float32); "
+        "print(metrics.instruction_set(), metrics.nearest_neighbours(a, a[::-1].copy())[0].sum())"
+    )
+    outputs = {}
+    for isa in metrics.instruction_sets():
+        done = run_with_isa(isa, code)
+        assert done.returncode == 0, done.stderr
+        name, checksum = done.stdout.split()
+        assert name == isa
+        outputs[isa] = checksum
+    assert len(set(outputs.values())) == 1, outputs
+
+
+def test_clfd_isa_refuses_unknown_or_unavailable_paths():
+    code = "from clfd import metrics; metrics.alignment_error([[0.0]], [[1.0]])"
+    done = run_with_isa("sse9", code)
+    assert done.returncode != 0
+    assert 'CLFD_ISA: unknown instruction set "sse9"' in done.stderr
+    missing = [isa for isa in ("avx512", "avx2") if isa not in metrics.instruction_sets()]
+    for isa in missing:
+        done = run_with_isa(isa, code)
+        assert f"CLFD_ISA: this CPU cannot run the {isa} kernels" in done.stderr
+    with pytest.raises(clfd.InvalidInputError, match="isa: unknown instruction set"):
+        metrics.nearest_neighbours(np.ones((2, 2)), np.ones((2, 2)), isa="neon")

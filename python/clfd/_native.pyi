@@ -24,6 +24,7 @@ __all__ = [
     "alignment_error_set",
     "cosine_similarity",
     "metrics_instruction_set",
+    "metrics_instruction_sets",
     "nearest_neighbours",
 ]
 
@@ -43,16 +44,19 @@ class DataError(ClfdError, OSError):
 F32Matrix = npt.NDArray[np.float32]
 
 def nearest_neighbours(
-    query: F32Matrix, reference: F32Matrix
+    query: F32Matrix, reference: F32Matrix, *, isa: str | None = None
 ) -> tuple[npt.NDArray[np.int64], npt.NDArray[np.float32]]:
     """Nearest row of ``reference`` (Euclidean) for every row of ``query``.
+
+    ``isa`` forces a kernel path (``"avx512"``, ``"avx2"``, ``"baseline"``); ``None`` uses
+    ``CLFD_ISA`` or else the best this CPU has.
 
     Returns:
         ``(index, distance)``, both of length ``len(query)``; ties go to the lower index.
 
     Raises:
-        InvalidInputError: not a 2-d C-contiguous float32 array, empty, NaN/inf, or the two
-            embedding dimensions differ.
+        InvalidInputError: not a 2-d C-contiguous float32 array, empty, NaN/inf, the two
+            embedding dimensions differ, or ``isa`` / ``CLFD_ISA`` names a path this CPU lacks.
     """
 
 def alignment_error(a: F32Matrix, b: F32Matrix) -> float:
@@ -73,15 +77,24 @@ def alignment_error_set(demos: list[list[F32Matrix]]) -> tuple[float, npt.NDArra
             different lengths, or any array as in ``nearest_neighbours``.
     """
 
-def cosine_similarity(a: F32Matrix, b: F32Matrix) -> F32Matrix:
+def cosine_similarity(a: F32Matrix, b: F32Matrix, *, isa: str | None = None) -> F32Matrix:
     """``len(a) x len(b)`` cosine similarities; all-zero rows have similarity 0.
+
+    ``isa`` as in ``nearest_neighbours``.
 
     Raises:
         InvalidInputError: as ``nearest_neighbours``.
     """
 
 def metrics_instruction_set() -> str:
-    """``"avx512f"``, ``"avx2+fma"`` or ``"baseline"``: what the metric kernels run with here."""
+    """``"avx512"``, ``"avx2"`` or ``"baseline"``: what the metric kernels run with here.
+
+    Raises:
+        InvalidInputError: ``CLFD_ISA`` names an unknown path or one this CPU lacks.
+    """
+
+def metrics_instruction_sets() -> list[str]:
+    """Every kernel path this CPU can run, best first (``"baseline"`` always last)."""
 
 @final
 class DemoStore:
@@ -118,7 +131,8 @@ class DemoStore:
     def states(self, demo: int) -> dict[str, npt.NDArray[np.generic]]:
         """Per-step arrays: joint_positions (L x 7), joint_velocities, finger_positions,
         tcp_position, box_position, box_rotation, goal_position, action (L x 8),
-        gripper_command, stage (0 pick / 1 place), success, grasped.
+        gripper_command, stage (0 pick / 1 place), success, grasped, picked (the box held 2 cm
+        clear of the table: the pick stage's success).
 
         Raises:
             InvalidInputError: the demo has images only.
@@ -162,7 +176,7 @@ class Sim:
         """8 values (7 joint velocities in rad/s, gripper in [-1, 1]) for one control period.
 
         Returns step, time, joint_positions, joint_velocities, finger_positions,
-        gripper_command, grasped, tcp_position, box_position, box_rotation, goal_position,
+        gripper_command, grasped, picked, tcp_position, box_position, box_rotation, goal_position,
         stage (0 pick / 1 place), success.
 
         Raises:

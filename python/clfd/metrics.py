@@ -8,6 +8,11 @@ is first converted with ``np.ascontiguousarray(x, dtype=np.float32)``, which cop
 Alignment error is the TCN definition (see DESIGN.md): for synchronized views ``a`` and ``b``
 of ``L`` frames, ``AE(a, b) = mean_i |i - j*(i)| / L`` with ``j*(i)`` the nearest frame of ``b``
 to frame ``i`` of ``a``; reported in percent. Nearest-neighbour ties go to the lower index.
+
+The kernels run with the best instruction set the CPU has (``instruction_set()``); the
+environment variable ``CLFD_ISA=avx512|avx2|baseline`` forces one for the whole process, and
+``nearest_neighbours`` / ``cosine_similarity`` take ``isa=`` for one call. A path the CPU lacks
+is refused with ``InvalidInputError``, never silently replaced.
 """
 
 from __future__ import annotations
@@ -25,6 +30,7 @@ __all__ = [
     "alignment_error_set",
     "cosine_similarity",
     "instruction_set",
+    "instruction_sets",
     "nearest_neighbours",
 ]
 
@@ -41,15 +47,18 @@ def _as_f32_matrix(x: npt.ArrayLike, name: str) -> npt.NDArray[np.float32]:
 
 
 def nearest_neighbours(
-    query: npt.ArrayLike, reference: npt.ArrayLike
+    query: npt.ArrayLike, reference: npt.ArrayLike, *, isa: str | None = None
 ) -> tuple[npt.NDArray[np.int64], npt.NDArray[np.float32]]:
     """For each row of ``query`` the index of, and distance to, its nearest row of ``reference``.
 
+    ``isa`` forces a kernel path for this call (one of ``instruction_sets()``).
+
     Raises:
-        InvalidInputError: wrong rank, empty, NaN/inf, or mismatched embedding dimension.
+        InvalidInputError: wrong rank, empty, NaN/inf, mismatched embedding dimension, or a
+            kernel path this CPU lacks.
     """
     return _native.nearest_neighbours(
-        _as_f32_matrix(query, "query"), _as_f32_matrix(reference, "reference")
+        _as_f32_matrix(query, "query"), _as_f32_matrix(reference, "reference"), isa=isa
     )
 
 
@@ -83,15 +92,28 @@ def alignment_error_set(
     return (mean, pairs) if return_pairs else mean
 
 
-def cosine_similarity(a: npt.ArrayLike, b: npt.ArrayLike) -> npt.NDArray[np.float32]:
+def cosine_similarity(
+    a: npt.ArrayLike, b: npt.ArrayLike, *, isa: str | None = None
+) -> npt.NDArray[np.float32]:
     """The ``len(a) x len(b)`` cosine-similarity matrix; all-zero rows give 0.
+
+    ``isa`` as in ``nearest_neighbours``.
 
     Raises:
         InvalidInputError: as ``nearest_neighbours``.
     """
-    return _native.cosine_similarity(_as_f32_matrix(a, "a"), _as_f32_matrix(b, "b"))
+    return _native.cosine_similarity(_as_f32_matrix(a, "a"), _as_f32_matrix(b, "b"), isa=isa)
 
 
 def instruction_set() -> str:
-    """The SIMD instruction set the kernels picked on this CPU."""
+    """The kernel path in use: ``CLFD_ISA`` if set, else the best this CPU has.
+
+    Raises:
+        InvalidInputError: ``CLFD_ISA`` names an unknown path or one this CPU lacks.
+    """
     return _native.metrics_instruction_set()
+
+
+def instruction_sets() -> list[str]:
+    """Every kernel path this CPU can run, best first: ``avx512``, ``avx2``, ``baseline``."""
+    return _native.metrics_instruction_sets()

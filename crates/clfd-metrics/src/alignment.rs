@@ -8,7 +8,7 @@ use rayon::prelude::*;
 
 use crate::kernel::PackedReference;
 use crate::neighbours::{nearest_neighbours, nearest_with_packed};
-use crate::{Embeddings, MetricsError};
+use crate::{Embeddings, Isa, MetricsError};
 
 /// The alignment error of one ordered view pair of one demo.
 #[derive(Debug, Clone, Copy, PartialEq)]
@@ -81,6 +81,7 @@ pub fn alignment_error_set(demos: &[Vec<Embeddings<'_>>]) -> Result<AlignmentSet
             check_synchronized(&views[0], view)?;
         }
     }
+    let isa = Isa::selected()?;
     let packed: Vec<Vec<PackedReference>> = demos
         .par_iter()
         .map(|views| {
@@ -101,7 +102,7 @@ pub fn alignment_error_set(demos: &[Vec<Embeddings<'_>>]) -> Result<AlignmentSet
     let pairs: Vec<PairError> = jobs
         .par_iter()
         .map(|&(d, q, r)| {
-            let found = nearest_with_packed(&demos[d][q], &demos[d][r], &packed[d][r]);
+            let found = nearest_with_packed(isa, &demos[d][q], &demos[d][r], &packed[d][r]);
             PairError {
                 demo: d,
                 query_view: q,

@@ -1,4 +1,5 @@
-//! The one error type of this crate: every variant is bad input, named after the argument.
+//! The one error type of this crate: every variant is bad input, named after the argument
+//! (or after `CLFD_ISA`, for a kernel path this CPU cannot run).
 
 /// Why a metric could not be computed. Each message names the offending argument.
 #[derive(Debug, Clone, PartialEq, thiserror::Error)]
@@ -41,4 +42,12 @@ pub enum MetricsError {
     TooFewViews { demo: usize, views: usize },
     #[error("no demos given")]
     NoDemos,
+    #[error("{origin}: unknown instruction set {name:?} (expected avx512, avx2 or baseline)")]
+    UnknownIsa { origin: String, name: String },
+    #[error("{origin}: this CPU cannot run the {name} kernels (it can run: {available})")]
+    UnsupportedIsa {
+        origin: String,
+        name: String,
+        available: String,
+    },
 }

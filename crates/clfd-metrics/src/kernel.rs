@@ -1,13 +1,22 @@
-//! The register-tiled inner-product kernel shared by nearest neighbours and cosine similarity.
+//! The register-tiled inner-product kernels shared by nearest neighbours and cosine similarity.
 //!
 //! The reference set is packed once into panels of [`PANEL`] columns stored dimension-major, so
-//! that one vector load gives one dimension of 16 reference frames. A tile of `R` query rows is
+//! that one vector load gives one dimension of 16 reference frames; a chunk of query rows is
+//! packed into tiles of `R` rows, also dimension-major, so that the `R` values of one dimension
+//! are adjacent and each is broadcast straight from memory. A tile of `R` query rows is
 //! multiplied against a strip of `C` reference columns with `R x C` accumulators held in
-//! registers; the tile loops run over column blocks that stay in L1 while every query tile of
-//! a row chunk passes over them. The generic code is compiled once per instruction set through
-//! `#[target_feature]` wrappers and the best one is picked at run time.
+//! registers, then the strip's scores are folded into the tile's running best (nearest
+//! neighbours) or stored (cosine similarity).
+//!
+//! There is one hand-written kernel per instruction set: AVX-512F (12 x 32 tiles, 24 zmm
+//! accumulators), AVX2 + FMA (6 x 16 tiles, 12 ymm accumulators) and a portable baseline
+//! (2 x 16 tiles left to the compiler, no FMA). [`Isa::selected`] picks the best one the CPU
+//! has, or the one named by the `CLFD_ISA` environment variable.
 
+use std::mem::MaybeUninit;
 use std::sync::OnceLock;
+
+use crate::MetricsError;
 
 /// Reference columns per packed panel (one AVX-512 vector, two AVX2 vectors).
 pub(crate) const PANEL: usize = 16;
@@ -15,14 +24,131 @@ pub(crate) const PANEL: usize = 16;
 const MAX_STRIP: usize = 32;
 /// Query rows per parallel task; a multiple of every tile height below.
 pub(crate) const CHUNK_ROWS: usize = 48;
-/// Strips per cache block: 256 columns x D = 32 is 32 KiB of packed reference.
-const BLOCK_COLUMNS: usize = 256;
 
-/// A reference set packed for the kernel, with padding columns that can never win.
+/// An instruction set the metric kernels can run with.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Hash)]
+pub enum Isa {
+    /// AVX-512F: 12 x 32 tiles in zmm registers.
+    Avx512,
+    /// AVX2 and FMA: 6 x 16 tiles in ymm registers.
+    Avx2,
+    /// Portable Rust without FMA, whatever the compiler makes of it.
+    Baseline,
+}
+
+/// The environment variable that forces a kernel path.
+pub const ISA_VARIABLE: &str = "CLFD_ISA";
+
+impl Isa {
+    /// Every path, best first.
+    pub const ALL: [Isa; 3] = [Isa::Avx512, Isa::Avx2, Isa::Baseline];
+
+    /// The name used by `CLFD_ISA`: `avx512`, `avx2` or `baseline`.
+    pub fn name(self) -> &'static str {
+        match self {
+            Isa::Avx512 => "avx512",
+            Isa::Avx2 => "avx2",
+            Isa::Baseline => "baseline",
+        }
+    }
+
+    /// The path called `name` (as [`Isa::name`] spells it, any case), if there is one.
+    pub fn from_name(name: &str) -> Option<Isa> {
+        Isa::ALL
+            .into_iter()
+            .find(|isa| isa.name().eq_ignore_ascii_case(name.trim()))
+    }
+
+    /// Whether this CPU can run the path.
+    pub fn is_supported(self) -> bool {
+        match self {
+            #[cfg(target_arch = "x86_64")]
+            Isa::Avx512 => std::is_x86_feature_detected!("avx512f"),
+            #[cfg(target_arch = "x86_64")]
+            Isa::Avx2 => {
+                std::is_x86_feature_detected!("avx2") && std::is_x86_feature_detected!("fma")
+            }
+            Isa::Baseline => true,
+            #[allow(unreachable_patterns)]
+            _ => false,
+        }
+    }
+
+    /// The paths this CPU can run, best first (always ends with [`Isa::Baseline`]).
+    pub fn supported() -> Vec<Isa> {
+        Isa::ALL.into_iter().filter(|i| i.is_supported()).collect()
+    }
+
+    /// The best path this CPU can run.
+    pub fn detected() -> Isa {
+        Isa::supported()[0]
+    }
+
+    /// The path the metric functions use: the one `CLFD_ISA` names, or else the detected one.
+    ///
+    /// Read once per process. An unknown name, or a path this CPU lacks, is an error (returned
+    /// by every metric function) rather than a silent fall-back.
+    pub fn selected() -> Result<Isa, MetricsError> {
+        static SELECTED: OnceLock<Result<Isa, MetricsError>> = OnceLock::new();
+        SELECTED
+            .get_or_init(|| match std::env::var(ISA_VARIABLE) {
+                Err(std::env::VarError::NotPresent) => Ok(Isa::detected()),
+                Err(std::env::VarError::NotUnicode(value)) => Err(MetricsError::UnknownIsa {
+                    origin: ISA_VARIABLE.into(),
+                    name: value.to_string_lossy().into_owned(),
+                }),
+                Ok(value) if value.trim().is_empty() || value.trim() == "auto" => {
+                    Ok(Isa::detected())
+                }
+                Ok(value) => parse_isa(ISA_VARIABLE, &value, &Isa::supported()),
+            })
+            .clone()
+    }
+
+    /// The path called `name` if this CPU can run it, else an error that says why and names
+    /// the paths it can run.
+    pub fn parse(name: &str) -> Result<Isa, MetricsError> {
+        parse_isa("isa", name, &Isa::supported())
+    }
+
+    /// `Ok(self)` when this CPU can run the path, else an error naming `origin` and what it has.
+    pub(crate) fn require(self, origin: &str) -> Result<Isa, MetricsError> {
+        parse_isa(origin, self.name(), &Isa::supported())
+    }
+}
+
+/// The path called `value`, checked against `supported`; `origin` names where `value` came from.
+fn parse_isa(origin: &str, value: &str, supported: &[Isa]) -> Result<Isa, MetricsError> {
+    let isa = Isa::from_name(value).ok_or_else(|| MetricsError::UnknownIsa {
+        origin: origin.into(),
+        name: value.into(),
+    })?;
+    if supported.contains(&isa) {
+        Ok(isa)
+    } else {
+        Err(MetricsError::UnsupportedIsa {
+            origin: origin.into(),
+            name: isa.name().into(),
+            available: supported
+                .iter()
+                .map(|i| i.name())
+                .collect::<Vec<_>>()
+                .join(", "),
+        })
+    }
+}
+
+/// The name of the path the kernels use here: `avx512`, `avx2` or `baseline`.
+pub fn instruction_set() -> Result<&'static str, MetricsError> {
+    Isa::selected().map(Isa::name)
+}
+
+/// A reference set packed for the kernels, with padding columns that can never win.
 pub(crate) struct PackedReference {
     panels: Vec<f32>,
-    /// Squared norms, `+inf` for padding columns.
-    sq_norms: Vec<f32>,
+    /// Half the squared norms, `+inf` for padding columns: the nearest-neighbour score of a
+    /// column is `|b|^2 / 2 - a.b`, which ranks as the squared distance does.
+    half_sq_norms: Vec<f32>,
     cols: usize,
     dim: usize,
 }
@@ -32,213 +158,484 @@ impl PackedReference {
     pub(crate) fn new(data: &[f32], cols: usize, dim: usize) -> Self {
         let padded = cols.div_ceil(MAX_STRIP) * MAX_STRIP;
         let mut panels = vec![0.0f32; padded * dim];
-        let mut sq_norms = vec![f32::INFINITY; padded];
+        let mut half_sq_norms = vec![f32::INFINITY; padded];
         for (j, row) in data.chunks_exact(dim).enumerate() {
             let (panel, lane) = (j / PANEL, j % PANEL);
             for (k, &v) in row.iter().enumerate() {
                 panels[panel * dim * PANEL + k * PANEL + lane] = v;
             }
-            sq_norms[j] = row.iter().map(|v| v * v).sum();
+            half_sq_norms[j] = 0.5 * row.iter().map(|v| v * v).sum::<f32>();
         }
         Self {
             panels,
-            sq_norms,
+            half_sq_norms,
             cols,
             dim,
         }
     }
 
     fn padded_cols(&self) -> usize {
-        self.sq_norms.len()
+        self.half_sq_norms.len()
     }
 
-    fn strip(&self, s: usize, width: usize) -> &[f32] {
-        &self.panels[s * width * self.dim..(s + 1) * width * self.dim]
+    /// Runs the nearest-neighbour kernel on one chunk of query rows (row-major), writing the
+    /// index of the lowest-scoring reference column of each row; ties go to the lower index.
+    pub(crate) fn nearest_chunk(&self, isa: Isa, rows: &[f32], out: &mut [u32]) {
+        match isa {
+            // SAFETY: an `Isa` other than the baseline reaches here only through
+            // `Isa::selected` or `Isa::require`, which checked that the CPU has it.
+            #[cfg(target_arch = "x86_64")]
+            Isa::Avx512 => unsafe { x86::nearest_avx512(self, rows, out) },
+            // SAFETY: as above.
+            #[cfg(target_arch = "x86_64")]
+            Isa::Avx2 => unsafe { x86::nearest_avx2(self, rows, out) },
+            _ => nearest_baseline(self, rows, out),
+        }
+    }
+
+    /// Dot products of each query row with every reference column, row-major into `out`,
+    /// which holds `rows x cols` values when it returns (every element is written).
+    pub(crate) fn dot_chunk(&self, isa: Isa, rows: &[f32], out: &mut [MaybeUninit<f32>]) {
+        match isa {
+            // SAFETY: as in `nearest_chunk`.
+            #[cfg(target_arch = "x86_64")]
+            Isa::Avx512 => unsafe { x86::dot_avx512(self, rows, out) },
+            // SAFETY: as in `nearest_chunk`.
+            #[cfg(target_arch = "x86_64")]
+            Isa::Avx2 => unsafe { x86::dot_avx2(self, rows, out) },
+            _ => dot_baseline(self, rows, out),
+        }
     }
 }
 
-/// The instruction set the kernels run with on this machine.
-#[derive(Debug, Clone, Copy, PartialEq, Eq)]
-enum Isa {
-    Avx512,
-    Avx2Fma,
-    Baseline,
+/// Query rows packed into tiles of `height` rows, each tile dimension-major
+/// (`tile[k * height + r]`), zero-padded to whole tiles.
+struct PackedQueries {
+    values: Vec<f32>,
+    tiles: usize,
+    rows: usize,
 }
 
-fn detected_isa() -> Isa {
-    static ISA: OnceLock<Isa> = OnceLock::new();
-    *ISA.get_or_init(|| {
-        #[cfg(target_arch = "x86_64")]
-        {
-            if std::is_x86_feature_detected!("avx512f") {
-                return Isa::Avx512;
-            }
-            if std::is_x86_feature_detected!("avx2") && std::is_x86_feature_detected!("fma") {
-                return Isa::Avx2Fma;
+impl PackedQueries {
+    fn new(rows: &[f32], dim: usize, height: usize) -> Self {
+        let n = rows.len() / dim;
+        let tiles = n.div_ceil(height);
+        let mut values = vec![0.0f32; tiles * height * dim];
+        for (i, row) in rows.chunks_exact(dim).enumerate() {
+            let tile = &mut values[(i / height) * height * dim..];
+            for (k, &v) in row.iter().enumerate() {
+                tile[k * height + i % height] = v;
             }
         }
-        Isa::Baseline
-    })
-}
+        Self {
+            values,
+            tiles,
+            rows: n,
+        }
+    }
 
-/// The name of the instruction set the kernels use here: `avx512f`, `avx2+fma` or `baseline`.
-pub fn instruction_set() -> &'static str {
-    match detected_isa() {
-        Isa::Avx512 => "avx512f",
-        Isa::Avx2Fma => "avx2+fma",
-        Isa::Baseline => "baseline",
+    /// Tile `t`: `height x dim` values, dimension-major.
+    fn tile(&self, t: usize) -> &[f32] {
+        let size = self.values.len() / self.tiles;
+        &self.values[t * size..(t + 1) * size]
     }
 }
 
-/// `R x C` dot products of `R` query rows (row-major, stride `dim`) with one packed strip.
+/// The lowest `(value, index)` of a row's per-lane bests; ties go to the lower index.
+fn reduce_lanes(values: &[f32], indices: &[u32]) -> u32 {
+    let (mut value, mut index) = (f32::INFINITY, u32::MAX);
+    for (&v, &j) in values.iter().zip(indices) {
+        if v < value || (v == value && j < index) {
+            value = v;
+            index = j;
+        }
+    }
+    // Only reachable when every score overflowed to +inf: fall back to the first frame.
+    if index == u32::MAX {
+        0
+    } else {
+        index
+    }
+}
+
+/// Baseline tile: 2 x 16 accumulators are 8 SSE registers, leaving room for the 4 loads of a
+/// panel row (a taller tile spills on x86-64's 16 registers).
+const BASE_R: usize = 2;
+const BASE_C: usize = 16;
+
+/// `R x C` dot products of a packed query tile with one panel.
 #[inline(always)]
-fn dot_tile<const R: usize, const C: usize, const FMA: bool>(
-    a: &[f32],
-    dim: usize,
-    strip: &[f32],
-) -> [[f32; C]; R] {
-    assert!(a.len() >= R * dim && strip.len() >= C * dim);
-    let mut acc = [[0.0f32; C]; R];
+fn base_tile(a: &[f32], dim: usize, strip: &[f32]) -> [[f32; BASE_C]; BASE_R] {
+    let (a, strip) = (&a[..dim * BASE_R], &strip[..dim * PANEL]);
+    let mut acc = [[0.0f32; BASE_C]; BASE_R];
     for k in 0..dim {
-        for h in 0..C / PANEL {
-            let offset = h * dim * PANEL + k * PANEL;
-            let b = &strip[offset..offset + PANEL];
-            for (r, acc_r) in acc.iter_mut().enumerate() {
-                let av = a[r * dim + k];
-                for (x, &bv) in acc_r[h * PANEL..(h + 1) * PANEL].iter_mut().zip(b) {
-                    *x = if FMA {
-                        av.mul_add(bv, *x)
-                    } else {
-                        av * bv + *x
-                    };
-                }
+        let ak: &[f32; BASE_R] = a[k * BASE_R..(k + 1) * BASE_R].try_into().unwrap();
+        let bk: &[f32; BASE_C] = strip[k * PANEL..(k + 1) * PANEL].try_into().unwrap();
+        for r in 0..BASE_R {
+            for c in 0..BASE_C {
+                acc[r][c] += ak[r] * bk[c];
             }
         }
     }
     acc
 }
 
-/// Copies `rows` into a buffer whose row count is a multiple of `R`, zero-padded.
-fn padded_tiles<const R: usize>(rows: &[f32], dim: usize) -> (Vec<f32>, usize) {
-    let tiles = (rows.len() / dim).div_ceil(R);
-    let mut padded = vec![0.0f32; tiles * R * dim];
-    padded[..rows.len()].copy_from_slice(rows);
-    (padded, tiles)
+fn nearest_baseline(reference: &PackedReference, rows: &[f32], out: &mut [u32]) {
+    let dim = reference.dim;
+    let queries = PackedQueries::new(rows, dim, BASE_R);
+    let strips = reference.padded_cols() / BASE_C;
+    let mut best_val = [f32::INFINITY; BASE_R * BASE_C];
+    let mut best_idx = [0u32; BASE_R * BASE_C];
+    for t in 0..queries.tiles {
+        best_val.fill(f32::INFINITY);
+        best_idx.fill(0);
+        let a = queries.tile(t);
+        for s in 0..strips {
+            let strip = &reference.panels[s * BASE_C * dim..(s + 1) * BASE_C * dim];
+            let acc = base_tile(a, dim, strip);
+            let norms = &reference.half_sq_norms[s * BASE_C..(s + 1) * BASE_C];
+            for (r, acc_r) in acc.iter().enumerate() {
+                let values = &mut best_val[r * BASE_C..(r + 1) * BASE_C];
+                let indices = &mut best_idx[r * BASE_C..(r + 1) * BASE_C];
+                for c in 0..BASE_C {
+                    let score = norms[c] - acc_r[c];
+                    if score < values[c] {
+                        values[c] = score;
+                        indices[c] = (s * BASE_C + c) as u32;
+                    }
+                }
+            }
+        }
+        for r in 0..BASE_R.min(queries.rows - t * BASE_R) {
+            out[t * BASE_R + r] = reduce_lanes(
+                &best_val[r * BASE_C..(r + 1) * BASE_C],
+                &best_idx[r * BASE_C..(r + 1) * BASE_C],
+            );
+        }
+    }
 }
 
-/// For each query row, the index of the reference column with the smallest
-/// `|b|^2 - 2 a.b` (equivalently the smallest Euclidean distance); ties go to the lower index.
-#[inline(always)]
-fn nearest_chunk<const R: usize, const C: usize, const FMA: bool>(
-    rows: &[f32],
-    reference: &PackedReference,
-    out: &mut [u32],
-) {
-    let dim = reference.dim;
-    let (padded, tiles) = padded_tiles::<R>(rows, dim);
-    let mut best_val = vec![[f32::INFINITY; C]; tiles * R];
-    let mut best_idx = vec![[0u32; C]; tiles * R];
-    let strips = reference.padded_cols() / C;
-    let strips_per_block = (BLOCK_COLUMNS / C).max(1);
-    for block in (0..strips).step_by(strips_per_block) {
-        let block_end = (block + strips_per_block).min(strips);
-        for t in 0..tiles {
-            let a = &padded[t * R * dim..(t + 1) * R * dim];
-            for s in block..block_end {
-                let acc = dot_tile::<R, C, FMA>(a, dim, reference.strip(s, C));
-                let norms = &reference.sq_norms[s * C..(s + 1) * C];
-                for (r, acc_r) in acc.iter().enumerate() {
-                    let values = &mut best_val[t * R + r];
-                    let indices = &mut best_idx[t * R + r];
-                    for c in 0..C {
-                        let score = norms[c] - 2.0 * acc_r[c];
-                        let better = score < values[c];
-                        values[c] = if better { score } else { values[c] };
-                        indices[c] = if better {
-                            (s * C + c) as u32
-                        } else {
-                            indices[c]
-                        };
+fn dot_baseline(reference: &PackedReference, rows: &[f32], out: &mut [MaybeUninit<f32>]) {
+    let (dim, cols) = (reference.dim, reference.cols);
+    let queries = PackedQueries::new(rows, dim, BASE_R);
+    let strips = cols.div_ceil(BASE_C);
+    for t in 0..queries.tiles {
+        let a = queries.tile(t);
+        for s in 0..strips {
+            let strip = &reference.panels[s * BASE_C * dim..(s + 1) * BASE_C * dim];
+            let acc = base_tile(a, dim, strip);
+            let (c0, c1) = (s * BASE_C, ((s + 1) * BASE_C).min(cols));
+            for (r, acc_r) in acc.iter().enumerate().take(queries.rows - t * BASE_R) {
+                let row = t * BASE_R + r;
+                let dst = &mut out[row * cols + c0..row * cols + c1];
+                // SAFETY: `dst` holds `c1 - c0` values and `acc_r` at least as many; `f32` and
+                // `MaybeUninit<f32>` have the same layout.
+                unsafe {
+                    std::ptr::copy_nonoverlapping(
+                        acc_r.as_ptr(),
+                        dst.as_mut_ptr().cast(),
+                        dst.len(),
+                    )
+                };
+            }
+        }
+    }
+}
+
+#[cfg(target_arch = "x86_64")]
+mod x86 {
+    //! The AVX-512 and AVX2 kernels. Every function here is `unsafe` only because it must run
+    //! on a CPU with its target features; the memory accesses stay inside the slices given.
+
+    use std::arch::x86_64::*;
+    use std::mem::MaybeUninit;
+
+    use super::{reduce_lanes, PackedQueries, PackedReference, PANEL};
+
+    const R512: usize = 12;
+    const C512: usize = 32;
+    const R256: usize = 6;
+    const C256: usize = 16;
+
+    /// `acc[r][h] = sum_k a[k * R512 + r] * panel_h[k]` for the two panels of strip `s`.
+    #[inline]
+    #[target_feature(enable = "avx512f")]
+    fn tile_avx512(a: &[f32], reference: &PackedReference, s: usize) -> [[__m512; 2]; R512] {
+        let dim = reference.dim;
+        let strip = &reference.panels[s * C512 * dim..(s + 1) * C512 * dim];
+        assert!(a.len() >= R512 * dim && strip.len() >= C512 * dim);
+        let (a, b0) = (a.as_ptr(), strip.as_ptr());
+        // SAFETY: `b0 + dim * PANEL` starts the strip's second panel, inside `strip`.
+        let b1 = unsafe { b0.add(dim * PANEL) };
+        let mut acc = [[_mm512_setzero_ps(); 2]; R512];
+        for k in 0..dim {
+            // SAFETY: `k < dim`, so both panels' row `k` and the tile's column `k` are in
+            // bounds by the assertion above.
+            unsafe {
+                let x0 = _mm512_loadu_ps(b0.add(k * PANEL));
+                let x1 = _mm512_loadu_ps(b1.add(k * PANEL));
+                let ak = a.add(k * R512);
+                for (r, acc_r) in acc.iter_mut().enumerate() {
+                    let av = _mm512_set1_ps(*ak.add(r));
+                    acc_r[0] = _mm512_fmadd_ps(av, x0, acc_r[0]);
+                    acc_r[1] = _mm512_fmadd_ps(av, x1, acc_r[1]);
+                }
+            }
+        }
+        acc
+    }
+
+    /// `acc[r][h] = sum_k a[k * R256 + r] * strip_s[k][8h..8h + 8]` for the panel `s`.
+    #[inline]
+    #[target_feature(enable = "avx2,fma")]
+    fn tile_avx2(a: &[f32], reference: &PackedReference, s: usize) -> [[__m256; 2]; R256] {
+        let dim = reference.dim;
+        let strip = &reference.panels[s * C256 * dim..(s + 1) * C256 * dim];
+        assert!(a.len() >= R256 * dim && strip.len() >= C256 * dim);
+        let (a, b) = (a.as_ptr(), strip.as_ptr());
+        let mut acc = [[_mm256_setzero_ps(); 2]; R256];
+        for k in 0..dim {
+            // SAFETY: `k < dim`: in bounds by the assertion above.
+            unsafe {
+                let x0 = _mm256_loadu_ps(b.add(k * PANEL));
+                let x1 = _mm256_loadu_ps(b.add(k * PANEL + 8));
+                let ak = a.add(k * R256);
+                for (r, acc_r) in acc.iter_mut().enumerate() {
+                    let av = _mm256_broadcast_ss(&*ak.add(r));
+                    acc_r[0] = _mm256_fmadd_ps(av, x0, acc_r[0]);
+                    acc_r[1] = _mm256_fmadd_ps(av, x1, acc_r[1]);
+                }
+            }
+        }
+        acc
+    }
+
+    /// # Safety
+    /// The CPU must have AVX-512F.
+    #[target_feature(enable = "avx512f")]
+    pub(super) fn nearest_avx512(reference: &PackedReference, rows: &[f32], out: &mut [u32]) {
+        let dim = reference.dim;
+        let queries = PackedQueries::new(rows, dim, R512);
+        let strips = reference.padded_cols() / C512;
+        let mut best_val = [f32::INFINITY; R512 * C512];
+        let mut best_idx = [0u32; R512 * C512];
+        let lane = _mm512_setr_epi32(0, 1, 2, 3, 4, 5, 6, 7, 8, 9, 10, 11, 12, 13, 14, 15);
+        for t in 0..queries.tiles {
+            best_val.fill(f32::INFINITY);
+            best_idx.fill(0);
+            let a = queries.tile(t);
+            for s in 0..strips {
+                let acc = tile_avx512(a, reference, s);
+                let norms = &reference.half_sq_norms[s * C512..(s + 1) * C512];
+                // SAFETY: `norms` holds 32 values; `best_val` and `best_idx` hold 32 per row
+                // and `r < R512`.
+                unsafe {
+                    let hn = [
+                        _mm512_loadu_ps(norms.as_ptr()),
+                        _mm512_loadu_ps(norms.as_ptr().add(PANEL)),
+                    ];
+                    let base = _mm512_add_epi32(_mm512_set1_epi32((s * C512) as i32), lane);
+                    let col = [
+                        base,
+                        _mm512_add_epi32(base, _mm512_set1_epi32(PANEL as i32)),
+                    ];
+                    for (r, acc_r) in acc.iter().enumerate() {
+                        for h in 0..2 {
+                            let at = r * C512 + h * PANEL;
+                            let score = _mm512_sub_ps(hn[h], acc_r[h]);
+                            let vp = best_val.as_mut_ptr().add(at);
+                            let better =
+                                _mm512_cmp_ps_mask::<_CMP_LT_OQ>(score, _mm512_loadu_ps(vp));
+                            _mm512_mask_storeu_ps(vp, better, score);
+                            _mm512_mask_storeu_epi32(
+                                best_idx.as_mut_ptr().add(at).cast(),
+                                better,
+                                col[h],
+                            );
+                        }
+                    }
+                }
+            }
+            for r in 0..R512.min(queries.rows - t * R512) {
+                out[t * R512 + r] = reduce_lanes(
+                    &best_val[r * C512..(r + 1) * C512],
+                    &best_idx[r * C512..(r + 1) * C512],
+                );
+            }
+        }
+    }
+
+    /// # Safety
+    /// The CPU must have AVX2 and FMA.
+    #[target_feature(enable = "avx2,fma")]
+    pub(super) fn nearest_avx2(reference: &PackedReference, rows: &[f32], out: &mut [u32]) {
+        let dim = reference.dim;
+        let queries = PackedQueries::new(rows, dim, R256);
+        let strips = reference.padded_cols() / C256;
+        let mut best_val = [f32::INFINITY; R256 * C256];
+        let mut best_idx = [0u32; R256 * C256];
+        let lane = _mm256_setr_epi32(0, 1, 2, 3, 4, 5, 6, 7);
+        for t in 0..queries.tiles {
+            best_val.fill(f32::INFINITY);
+            best_idx.fill(0);
+            let a = queries.tile(t);
+            for s in 0..strips {
+                let acc = tile_avx2(a, reference, s);
+                let norms = &reference.half_sq_norms[s * C256..(s + 1) * C256];
+                // SAFETY: `norms` holds 16 values; `best_val` and `best_idx` 16 per row.
+                unsafe {
+                    let hn = [
+                        _mm256_loadu_ps(norms.as_ptr()),
+                        _mm256_loadu_ps(norms.as_ptr().add(8)),
+                    ];
+                    let base = _mm256_add_epi32(_mm256_set1_epi32((s * C256) as i32), lane);
+                    let col = [
+                        _mm256_castsi256_ps(base),
+                        _mm256_castsi256_ps(_mm256_add_epi32(base, _mm256_set1_epi32(8))),
+                    ];
+                    for (r, acc_r) in acc.iter().enumerate() {
+                        for h in 0..2 {
+                            let at = r * C256 + h * 8;
+                            let score = _mm256_sub_ps(hn[h], acc_r[h]);
+                            let vp = best_val.as_mut_ptr().add(at);
+                            let ip = best_idx.as_mut_ptr().add(at).cast::<f32>();
+                            let old = _mm256_loadu_ps(vp);
+                            let better = _mm256_cmp_ps::<_CMP_LT_OQ>(score, old);
+                            _mm256_storeu_ps(vp, _mm256_blendv_ps(old, score, better));
+                            let old_idx = _mm256_loadu_ps(ip);
+                            _mm256_storeu_ps(ip, _mm256_blendv_ps(old_idx, col[h], better));
+                        }
+                    }
+                }
+            }
+            for r in 0..R256.min(queries.rows - t * R256) {
+                out[t * R256 + r] = reduce_lanes(
+                    &best_val[r * C256..(r + 1) * C256],
+                    &best_idx[r * C256..(r + 1) * C256],
+                );
+            }
+        }
+    }
+
+    /// # Safety
+    /// The CPU must have AVX-512F.
+    #[target_feature(enable = "avx512f")]
+    pub(super) fn dot_avx512(
+        reference: &PackedReference,
+        rows: &[f32],
+        out: &mut [MaybeUninit<f32>],
+    ) {
+        let (dim, cols) = (reference.dim, reference.cols);
+        let queries = PackedQueries::new(rows, dim, R512);
+        assert!(out.len() >= queries.rows * cols);
+        let strips = cols.div_ceil(C512);
+        for t in 0..queries.tiles {
+            let a = queries.tile(t);
+            let valid_rows = R512.min(queries.rows - t * R512);
+            for s in 0..strips {
+                let acc = tile_avx512(a, reference, s);
+                for (h, c0) in [(0, s * C512), (1, s * C512 + PANEL)] {
+                    if c0 >= cols {
+                        break;
+                    }
+                    let mask: __mmask16 = if c0 + PANEL <= cols {
+                        0xffff
+                    } else {
+                        (1u16 << (cols - c0)) - 1
+                    };
+                    for (r, acc_r) in acc.iter().enumerate().take(valid_rows) {
+                        let row = t * R512 + r;
+                        // SAFETY: the masked lanes are columns `c0..min(c0 + 16, cols)` of a
+                        // row below `queries.rows`, inside `out` by the assertion above.
+                        unsafe {
+                            _mm512_mask_storeu_ps(
+                                out.as_mut_ptr().add(row * cols + c0).cast(),
+                                mask,
+                                acc_r[h],
+                            );
+                        }
                     }
                 }
             }
         }
     }
-    for (i, slot) in out.iter_mut().enumerate() {
-        let (mut value, mut index) = (f32::INFINITY, u32::MAX);
-        for (&v, &j) in best_val[i].iter().zip(&best_idx[i]) {
-            if v < value || (v == value && j < index) {
-                value = v;
-                index = j;
-            }
-        }
-        // Only reachable when every score overflowed to +inf: fall back to the first frame.
-        *slot = if index == u32::MAX { 0 } else { index };
-    }
-}
 
-/// Dot products of each query row with every reference column, written row-major into `out`.
-#[inline(always)]
-fn dot_chunk<const R: usize, const C: usize, const FMA: bool>(
-    rows: &[f32],
-    reference: &PackedReference,
-    out: &mut [f32],
-) {
-    let dim = reference.dim;
-    let cols = reference.cols;
-    let n = rows.len() / dim;
-    let (padded, tiles) = padded_tiles::<R>(rows, dim);
-    let strips = reference.padded_cols() / C;
-    let strips_per_block = (BLOCK_COLUMNS / C).max(1);
-    for block in (0..strips).step_by(strips_per_block) {
-        let block_end = (block + strips_per_block).min(strips);
-        for t in 0..tiles {
-            let a = &padded[t * R * dim..(t + 1) * R * dim];
-            for s in block..block_end {
-                let (c0, c1) = (s * C, ((s + 1) * C).min(cols));
-                if c0 >= cols {
-                    break;
-                }
-                let acc = dot_tile::<R, C, FMA>(a, dim, reference.strip(s, C));
-                for (r, acc_r) in acc.iter().enumerate().take(n.saturating_sub(t * R)) {
-                    let row = t * R + r;
-                    out[row * cols + c0..row * cols + c1].copy_from_slice(&acc_r[..c1 - c0]);
+    /// # Safety
+    /// The CPU must have AVX2 and FMA.
+    #[target_feature(enable = "avx2,fma")]
+    pub(super) fn dot_avx2(
+        reference: &PackedReference,
+        rows: &[f32],
+        out: &mut [MaybeUninit<f32>],
+    ) {
+        let (dim, cols) = (reference.dim, reference.cols);
+        let queries = PackedQueries::new(rows, dim, R256);
+        assert!(out.len() >= queries.rows * cols);
+        let strips = cols.div_ceil(C256);
+        for t in 0..queries.tiles {
+            let a = queries.tile(t);
+            let valid_rows = R256.min(queries.rows - t * R256);
+            for s in 0..strips {
+                let acc = tile_avx2(a, reference, s);
+                for (h, c0) in [(0, s * C256), (1, s * C256 + 8)] {
+                    if c0 >= cols {
+                        break;
+                    }
+                    let width = (cols - c0).min(8);
+                    for (r, acc_r) in acc.iter().enumerate().take(valid_rows) {
+                        let at = (t * R256 + r) * cols + c0;
+                        if width == 8 {
+                            // SAFETY: columns `c0..c0 + 8` of a valid row, inside `out`.
+                            unsafe { _mm256_storeu_ps(out.as_mut_ptr().add(at).cast(), acc_r[h]) };
+                        } else {
+                            let mut lanes = [0.0f32; 8];
+                            // SAFETY: `lanes` holds 8 values.
+                            unsafe { _mm256_storeu_ps(lanes.as_mut_ptr(), acc_r[h]) };
+                            for (o, &v) in out[at..at + width].iter_mut().zip(&lanes) {
+                                o.write(v);
+                            }
+                        }
+                    }
                 }
             }
         }
     }
 }
 
-macro_rules! dispatch {
-    ($generic:ident, $avx512:ident, $avx2:ident, $out:ty) => {
-        #[cfg(target_arch = "x86_64")]
-        #[target_feature(enable = "avx512f")]
-        fn $avx512(rows: &[f32], reference: &PackedReference, out: &mut [$out]) {
-            $generic::<8, 32, true>(rows, reference, out)
-        }
+#[cfg(test)]
+mod tests {
+    use super::*;
 
-        #[cfg(target_arch = "x86_64")]
-        #[target_feature(enable = "avx2,fma")]
-        fn $avx2(rows: &[f32], reference: &PackedReference, out: &mut [$out]) {
-            $generic::<6, 16, true>(rows, reference, out)
+    #[test]
+    fn names_round_trip_and_unknown_names_are_refused() {
+        for isa in Isa::ALL {
+            assert_eq!(Isa::from_name(isa.name()), Some(isa));
         }
+        assert_eq!(Isa::from_name(" AVX2 "), Some(Isa::Avx2));
+        let err = parse_isa("CLFD_ISA", "sse9", &Isa::ALL).unwrap_err();
+        assert_eq!(
+            err.to_string(),
+            "CLFD_ISA: unknown instruction set \"sse9\" (expected avx512, avx2 or baseline)"
+        );
+    }
 
-        impl PackedReference {
-            /// Runs the kernel on one chunk of query rows with the best instruction set.
-            pub(crate) fn $generic(&self, rows: &[f32], out: &mut [$out]) {
-                match detected_isa() {
-                    // SAFETY: the features were detected on this CPU.
-                    #[cfg(target_arch = "x86_64")]
-                    Isa::Avx512 => unsafe { $avx512(rows, self, out) },
-                    // SAFETY: the features were detected on this CPU.
-                    #[cfg(target_arch = "x86_64")]
-                    Isa::Avx2Fma => unsafe { $avx2(rows, self, out) },
-                    _ => $generic::<4, 16, false>(rows, self, out),
-                }
-            }
-        }
-    };
+    #[test]
+    fn a_path_the_cpu_lacks_is_refused_naming_what_it_has() {
+        let err = parse_isa("CLFD_ISA", "avx512", &[Isa::Avx2, Isa::Baseline]).unwrap_err();
+        assert_eq!(
+            err.to_string(),
+            "CLFD_ISA: this CPU cannot run the avx512 kernels (it can run: avx2, baseline)"
+        );
+        assert_eq!(
+            parse_isa("CLFD_ISA", "avx2", &[Isa::Avx2, Isa::Baseline]),
+            Ok(Isa::Avx2)
+        );
+    }
+
+    #[test]
+    fn baseline_is_always_supported_and_last() {
+        let supported = Isa::supported();
+        assert_eq!(supported.last(), Some(&Isa::Baseline));
+        assert_eq!(Isa::detected(), supported[0]);
+    }
 }
-
-dispatch!(nearest_chunk, nearest_chunk_avx512, nearest_chunk_avx2, u32);
-dispatch!(dot_chunk, dot_chunk_avx512, dot_chunk_avx2, f32);

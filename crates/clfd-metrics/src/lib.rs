@@ -2,7 +2,8 @@
 //!
 //! Every function takes [`Embeddings`]: a borrowed, row-major `L x D` block of finite `f32`
 //! values. The work is split over rows and over view pairs with rayon, and the inner loops are
-//! compiled once per instruction set (AVX-512, AVX2+FMA, baseline) and chosen at run time.
+//! written once per instruction set (AVX-512, AVX2+FMA, portable baseline) and chosen at run
+//! time ([`Isa::selected`]; `CLFD_ISA=avx512|avx2|baseline` forces one).
 
 mod alignment;
 mod embeddings;
@@ -14,6 +15,6 @@ mod similarity;
 pub use alignment::{alignment_error, alignment_error_set, AlignmentSet, PairError};
 pub use embeddings::Embeddings;
 pub use error::MetricsError;
-pub use kernel::instruction_set;
-pub use neighbours::{nearest_neighbours, Neighbours};
-pub use similarity::cosine_similarity;
+pub use kernel::{instruction_set, Isa, ISA_VARIABLE};
+pub use neighbours::{nearest_neighbours, nearest_neighbours_with, Neighbours};
+pub use similarity::{cosine_similarity, cosine_similarity_with};

@@ -3,7 +3,7 @@
 use rayon::prelude::*;
 
 use crate::kernel::{PackedReference, CHUNK_ROWS};
-use crate::{Embeddings, MetricsError};
+use crate::{Embeddings, Isa, MetricsError};
 
 /// For each frame of a query set, its nearest frame in a reference set.
 #[derive(Debug, Clone, PartialEq)]
@@ -19,17 +19,30 @@ pub struct Neighbours {
 /// The search ranks candidates by `|b|^2 - 2 a.b` in f32, so two candidates whose distances
 /// differ by less than f32 rounding of that expression may be ranked either way; exact ties
 /// (duplicate reference frames) always go to the lower index. The returned distance of the
-/// winner is recomputed as `sqrt(sum (a - b)^2)`.
+/// winner is recomputed as `sqrt(sum (a - b)^2)`. Runs with [`Isa::selected`].
 pub fn nearest_neighbours(
     query: &Embeddings<'_>,
     reference: &Embeddings<'_>,
 ) -> Result<Neighbours, MetricsError> {
+    nearest_neighbours_with(Isa::selected()?, query, reference)
+}
+
+/// [`nearest_neighbours`] with a given kernel path, which is an error if this CPU lacks it.
+/// Every path ranks by the same expression; the baseline, without FMA, rounds it differently,
+/// so it may break a near-tie (within f32 rounding) the other way.
+pub fn nearest_neighbours_with(
+    isa: Isa,
+    query: &Embeddings<'_>,
+    reference: &Embeddings<'_>,
+) -> Result<Neighbours, MetricsError> {
+    let isa = isa.require("isa")?;
     query.check_same_dim(reference)?;
     let packed = PackedReference::new(reference.data(), reference.len(), reference.dim());
-    Ok(nearest_with_packed(query, reference, &packed))
+    Ok(nearest_with_packed(isa, query, reference, &packed))
 }
 
 pub(crate) fn nearest_with_packed(
+    isa: Isa,
     query: &Embeddings<'_>,
     reference: &Embeddings<'_>,
     packed: &PackedReference,
@@ -39,7 +52,7 @@ pub(crate) fn nearest_with_packed(
     index
         .par_chunks_mut(CHUNK_ROWS)
         .zip(query.data().par_chunks(CHUNK_ROWS * dim))
-        .for_each(|(out, rows)| packed.nearest_chunk(rows, out));
+        .for_each(|(out, rows)| packed.nearest_chunk(isa, rows, out));
     let distance = index
         .par_iter()
         .enumerate()
@@ -106,6 +119,22 @@ mod tests {
                 brute_force(&a, &b, dim),
                 "la={la} lb={lb} dim={dim}"
             );
+        }
+    }
+
+    #[test]
+    fn every_supported_path_gives_the_baseline_indices() {
+        for &(la, lb, dim) in &[(1, 1, 1), (13, 47, 5), (100, 97, 32), (1000, 1000, 32)] {
+            let a = pseudo_random(la * dim, 7);
+            let b = pseudo_random(lb * dim, 8);
+            let qa = Embeddings::new("a", &a, la, dim).unwrap();
+            let qb = Embeddings::new("b", &b, lb, dim).unwrap();
+            let want = nearest_neighbours_with(Isa::Baseline, &qa, &qb).unwrap();
+            assert_eq!(want.index, brute_force(&a, &b, dim), "baseline, la={la}");
+            for isa in Isa::supported() {
+                let got = nearest_neighbours_with(isa, &qa, &qb).unwrap();
+                assert_eq!(got.index, want.index, "{isa:?}: la={la} lb={lb} dim={dim}");
+            }
         }
     }
 

@@ -3,7 +3,7 @@
 use rayon::prelude::*;
 
 use crate::kernel::{PackedReference, CHUNK_ROWS};
-use crate::{Embeddings, MetricsError};
+use crate::{Embeddings, Isa, MetricsError};
 
 /// Row-wise L2-normalised copy; a zero row stays zero, so its similarities are 0.
 fn normalised(x: &Embeddings<'_>) -> Vec<f32> {
@@ -20,16 +20,31 @@ fn normalised(x: &Embeddings<'_>) -> Vec<f32> {
 /// The `len(a) x len(b)` matrix of cosine similarities, row-major.
 ///
 /// A frame whose embedding is all zeros has similarity 0 with everything (as
-/// `torch.nn.functional.cosine_similarity` gives with its `eps`).
+/// `torch.nn.functional.cosine_similarity` gives with its `eps`). Runs with [`Isa::selected`].
 pub fn cosine_similarity(a: &Embeddings<'_>, b: &Embeddings<'_>) -> Result<Vec<f32>, MetricsError> {
+    cosine_similarity_with(Isa::selected()?, a, b)
+}
+
+/// [`cosine_similarity`] with a given kernel path, which is an error if this CPU lacks it.
+pub fn cosine_similarity_with(
+    isa: Isa,
+    a: &Embeddings<'_>,
+    b: &Embeddings<'_>,
+) -> Result<Vec<f32>, MetricsError> {
+    let isa = isa.require("isa")?;
     a.check_same_dim(b)?;
     let dim = a.dim();
     let a_unit = normalised(a);
     let packed = PackedReference::new(&normalised(b), b.len(), dim);
-    let mut out = vec![0.0f32; a.len() * b.len()];
-    out.par_chunks_mut(CHUNK_ROWS * b.len())
+    // Not zeroed first: at large L, writing the matrix is most of the work.
+    let total = a.len() * b.len();
+    let mut out: Vec<f32> = Vec::with_capacity(total);
+    out.spare_capacity_mut()[..total]
+        .par_chunks_mut(CHUNK_ROWS * b.len())
         .zip(a_unit.par_chunks(CHUNK_ROWS * dim))
-        .for_each(|(out, rows)| packed.dot_chunk(rows, out));
+        .for_each(|(out, rows)| packed.dot_chunk(isa, rows, out));
+    // SAFETY: `dot_chunk` wrote every element of each chunk, and the chunks cover `total`.
+    unsafe { out.set_len(total) };
     Ok(out)
 }
 
@@ -61,6 +76,27 @@ mod tests {
                     "({i}, {j}): {} vs {want}",
                     got[i * lb + j]
                 );
+            }
+        }
+    }
+
+    #[test]
+    fn every_supported_path_agrees_with_the_baseline() {
+        let (la, lb, dim) = (61, 75, 32);
+        let a: Vec<f32> = (0..la * dim)
+            .map(|i| ((i * 37 % 101) as f32).sin())
+            .collect();
+        let b: Vec<f32> = (0..lb * dim)
+            .map(|i| ((i * 53 % 89) as f32).cos())
+            .collect();
+        let ea = Embeddings::new("a", &a, la, dim).unwrap();
+        let eb = Embeddings::new("b", &b, lb, dim).unwrap();
+        let want = cosine_similarity_with(Isa::Baseline, &ea, &eb).unwrap();
+        for isa in Isa::supported() {
+            let got = cosine_similarity_with(isa, &ea, &eb).unwrap();
+            assert_eq!(got.len(), want.len());
+            for (i, (g, w)) in got.iter().zip(&want).enumerate() {
+                assert!((g - w).abs() < 1e-6, "{isa:?} at {i}: {g} vs {w}");
             }
         }
     }

@@ -1,6 +1,6 @@
 //! Bindings of `clfd-metrics` on numpy arrays: no copy of the input, GIL released while working.
 
-use clfd_metrics::{AlignmentSet, Embeddings};
+use clfd_metrics::{AlignmentSet, Embeddings, Isa};
 use numpy::ndarray::Array2;
 use numpy::{IntoPyArray, PyArray1, PyArray2, PyArrayMethods, PyReadonlyArray2, PyUntypedArray};
 use numpy::{PyUntypedArrayMethods, ToPyArray};
@@ -46,22 +46,32 @@ fn embeddings<'a>(name: &'a str, array: &'a PyReadonlyArray2<'_, f32>) -> PyResu
     Ok(Embeddings::new(name, data, shape[0], shape[1]).map_err(Error::from)?)
 }
 
+/// The kernel path named by a call's `isa` argument, or the process-wide one (`CLFD_ISA`).
+fn kernel_path(isa: Option<&str>) -> PyResult<Isa> {
+    Ok(isa
+        .map_or_else(Isa::selected, Isa::parse)
+        .map_err(Error::from)?)
+}
+
 type NeighboursArrays<'py> = (Bound<'py, PyArray1<i64>>, Bound<'py, PyArray1<f32>>);
 
 /// Nearest neighbour in `reference` of every row of `query`: (indices int64, distances float32).
 #[pyfunction]
+#[pyo3(signature = (query, reference, *, isa=None))]
 fn nearest_neighbours<'py>(
     py: Python<'py>,
     query: &Bound<'py, PyAny>,
     reference: &Bound<'py, PyAny>,
+    isa: Option<&str>,
 ) -> PyResult<NeighboursArrays<'py>> {
+    let isa = kernel_path(isa)?;
     let (qa, ra) = (
         borrow_matrix("query", query)?,
         borrow_matrix("reference", reference)?,
     );
     let (q, r) = (embeddings("query", &qa)?, embeddings("reference", &ra)?);
     let found = py
-        .detach(|| in_process_pool(|| clfd_metrics::nearest_neighbours(&q, &r)))
+        .detach(|| in_process_pool(|| clfd_metrics::nearest_neighbours_with(isa, &q, &r)))
         .map_err(Error::from)?;
     let index: Vec<i64> = found.index.iter().map(|&j| j as i64).collect();
     Ok((index.into_pyarray(py), found.distance.into_pyarray(py)))
@@ -119,25 +129,34 @@ fn alignment_error_set<'py>(
 
 /// Cosine-similarity matrix `len(a) x len(b)`, float32.
 #[pyfunction]
+#[pyo3(signature = (a, b, *, isa=None))]
 fn cosine_similarity<'py>(
     py: Python<'py>,
     a: &Bound<'py, PyAny>,
     b: &Bound<'py, PyAny>,
+    isa: Option<&str>,
 ) -> PyResult<Bound<'py, PyArray2<f32>>> {
+    let isa = kernel_path(isa)?;
     let (aa, ba) = (borrow_matrix("a", a)?, borrow_matrix("b", b)?);
     let (ea, eb) = (embeddings("a", &aa)?, embeddings("b", &ba)?);
     let values = py
-        .detach(|| in_process_pool(|| clfd_metrics::cosine_similarity(&ea, &eb)))
+        .detach(|| in_process_pool(|| clfd_metrics::cosine_similarity_with(isa, &ea, &eb)))
         .map_err(Error::from)?;
     let matrix = Array2::from_shape_vec((ea.len(), eb.len()), values)
         .map_err(|e| invalid_input(e.to_string()))?;
     Ok(matrix.into_pyarray(py))
 }
 
-/// The instruction set the metric kernels use on this CPU.
+/// The kernel path the metrics use here (`CLFD_ISA`, else the best this CPU has).
 #[pyfunction]
-fn metrics_instruction_set() -> &'static str {
-    clfd_metrics::instruction_set()
+fn metrics_instruction_set() -> PyResult<&'static str> {
+    Ok(clfd_metrics::instruction_set().map_err(Error::from)?)
+}
+
+/// Every kernel path this CPU can run, best first.
+#[pyfunction]
+fn metrics_instruction_sets() -> Vec<&'static str> {
+    Isa::supported().into_iter().map(Isa::name).collect()
 }
 
 pub(crate) fn register(m: &Bound<'_, PyModule>) -> PyResult<()> {
@@ -146,5 +165,6 @@ pub(crate) fn register(m: &Bound<'_, PyModule>) -> PyResult<()> {
     m.add_function(wrap_pyfunction!(alignment_error_set, m)?)?;
     m.add_function(wrap_pyfunction!(cosine_similarity, m)?)?;
     m.add_function(wrap_pyfunction!(metrics_instruction_set, m)?)?;
+    m.add_function(wrap_pyfunction!(metrics_instruction_sets, m)?)?;
     Ok(())
 }
