@@ -202,3 +202,19 @@ def test_clfd_isa_refuses_unknown_or_unavailable_paths():
         assert f"CLFD_ISA: this CPU cannot run the {isa} kernels" in done.stderr
     with pytest.raises(clfd.InvalidInputError, match="isa: unknown instruction set"):
         metrics.nearest_neighbours(np.ones((2, 2)), np.ones((2, 2)), isa="neon")
+
+
+@pytest.mark.parametrize("offset", [0.0, 100.0, 1000.0, -1000.0])
+def test_a_common_offset_does_not_change_a_zero_alignment_error(offset):
+    # Regression test for #16: ranking by |b|^2 - 2 a.b in f32 gave 17.95 points at offset 1000.
+    rng = np.random.default_rng(16)
+    t = np.arange(300)[:, None]
+    x = np.sin(0.005 * t * (1 + np.arange(32)) + np.arange(32))
+    a = (x + offset).astype(np.float32)
+    b = (x + 0.003 * rng.uniform(-1, 1, x.shape) + offset).astype(np.float32)
+    assert reference_alignment_error(a, b) == 0.0
+    for isa in metrics.instruction_sets():
+        index, _ = metrics.nearest_neighbours(a, b, isa=isa)
+        np.testing.assert_array_equal(index, np.arange(300), err_msg=isa)
+    assert metrics.alignment_error(a, b) == 0.0
+    assert metrics.alignment_error_set([[a, b, a]]) == 0.0

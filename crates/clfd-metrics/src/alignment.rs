@@ -6,7 +6,7 @@
 
 use rayon::prelude::*;
 
-use crate::kernel::PackedReference;
+use crate::kernel::{Centre, PackedReference};
 use crate::neighbours::{nearest_neighbours, nearest_with_packed};
 use crate::{Embeddings, Isa, MetricsError};
 
@@ -87,7 +87,7 @@ pub fn alignment_error_set(demos: &[Vec<Embeddings<'_>>]) -> Result<AlignmentSet
         .map(|views| {
             views
                 .iter()
-                .map(|v| PackedReference::new(v.data(), v.len(), v.dim()))
+                .map(|v| PackedReference::new(v.data(), v.len(), v.dim(), Centre::OnReferenceMean))
                 .collect()
         })
         .collect();
@@ -151,6 +151,71 @@ mod tests {
             };
             let got = alignment_error(&a, &b).unwrap();
             assert!((got - want).abs() < 1e-9, "L={len}: {got} vs {want}");
+        }
+    }
+
+    /// A smooth 32-d path `a` and a slightly noisy copy `b`, both shifted by `offset`: each
+    /// frame of `a` is nearest its own frame of `b` (checked in f64), so the error is 0.
+    fn shifted_views(offset: f32) -> (Vec<f32>, Vec<f32>) {
+        let (len, dim) = (300usize, 32usize);
+        let mut state = 12345u64;
+        let mut noise = || {
+            state = state
+                .wrapping_mul(6364136223846793005)
+                .wrapping_add(1442695040888963407);
+            ((state >> 40) as f64 / (1u64 << 24) as f64) * 2.0 - 1.0
+        };
+        let (mut a, mut b) = (Vec::new(), Vec::new());
+        for i in 0..len {
+            for k in 0..dim {
+                let x = (0.005 * i as f64 * (k + 1) as f64 + k as f64).sin();
+                a.push((x + offset as f64) as f32);
+                b.push((x + 0.003 * noise() + offset as f64) as f32);
+            }
+        }
+        (a, b)
+    }
+
+    fn f64_alignment_error(a: &[f32], b: &[f32], dim: usize) -> f64 {
+        let index: Vec<u32> = a
+            .chunks(dim)
+            .map(|q| {
+                let d = |r: &[f32]| -> f64 {
+                    q.iter()
+                        .zip(r)
+                        .map(|(x, y)| (*x as f64 - *y as f64).powi(2))
+                        .sum()
+                };
+                let (mut best, mut at) = (f64::INFINITY, 0u32);
+                for (j, r) in b.chunks(dim).enumerate() {
+                    if d(r) < best {
+                        (best, at) = (d(r), j as u32);
+                    }
+                }
+                at
+            })
+            .collect();
+        percent_from_indices(&index)
+    }
+
+    #[test]
+    fn a_common_offset_of_1000_leaves_zero_error_at_zero() {
+        for offset in [0.0f32, 100.0, 1000.0, -1000.0] {
+            let (a, b) = shifted_views(offset);
+            assert_eq!(
+                f64_alignment_error(&a, &b, 32),
+                0.0,
+                "offset {offset}: data"
+            );
+            let ea = Embeddings::new("a", &a, 300, 32).unwrap();
+            let eb = Embeddings::new("b", &b, 300, 32).unwrap();
+            for isa in Isa::supported() {
+                let found = crate::nearest_neighbours_with(isa, &ea, &eb).unwrap();
+                let got = percent_from_indices(&found.index);
+                assert_eq!(got, 0.0, "offset {offset}, {isa:?}: {got} points");
+            }
+            let set = alignment_error_set(&[vec![ea, eb]]).unwrap();
+            assert_eq!(set.mean, 0.0, "offset {offset}: set");
         }
     }
 

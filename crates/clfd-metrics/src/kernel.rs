@@ -2,7 +2,8 @@
 //!
 //! The reference set is packed once into panels of [`PANEL`] columns stored dimension-major, so
 //! that one vector load gives one dimension of 16 reference frames; a chunk of query rows is
-//! packed into tiles of `R` rows, also dimension-major, so that the `R` values of one dimension
+//! packed into tiles of `R` rows, also dimension-major (for nearest neighbours both are first
+//! centred on the reference set's mean, see [`Centre`]), so that the `R` values of one dimension
 //! are adjacent and each is broadcast straight from memory. A tile of `R` query rows is
 //! multiplied against a strip of `C` reference columns with `R x C` accumulators held in
 //! registers, then the strip's scores are folded into the tile's running best (nearest
@@ -143,8 +144,21 @@ pub fn instruction_set() -> Result<&'static str, MetricsError> {
     Isa::selected().map(Isa::name)
 }
 
+/// Whether the kernels subtract the reference set's mean from both sets before the products.
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+pub(crate) enum Centre {
+    /// Nearest neighbours: distances do not change under a common shift, and `|b|^2 - 2 a.b`
+    /// in f32 loses the differences between candidates when the shift is large (at an offset
+    /// of 1000 the terms are ~3e7, whose f32 spacing is 2), so rank in centred coordinates.
+    OnReferenceMean,
+    /// Cosine similarity: the products themselves are the result.
+    No,
+}
+
 /// A reference set packed for the kernels, with padding columns that can never win.
 pub(crate) struct PackedReference {
+    /// The per-dimension mean subtracted from both sets, if centred.
+    mean: Option<Vec<f64>>,
     panels: Vec<f32>,
     /// Half the squared norms, `+inf` for padding columns: the nearest-neighbour score of a
     /// column is `|b|^2 / 2 - a.b`, which ranks as the squared distance does.
@@ -154,24 +168,41 @@ pub(crate) struct PackedReference {
 }
 
 impl PackedReference {
-    /// Packs `cols x dim` row-major values.
-    pub(crate) fn new(data: &[f32], cols: usize, dim: usize) -> Self {
+    /// Packs `cols x dim` row-major values, centred on their own mean if asked.
+    pub(crate) fn new(data: &[f32], cols: usize, dim: usize, centre: Centre) -> Self {
+        let mean = (centre == Centre::OnReferenceMean).then(|| {
+            let mut sum = vec![0.0f64; dim];
+            for row in data.chunks_exact(dim) {
+                sum.iter_mut()
+                    .zip(row)
+                    .for_each(|(s, &v)| *s += f64::from(v));
+            }
+            sum.iter().map(|s| s / cols as f64).collect::<Vec<f64>>()
+        });
         let padded = cols.div_ceil(MAX_STRIP) * MAX_STRIP;
         let mut panels = vec![0.0f32; padded * dim];
         let mut half_sq_norms = vec![f32::INFINITY; padded];
+        let mut centred = vec![0.0f32; dim];
         for (j, row) in data.chunks_exact(dim).enumerate() {
+            centre_row(row, mean.as_deref(), &mut centred);
             let (panel, lane) = (j / PANEL, j % PANEL);
-            for (k, &v) in row.iter().enumerate() {
+            for (k, &v) in centred.iter().enumerate() {
                 panels[panel * dim * PANEL + k * PANEL + lane] = v;
             }
-            half_sq_norms[j] = 0.5 * row.iter().map(|v| v * v).sum::<f32>();
+            half_sq_norms[j] = 0.5 * centred.iter().map(|v| v * v).sum::<f32>();
         }
         Self {
+            mean,
             panels,
             half_sq_norms,
             cols,
             dim,
         }
+    }
+
+    /// Packs a chunk of query rows in tiles of `height`, centred as the reference is.
+    fn queries(&self, rows: &[f32], height: usize) -> PackedQueries {
+        PackedQueries::new(rows, self.dim, height, self.mean.as_deref())
     }
 
     fn padded_cols(&self) -> usize {
@@ -216,14 +247,28 @@ struct PackedQueries {
     rows: usize,
 }
 
+/// `row - mean`, each difference taken in f64 and rounded once; `row` itself without a mean.
+fn centre_row(row: &[f32], mean: Option<&[f64]>, out: &mut [f32]) {
+    match mean {
+        Some(mean) => {
+            for ((o, &v), &m) in out.iter_mut().zip(row).zip(mean) {
+                *o = (f64::from(v) - m) as f32;
+            }
+        }
+        None => out.copy_from_slice(row),
+    }
+}
+
 impl PackedQueries {
-    fn new(rows: &[f32], dim: usize, height: usize) -> Self {
+    fn new(rows: &[f32], dim: usize, height: usize, mean: Option<&[f64]>) -> Self {
         let n = rows.len() / dim;
         let tiles = n.div_ceil(height);
         let mut values = vec![0.0f32; tiles * height * dim];
+        let mut centred = vec![0.0f32; dim];
         for (i, row) in rows.chunks_exact(dim).enumerate() {
+            centre_row(row, mean, &mut centred);
             let tile = &mut values[(i / height) * height * dim..];
-            for (k, &v) in row.iter().enumerate() {
+            for (k, &v) in centred.iter().enumerate() {
                 tile[k * height + i % height] = v;
             }
         }
@@ -282,7 +327,7 @@ fn base_tile(a: &[f32], dim: usize, strip: &[f32]) -> [[f32; BASE_C]; BASE_R] {
 
 fn nearest_baseline(reference: &PackedReference, rows: &[f32], out: &mut [u32]) {
     let dim = reference.dim;
-    let queries = PackedQueries::new(rows, dim, BASE_R);
+    let queries = reference.queries(rows, BASE_R);
     let strips = reference.padded_cols() / BASE_C;
     let mut best_val = [f32::INFINITY; BASE_R * BASE_C];
     let mut best_idx = [0u32; BASE_R * BASE_C];
@@ -317,7 +362,7 @@ fn nearest_baseline(reference: &PackedReference, rows: &[f32], out: &mut [u32]) 
 
 fn dot_baseline(reference: &PackedReference, rows: &[f32], out: &mut [MaybeUninit<f32>]) {
     let (dim, cols) = (reference.dim, reference.cols);
-    let queries = PackedQueries::new(rows, dim, BASE_R);
+    let queries = reference.queries(rows, BASE_R);
     let strips = cols.div_ceil(BASE_C);
     for t in 0..queries.tiles {
         let a = queries.tile(t);
@@ -415,7 +460,7 @@ mod x86 {
     #[target_feature(enable = "avx512f")]
     pub(super) fn nearest_avx512(reference: &PackedReference, rows: &[f32], out: &mut [u32]) {
         let dim = reference.dim;
-        let queries = PackedQueries::new(rows, dim, R512);
+        let queries = reference.queries(rows, R512);
         let strips = reference.padded_cols() / C512;
         let mut best_val = [f32::INFINITY; R512 * C512];
         let mut best_idx = [0u32; R512 * C512];
@@ -470,7 +515,7 @@ mod x86 {
     #[target_feature(enable = "avx2,fma")]
     pub(super) fn nearest_avx2(reference: &PackedReference, rows: &[f32], out: &mut [u32]) {
         let dim = reference.dim;
-        let queries = PackedQueries::new(rows, dim, R256);
+        let queries = reference.queries(rows, R256);
         let strips = reference.padded_cols() / C256;
         let mut best_val = [f32::INFINITY; R256 * C256];
         let mut best_idx = [0u32; R256 * C256];
@@ -526,7 +571,7 @@ mod x86 {
         out: &mut [MaybeUninit<f32>],
     ) {
         let (dim, cols) = (reference.dim, reference.cols);
-        let queries = PackedQueries::new(rows, dim, R512);
+        let queries = reference.queries(rows, R512);
         assert!(out.len() >= queries.rows * cols);
         let strips = cols.div_ceil(C512);
         for t in 0..queries.tiles {
@@ -569,7 +614,7 @@ mod x86 {
         out: &mut [MaybeUninit<f32>],
     ) {
         let (dim, cols) = (reference.dim, reference.cols);
-        let queries = PackedQueries::new(rows, dim, R256);
+        let queries = reference.queries(rows, R256);
         assert!(out.len() >= queries.rows * cols);
         let strips = cols.div_ceil(C256);
         for t in 0..queries.tiles {

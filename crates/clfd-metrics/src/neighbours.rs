@@ -2,7 +2,7 @@
 
 use rayon::prelude::*;
 
-use crate::kernel::{PackedReference, CHUNK_ROWS};
+use crate::kernel::{Centre, PackedReference, CHUNK_ROWS};
 use crate::{Embeddings, Isa, MetricsError};
 
 /// For each frame of a query set, its nearest frame in a reference set.
@@ -16,9 +16,11 @@ pub struct Neighbours {
 
 /// Nearest neighbour (Euclidean) in `reference` of every frame of `query`.
 ///
-/// The search ranks candidates by `|b|^2 - 2 a.b` in f32, so two candidates whose distances
-/// differ by less than f32 rounding of that expression may be ranked either way; exact ties
-/// (duplicate reference frames) always go to the lower index. The returned distance of the
+/// The search ranks candidates by `|b|^2 - 2 a.b` in f32 after subtracting the reference set's
+/// mean from both sets (so a common offset does not cost precision: the ranking is
+/// translation-invariant), and two candidates whose distances differ by less than f32
+/// rounding of that expression may be ranked either way; exact ties (duplicate reference
+/// frames) always go to the lower index. The returned distance of the
 /// winner is recomputed as `sqrt(sum (a - b)^2)`. Runs with [`Isa::selected`].
 pub fn nearest_neighbours(
     query: &Embeddings<'_>,
@@ -37,7 +39,12 @@ pub fn nearest_neighbours_with(
 ) -> Result<Neighbours, MetricsError> {
     let isa = isa.require("isa")?;
     query.check_same_dim(reference)?;
-    let packed = PackedReference::new(reference.data(), reference.len(), reference.dim());
+    let packed = PackedReference::new(
+        reference.data(),
+        reference.len(),
+        reference.dim(),
+        Centre::OnReferenceMean,
+    );
     Ok(nearest_with_packed(isa, query, reference, &packed))
 }
 

@@ -2,7 +2,7 @@
 
 use rayon::prelude::*;
 
-use crate::kernel::{PackedReference, CHUNK_ROWS};
+use crate::kernel::{Centre, PackedReference, CHUNK_ROWS};
 use crate::{Embeddings, Isa, MetricsError};
 
 /// Row-wise L2-normalised copy; a zero row stays zero, so its similarities are 0.
@@ -35,7 +35,7 @@ pub fn cosine_similarity_with(
     a.check_same_dim(b)?;
     let dim = a.dim();
     let a_unit = normalised(a);
-    let packed = PackedReference::new(&normalised(b), b.len(), dim);
+    let packed = PackedReference::new(&normalised(b), b.len(), dim, Centre::No);
     // Not zeroed first: at large L, writing the matrix is most of the work.
     let total = a.len() * b.len();
     let mut out: Vec<f32> = Vec::with_capacity(total);
