@@ -395,7 +395,7 @@ mod x86 {
     use std::arch::x86_64::*;
     use std::mem::MaybeUninit;
 
-    use super::{reduce_lanes, PackedQueries, PackedReference, PANEL};
+    use super::{reduce_lanes, PackedReference, PANEL};
 
     const R512: usize = 12;
     const C512: usize = 32;
@@ -459,7 +459,6 @@ mod x86 {
     /// The CPU must have AVX-512F.
     #[target_feature(enable = "avx512f")]
     pub(super) fn nearest_avx512(reference: &PackedReference, rows: &[f32], out: &mut [u32]) {
-        let dim = reference.dim;
         let queries = reference.queries(rows, R512);
         let strips = reference.padded_cols() / C512;
         let mut best_val = [f32::INFINITY; R512 * C512];
@@ -514,7 +513,6 @@ mod x86 {
     /// The CPU must have AVX2 and FMA.
     #[target_feature(enable = "avx2,fma")]
     pub(super) fn nearest_avx2(reference: &PackedReference, rows: &[f32], out: &mut [u32]) {
-        let dim = reference.dim;
         let queries = reference.queries(rows, R256);
         let strips = reference.padded_cols() / C256;
         let mut best_val = [f32::INFINITY; R256 * C256];
@@ -570,7 +568,7 @@ mod x86 {
         rows: &[f32],
         out: &mut [MaybeUninit<f32>],
     ) {
-        let (dim, cols) = (reference.dim, reference.cols);
+        let cols = reference.cols;
         let queries = reference.queries(rows, R512);
         assert!(out.len() >= queries.rows * cols);
         let strips = cols.div_ceil(C512);
@@ -613,7 +611,7 @@ mod x86 {
         rows: &[f32],
         out: &mut [MaybeUninit<f32>],
     ) {
-        let (dim, cols) = (reference.dim, reference.cols);
+        let cols = reference.cols;
         let queries = reference.queries(rows, R256);
         assert!(out.len() >= queries.rows * cols);
         let strips = cols.div_ceil(C256);
