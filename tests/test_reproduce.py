@@ -8,8 +8,8 @@ import re
 import numpy as np
 import pytest
 from clfd import data
-from clfd.evaluate import StageSet
-from clfd.reproduce import PROFILES, reproduce
+from clfd.evaluate import StageSet, classify, compare, mean_interval, wilson_interval
+from clfd.reproduce import PROFILES, claims_table, reproduce
 
 PNG_MAGIC = b"\x89PNG\r\n\x1a\n"
 
@@ -31,6 +31,42 @@ def test_stage_set_is_balanced_and_keeps_test_demos_apart(tiny_demos):
             assert store.states(int(demo))["stage"][step] == label
     with pytest.raises(ValueError, match="at least 6 training and 6 test"):
         StageSet.draw(store, images=10, test_images=4)
+
+
+def test_stage_classifier_separates_separable_features_and_is_at_chance_on_shuffled_labels():
+    rng = np.random.default_rng(0)
+    labels = rng.integers(2, size=2000)
+    features = rng.normal(size=(2000, 32)).astype(np.float32)
+    features[:, :4] += 3.0 * (2 * labels[:, None] - 1)  # two clusters 6 sigma apart
+    train, test = slice(0, 1000), slice(1000, None)
+    for hidden in (64, None):
+        predicted = classify(
+            features[train], labels[train], features[test], hidden=hidden, epochs=200, seed=0
+        )
+        assert (predicted == labels[test]).mean() >= 0.99
+        # Labels shuffled against the features (train and test): nothing left to learn.
+        shuffled = rng.permutation(labels)
+        predicted = classify(
+            features[train], shuffled[train], features[test], hidden=hidden, epochs=200, seed=0
+        )
+        correct = int((predicted == shuffled[test]).sum())
+        lo, hi = wilson_interval(correct, 1000)
+        assert lo - 2 < 50 < hi + 2, (correct, lo, hi)  # chance, allowing for the draw
+
+
+def test_intervals_and_verdicts():
+    lo, hi = wilson_interval(50, 100)
+    assert lo == pytest.approx(40.4, abs=0.1) and hi == pytest.approx(59.6, abs=0.1)
+    assert wilson_interval(0, 10)[0] == pytest.approx(0) and wilson_interval(10, 10)[
+        1
+    ] == pytest.approx(100)
+    one = mean_interval([12.0])
+    assert one["n"] == 1 and one["ci95"] is None and one["std"] is None
+    three = mean_interval([10.0, 11.0, 12.0])
+    assert three["ci95"] == pytest.approx([11 - 4.303 / np.sqrt(3), 11 + 4.303 / np.sqrt(3)])
+    assert compare((1, 2), (3, 4), lower_is_better=True) == "beats"
+    assert compare((1, 2), (3, 4), lower_is_better=False) == "loses"
+    assert compare((1, 3.5), (3, 4), lower_is_better=True) == "tie within noise"
 
 
 def _table_rows(report: str, header_start: str) -> list[list[str]]:
@@ -57,20 +93,28 @@ def test_reproduce_runs_the_whole_chain_and_resumes(tiny_demos, tmp_path):
         rl_episodes=2,
         rl_max_steps=10,
         rl_eval_episodes=1,
+        seeds=(0, 1),
     )
     out = tmp_path / "report"
     path = reproduce(profile, out, data_dir=tiny_demos, progress=False)
     report = path.read_text()
-    number = re.compile(r"^-?\d+\.\d+ ± \d+\.\d+$")
-    alignment = _table_rows(report, "| data set | encoder | untrained")
-    assert [r[1] for r in alignment] == ["resnet18", "tcn"]
-    assert all(number.match(c) for r in alignment for c in r[2:]), alignment
-    stage = _table_rows(report, "| encoder | method | MLP seen")
-    assert len(stage) == 6 and all(number.match(c) for r in stage for c in r[2:]), stage
+    cell = re.compile(r"^-?\d+\.\d+( %)? \[-?\d+\.\d+, -?\d+\.\d+\]$")
+    alignment = _table_rows(report, "| data set | encoder | method | untrained")
+    assert [(r[1], r[2]) for r in alignment] == [
+        (e, m) for e in ("resnet18", "tcn") for m in ("CLFD", "TCN", "CMC")
+    ]
+    assert all(cell.match(c) for r in alignment for c in r[3:]), alignment
+    stage = _table_rows(report, "| encoder | method | seen | seen+unseen | unseen | seen->unseen")
+    assert len(stage) == 6 and all(cell.match(c) for r in stage for c in r[2:]), stage
     assert "Seen: front, top; unseen: wrist" in report
-    rl = _table_rows(report, "| agent | success")
+    rl = _table_rows(report, "| agent | seeds")
     assert [r[0] for r in rl] == ["clfd", "tcn", "cmc", "oracle"]
-    assert all(re.match(r"^-?\d+(\.\d+)?( %)?$", c) for r in rl for c in r[1:]), rl
+    assert all(r[1] == "2" and cell.match(r[2]) for r in rl), rl
+    claims = _table_rows(report, "| claim")
+    assert len(claims) == 2 * 2 + 2 + 1, claims  # 2 encoders x 2 baselines, 2 stage rows, RL
+    verdicts = ("beats", "loses", "tie within noise", "holds", "does not hold", "undecided")
+    assert all(r[-1].startswith(verdicts) for r in claims), claims
+    assert claims_table(path).count("\n") == len(claims) + 1
     assert "paper's numbers" in report and "16.82" in report
     pictures = re.findall(r"!\[[^\]]*\]\(([^)]+)\)", report)
     assert len(pictures) >= 4

@@ -5,8 +5,8 @@ from __future__ import annotations
 import gymnasium as gym
 import numpy as np
 import pytest
-from clfd import _native
-from clfd.env import ENV_ID, PandaPickPlaceEnv, make_vector_env
+from clfd import _native, data
+from clfd.env import ENV_ID, STAGES, PandaPickPlaceEnv, goal_frames, make_vector_env, stage_success
 from clfd.rl import RLConfig, train_agent
 from clfd.train import TrainConfig, train
 
@@ -44,6 +44,45 @@ def test_sim_binding_steps_renders_and_restores():
         sim.step(np.full(8, np.nan, np.float32))
     with pytest.raises(ValueError, match="unknown camera"):
         sim.render(["side"], 32)
+
+
+def test_pick_goal_frames_were_unreachable_goal_states_pass_their_success_test(tmp_path):
+    """The pick goal frame was the step before the stage switch (box 0.8 cm up) while pick
+    success wanted 5 cm, so an agent reaching its goal exactly scored 0 %. Now one definition
+    (the world's `picked`) drives the stage switch, the boundary, the goal frame and success:
+    in 20 demos each stage's goal state passes that stage's test, stored and replayed."""
+    out = tmp_path / "goals"
+    report = data.generate(
+        out,
+        demos=20,
+        resolution=16,
+        cameras=["front", "top"],
+        splits=(18, 1, 1),
+        robot_urdf=None,
+        jobs=2,
+        progress=False,
+    )
+    assert report["written"] == 20, report
+    store = data.DemoStore(str(out))
+    sim = _native.Sim(seed=0)
+    for demo, info in enumerate(store.demos()):
+        states = store.states(demo)
+        goals = {stage: goal_frames(store, demo, stage) for stage in STAGES}
+        for stage, (start, goal) in goals.items():
+            row = {k: v[goal] for k, v in states.items()}
+            assert stage_success(stage, row), (info["index"], stage, goal)
+            assert not stage_success(stage, {k: v[start] for k, v in states.items()})
+        assert goals["pick"][1] == goals["place"][0] == info["stage_boundary"]
+        assert not states["picked"][: info["stage_boundary"]].any()
+        state = sim.reset(int(info["seed"]))
+        for t, action in enumerate(states["action"][1:], start=1):
+            state = sim.step(np.ascontiguousarray(action, dtype=np.float32))
+            for stage, (_, goal) in goals.items():
+                if t == goal:
+                    assert stage_success(stage, state), (info["index"], stage, "replayed")
+        np.testing.assert_allclose(
+            state["joint_positions"], states["joint_positions"][-1], atol=1e-4
+        )
 
 
 def test_env_passes_the_gymnasium_and_sb3_checkers(small_demos, encoder):

@@ -121,6 +121,25 @@ def test_epoch_plan_pairs_different_cameras_and_is_a_function_of_seed_and_epoch(
     )
 
 
+def test_frame_stride_offsets_were_drawn_with_replacement_now_each_cycle_sees_every_step(
+    tiny_demos,
+):
+    # With replacement, seed 0 gave offsets 2, 1, 2, 2 over 4 epochs: a third of the steps
+    # were never trained on. Now every `stride` consecutive epochs cover every step once.
+    frames = FrameIndex(data.DemoStore(tiny_demos), "train")
+    cams = ["front", "top"]
+    for seed, stride in ((0, 3), (1, 4)):
+        for cycle in range(3):
+            epochs = range(1 + cycle * stride, 1 + (cycle + 1) * stride)
+            seen = np.concatenate(
+                [
+                    EpochPlan.draw(frames, cams, seed=seed, epoch=e, frame_stride=stride).index
+                    for e in epochs
+                ]
+            )
+            assert sorted(seen) == list(range(len(frames))), (seed, stride, cycle)
+
+
 def test_view_pairs_read_the_planned_frames_from_two_cameras(tiny_demos):
     store = data.DemoStore(tiny_demos)
     plan = EpochPlan.draw(FrameIndex(store, "train"), store.cameras, seed=0, epoch=1)
@@ -158,20 +177,30 @@ def _config(tiny_demos, out, **changes) -> TrainConfig:
     return TrainConfig(**settings)
 
 
-def test_training_lowers_validation_alignment_error_well_below_the_untrained_encoder(
-    small_demos, tmp_path
+# Measured here (5 epochs, normalised embeddings): CLFD 3x.x % -> 1x %, TCN -> 1x %, CMC -> 2x %.
+@pytest.mark.parametrize(("method", "fraction"), [("clfd", 0.6), ("tcn", 0.8), ("cmc", 0.8)])
+def test_every_method_lowers_validation_alignment_error_below_the_untrained_encoder(
+    small_demos, tmp_path, method, fraction
 ):
-    # 5 short epochs: measured 35 % -> 14 % here (8 epochs: 11 %).
-    config = _config(small_demos, tmp_path / "run", epochs=5, lr=1e-4, frame_stride=3)
+    # CMC used to learn nothing in a short run: its random memory-bank entries were written only
+    # when sampled. Its banks now start from the untrained encoder's embeddings.
+    config = _config(
+        small_demos, tmp_path / "run", method=method, epochs=5, lr=1e-4, frame_stride=3
+    )
     config.cameras = ["front", "top", "overhead"]
     result = train(config)
     rows = [json.loads(line) for line in (tmp_path / "run/metrics.jsonl").read_text().splitlines()]
     untrained = rows[0]["val_alignment_error"]
     assert [r["epoch"] for r in rows] == [0, 1, 2, 3, 4, 5]
-    assert result.best_alignment_error < 0.6 * untrained, rows
+    assert result.best_alignment_error < fraction * untrained, rows
+    assert result.best_epoch >= 1  # the untrained encoder never wins best.pt
     assert all(r["images_per_s"] > 0 and r["loss"] > 0 for r in rows[1:])
+    assert all(r["val_alignment_error_raw"] > 0 for r in rows)
     encoder, config = load_checkpoint(tmp_path / "run/best.pt")
-    assert config.method == "clfd" and not encoder.training
+    assert config.method == method and not encoder.training
+    best = torch.load(tmp_path / "run/best.pt", weights_only=False)
+    assert best["epoch"] == result.best_epoch
+    assert (best["cmc"] is not None) == (method == "cmc")  # only CMC keeps a memory bank
 
 
 @pytest.mark.parametrize("method", ["tcn", "cmc"])
@@ -183,7 +212,8 @@ def test_baselines_train_and_resume_exactly(tiny_demos, tmp_path, method):
     b = torch.load(tmp_path / "resumed/last.pt", weights_only=False)
     for key, value in a["encoder"].items():
         torch.testing.assert_close(b["encoder"][key], value, rtol=0, atol=0, msg=key)
-    torch.testing.assert_close(a["cmc"]["banks"], b["cmc"]["banks"], rtol=0, atol=0)
+    if method == "cmc":
+        torch.testing.assert_close(a["cmc"]["banks"], b["cmc"]["banks"], rtol=0, atol=0)
     assert straight.history[-1]["val_alignment_error"] == resumed.history[-1]["val_alignment_error"]
     assert [r["epoch"] for r in resumed.history] == [0, 1, 2]
 
@@ -197,7 +227,7 @@ def test_a_killed_run_keeps_its_checkpoint_and_resumes(tiny_demos, tmp_path):
         for _ in range(600):
             if (out / "metrics.jsonl").exists() and len(
                 (out / "metrics.jsonl").read_text().splitlines()
-            ) >= 2:
+            ) >= 3:  # a row is logged before its checkpoint: row 2 means last.pt >= epoch 1
                 break
             if proc.poll() is not None:
                 pytest.fail(proc.stderr.read().decode())
@@ -210,6 +240,10 @@ def test_a_killed_run_keeps_its_checkpoint_and_resumes(tiny_demos, tmp_path):
     result = train(_config(tiny_demos, out, epochs=state["epoch"] + 1, frame_stride=1, lr=3e-4))
     assert result.history[-1]["epoch"] == state["epoch"] + 1
     assert not list(out.glob("*.partial"))
+    logged = [
+        json.loads(line)["epoch"] for line in (out / "metrics.jsonl").read_text().splitlines()
+    ]
+    assert logged == list(range(state["epoch"] + 2))  # no row lost or repeated
 
 
 def test_bad_runs_and_checkpoints_get_clear_errors(tiny_demos, tmp_path):

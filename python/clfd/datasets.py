@@ -98,14 +98,17 @@ class EpochPlan:
 
         ``negative="random"`` takes any other step of the demo (the CLfD paper's TCN);
         ``"window"`` one at least ``negative_window`` steps away (multi-view TCN's rule).
-        ``frame_stride`` keeps every n-th step (a different offset each epoch).
+        ``frame_stride`` keeps every n-th step, cycling through the n offsets without
+        replacement: every n consecutive epochs (1..n, n+1..2n, ...) see every step once.
         """
         if len(cameras) < 2:
             raise ValueError(f"need at least 2 training cameras for pairs, got {list(cameras)}")
         rng = np.random.default_rng([seed, epoch])
         ids = np.arange(len(frames))
         if frame_stride > 1:
-            ids = ids[(frames.step_of + rng.integers(frame_stride)) % frame_stride == 0]
+            cycle, position = divmod(max(epoch, 1) - 1, frame_stride)
+            offsets = np.random.default_rng([seed, cycle, frame_stride]).permutation(frame_stride)
+            ids = ids[(frames.step_of + offsets[position]) % frame_stride == 0]
         if shuffle:
             ids = rng.permutation(ids)
         n = len(ids)

@@ -17,8 +17,10 @@ Each episode replays one held-out demo's scene (its seed gives the box and goal 
 the goal frame is reachable): ``pick`` starts from the reset, ``place`` from the demo's state
 at the stage boundary with the box in the gripper (the demo's recorded actions are replayed in
 the simulator, which is deterministic). ``reward = -||achieved - desired||`` (``sparse``:
-``-1`` until within ``threshold``). ``info["is_success"]`` is the true task success: box lifted
-and held for pick, box on the goal plane for place.
+``-1`` until within ``threshold``). ``info["is_success"]`` is the task's own success test, the
+world's: :func:`stage_success` (pick: the box held with its bottom 2 cm clear of the table, the
+same test that switches the world to the place stage; place: the box at rest on the goal
+plane, released). The goal frame of each stage passes it.
 
 Actions are 8 values in [-1, 1]: 7 joint velocities as a fraction of ``max_speed`` times the
 URDF limits, and the gripper (-1 closes, +1 opens).
@@ -39,11 +41,10 @@ from clfd import _native
 from clfd.data import DemoStore, panda_urdf
 from clfd.datasets import FrameIndex, Preprocess
 
-__all__ = ["GOALS", "STAGES", "PandaPickPlaceEnv", "goal_frames"]
+__all__ = ["GOALS", "STAGES", "PandaPickPlaceEnv", "goal_frames", "stage_success"]
 
 STAGES = ("pick", "place")
 GOALS = ("embedding", "box", "reach")
-LIFT_HEIGHT = 0.05  # metres above its start the box must be, grasped, for pick to succeed
 ENV_ID = "clfd/PandaPickPlace-v0"
 
 
@@ -72,12 +73,24 @@ class _Encoder:
             return self.model(x).float().cpu().numpy()
 
 
+def stage_success(stage: str, state: dict[str, Any]) -> bool:
+    """Whether a world state (``Sim.state()`` or one row of ``DemoStore.states()``) has done
+    ``stage``: pick, the box picked (held, 2 cm clear of the table: the world's own stage
+    switch); place, the box at rest on the goal plane."""
+    if stage == "pick":
+        return bool(state["picked"])
+    if stage == "place":
+        return bool(state["success"])
+    raise ValueError(f"stage must be one of {', '.join(STAGES)}, got {stage!r}")
+
+
 def goal_frames(store: DemoStore, demo: int, stage: str) -> tuple[int, int]:
-    """(start step, goal step) of ``stage`` in demo ``demo``: pick runs from step 0 to the last
-    pick frame, place from the stage boundary to the last frame."""
+    """(start step, goal step) of ``stage`` in demo ``demo``. The stage boundary is the first
+    state in which the box is picked: it is the pick stage's goal and the place stage's start;
+    the place goal is the last frame (the box at rest on the goal)."""
     info = store.demos()[demo]
     boundary = int(info["stage_boundary"])
-    return (0, boundary - 1) if stage == "pick" else (boundary, int(info["steps"]) - 1)
+    return (0, boundary) if stage == "pick" else (boundary, int(info["steps"]) - 1)
 
 
 class PandaPickPlaceEnv(gym.Env):
@@ -135,7 +148,7 @@ class PandaPickPlaceEnv(gym.Env):
         self.sim = _native.Sim(robot_urdf=os.fspath(urdf) if urdf else None, seed=0)
         _, _, self.velocity_limits = self.sim.joint_limits()
         self.encoder = _Encoder(encoder, embedding_dim, device) if goal == "embedding" else None
-        self._goals: dict[int, tuple[np.ndarray, bytes | None, float]] = {}
+        self._goals: dict[int, tuple[np.ndarray, bytes | None]] = {}
 
         goal_dim = embedding_dim if goal == "embedding" else 3
         feature_dim = embedding_dim if goal == "embedding" else 6
@@ -150,13 +163,12 @@ class PandaPickPlaceEnv(gym.Env):
         self.action_space = spaces.Box(-1.0, 1.0, shape=(8,), dtype=np.float32)
         self._state: dict[str, Any] = {}
         self._desired = np.zeros(goal_dim, np.float32)
-        self._box_start_z = 0.0
         self._steps = 0
 
     # -- goals ---------------------------------------------------------------------------------
 
-    def _goal_for(self, demo: int) -> tuple[np.ndarray, bytes | None, float]:
-        """(desired goal, start snapshot for place, box start height), cached per demo."""
+    def _goal_for(self, demo: int) -> tuple[np.ndarray, bytes | None]:
+        """(desired goal, start snapshot for place), cached per demo."""
         if demo in self._goals:
             return self._goals[demo]
         info = self._infos[demo]
@@ -172,8 +184,9 @@ class PandaPickPlaceEnv(gym.Env):
             )
         snapshot = None
         if self.stage == "place":
-            # Row t of a demo is the state after its action t: replay actions 0..start.
-            for action in states["action"][: start + 1]:
+            # Row t of a demo is the state after its action t (row 0 is the reset, with no
+            # action): replay actions 1..start.
+            for action in states["action"][1 : start + 1]:
                 state = self.sim.step(np.ascontiguousarray(action, dtype=np.float32))
             drift = np.abs(state["joint_positions"] - states["joint_positions"][start]).max()
             if drift > 1e-3 or not state["grasped"]:
@@ -190,7 +203,7 @@ class PandaPickPlaceEnv(gym.Env):
             desired = states["box_position"][end].astype(np.float32)
         else:  # reach: the gripper just above the box's start
             desired = states["box_position"][0].astype(np.float32) + np.float32([0, 0, 0.02])
-        self._goals[demo] = (desired, snapshot, float(states["box_position"][0][2]))
+        self._goals[demo] = (desired, snapshot)
         return self._goals[demo]
 
     # -- Gymnasium API -------------------------------------------------------------------------
@@ -200,7 +213,7 @@ class PandaPickPlaceEnv(gym.Env):
     ) -> tuple[dict[str, np.ndarray], dict[str, Any]]:
         super().reset(seed=seed)
         demo = self.goal_demos[int(self.np_random.integers(len(self.goal_demos)))]
-        self._desired, snapshot, self._box_start_z = self._goal_for(demo)
+        self._desired, snapshot = self._goal_for(demo)
         info = self._infos[demo]
         if snapshot is None:
             self._state = self.sim.reset(int(info["seed"]))
@@ -241,9 +254,7 @@ class PandaPickPlaceEnv(gym.Env):
         if self.goal == "reach":
             distance = np.linalg.norm(s["tcp_position"] - self._desired)
             return bool(distance < self.threshold)
-        if self.stage == "pick":
-            return bool(s["grasped"] and s["box_position"][2] > self._box_start_z + LIFT_HEIGHT)
-        return bool(s["success"])
+        return stage_success(self.stage, s)
 
     def _info(self, obs: dict[str, np.ndarray]) -> dict[str, Any]:
         return {"is_success": self._success(), "demo": self._demo, "step": self._steps}

@@ -1,10 +1,17 @@
 """Evaluation of trained encoders: test-split alignment error, stage classification on frozen
-embeddings (the paper's Table 2), and the pictures of the report.
+embeddings (the paper's Table 2), the statistics the report's verdicts rest on, and the
+pictures of the report.
 
     >>> encoder, config = load_checkpoint("runs/clfd-resnet18-s0/best.pt")
     >>> split_alignment_error(encoder, config, store, ["front", "top", "overhead"])
+    {'normalised': 12.1, 'raw': 13.0}
     >>> stages = StageSet.draw(store, images=4000, test_images=200, seed=0)
     >>> stage_classification(encoder, config, store, stages, seen=["front", "top", "overhead"])
+
+Stage classification follows the paper and its authors' code: one classifier per camera group,
+trained and tested within it (``seen``, ``seen+unseen``, ``unseen``). The column that tests
+viewpoint invariance is ``seen->unseen``: trained on the seen cameras only, tested on the
+unseen ones. Every accuracy comes with its test count and a 95 % Wilson interval.
 """
 
 from __future__ import annotations
@@ -22,17 +29,30 @@ from clfd import metrics
 from clfd.data import DemoStore
 from clfd.datasets import FrameIndex, Preprocess
 from clfd.plots import pyplot, save_curves
-from clfd.train import TrainConfig, embed_frames
+from clfd.train import TrainConfig, alignment_errors, embed_frames
 
 __all__ = [
+    "STAGE_GROUPS",
     "StageSet",
+    "classify",
+    "compare",
+    "mean_interval",
     "plot_alignment_curves",
     "plot_embedding_projection",
     "plot_nearest_neighbours",
     "preprocess_for",
     "stage_classification",
     "split_alignment_error",
+    "wilson_interval",
 ]
+
+# name -> (cameras the classifier is trained on, cameras it is tested on)
+STAGE_GROUPS = {
+    "seen": ("seen", "seen"),
+    "seen+unseen": ("all", "all"),
+    "unseen": ("unseen", "unseen"),
+    "seen->unseen": ("seen", "unseen"),
+}
 
 
 def preprocess_for(config: TrainConfig, store: DemoStore) -> Preprocess:
@@ -46,12 +66,55 @@ def split_alignment_error(
     store: DemoStore,
     cameras: Sequence[str],
     split: str = "test",
-) -> float:
+) -> dict[str, float]:
     """Alignment error (percent) over every ordered pair of ``cameras`` of every demo of
-    ``split``."""
+    ``split``, on normalised embeddings (the rule) and raw ones: see
+    :func:`clfd.train.alignment_errors`."""
     demos = FrameIndex(store, split).demos
     embeddings = embed_frames(encoder, store, preprocess_for(config, store), demos, cameras)
-    return float(metrics.alignment_error_set(embeddings))
+    return alignment_errors(embeddings)
+
+
+# ----------------------------------------------------------------------------------------------
+# Statistics
+
+# Two-sided 95 % quantiles of Student's t for 1..30 degrees of freedom (then the normal's).
+_T95 = (12.706, 4.303, 3.182, 2.776, 2.571, 2.447, 2.365, 2.306, 2.262, 2.228, 2.201, 2.179,
+        2.160, 2.145, 2.131, 2.120, 2.110, 2.101, 2.093, 2.086, 2.080, 2.074, 2.069, 2.064,
+        2.060, 2.056, 2.052, 2.048, 2.045, 2.042)  # fmt: skip
+
+
+def mean_interval(values: Sequence[float]) -> dict[str, Any]:
+    """``n``, ``mean`` and, where ``n >= 2``, the sample ``std`` and the 95 % t-interval of
+    the mean (``ci95``); with one value there is no interval (``std``, ``ci95``: None)."""
+    x = np.asarray(values, dtype=np.float64)
+    out: dict[str, Any] = {"n": len(x), "mean": float(x.mean()), "std": None, "ci95": None}
+    if len(x) >= 2:
+        std = float(x.std(ddof=1))
+        half = (_T95[len(x) - 2] if len(x) - 1 <= len(_T95) else 1.96) * std / np.sqrt(len(x))
+        out.update(std=std, ci95=[float(x.mean() - half), float(x.mean() + half)])
+    return out
+
+
+def wilson_interval(correct: int, n: int, z: float = 1.96) -> tuple[float, float]:
+    """The 95 % Wilson score interval of a proportion, in percent."""
+    if n == 0:
+        return (float("nan"), float("nan"))
+    p = correct / n
+    centre = (p + z * z / (2 * n)) / (1 + z * z / n)
+    half = z * np.sqrt(p * (1 - p) / n + z * z / (4 * n * n)) / (1 + z * z / n)
+    return (float(100 * (centre - half)), float(100 * (centre + half)))
+
+
+def compare(a: Sequence[float], b: Sequence[float], *, lower_is_better: bool) -> str:
+    """``beats``, ``loses`` or ``tie within noise`` for two 95 % intervals ``(lo, hi)``: a
+    verdict only where they do not overlap."""
+    (a_lo, a_hi), (b_lo, b_hi) = a, b
+    if a_hi < b_lo:
+        return "beats" if lower_is_better else "loses"
+    if b_hi < a_lo:
+        return "loses" if lower_is_better else "beats"
+    return "tie within noise"
 
 
 @dataclass(frozen=True)
@@ -138,23 +201,37 @@ def _embed_rows(
     return np.concatenate(out)
 
 
-def _fit_classifier(
-    features: np.ndarray, labels: np.ndarray, *, hidden: int | None, epochs: int, seed: int
-) -> nn.Module:
+def classify(
+    train_x: np.ndarray,
+    train_y: np.ndarray,
+    test_x: np.ndarray,
+    *,
+    hidden: int | None,
+    epochs: int,
+    seed: int,
+) -> np.ndarray:
+    """Predicted labels of ``test_x`` from a classifier fitted on ``(train_x, train_y)``:
+    features standardised on the training rows, then an MLP with two fully connected layers
+    (``hidden`` units) or, with ``hidden=None``, a linear probe; Adam, full batch."""
+    mean, std = train_x.mean(0), train_x.std(0) + 1e-6
+    x = torch.from_numpy(((train_x - mean) / std).astype(np.float32))
+    y = torch.from_numpy(np.asarray(train_y, dtype=np.int64))
+    classes = int(y.max()) + 1
     torch.manual_seed(seed)
-    dim = features.shape[1]
+    dim = x.shape[1]
     model: nn.Module = (
-        nn.Sequential(nn.Linear(dim, hidden), nn.ReLU(), nn.Linear(hidden, 2))
+        nn.Sequential(nn.Linear(dim, hidden), nn.ReLU(), nn.Linear(hidden, classes))
         if hidden
-        else nn.Linear(dim, 2)
+        else nn.Linear(dim, classes)
     )
-    x, y = torch.from_numpy(features), torch.from_numpy(labels)
     optimizer = torch.optim.Adam(model.parameters(), lr=1e-2 if hidden is None else 3e-3)
     for _ in range(epochs):  # full batch: a few thousand 32-d rows
         optimizer.zero_grad()
         nn.functional.cross_entropy(model(x), y).backward()
         optimizer.step()
-    return model.eval()
+    with torch.no_grad():
+        test = torch.from_numpy(((test_x - mean) / std).astype(np.float32))
+        return model.eval()(test).argmax(1).numpy()
 
 
 def stage_classification(
@@ -167,33 +244,46 @@ def stage_classification(
     epochs: int = 500,
     hidden: int = 64,
     seed: int = 0,
-) -> dict[str, dict[str, float]]:
-    """Accuracy (percent) of an MLP with two fully connected layers and of a linear probe,
-    trained on frozen embeddings of the training rows (every camera), on the test rows of the
-    ``seen`` cameras, of all cameras and of the other (unseen) cameras."""
+) -> dict[str, dict[str, dict[str, Any]]]:
+    """Pick/place accuracy on frozen embeddings, ``result[classifier][group]`` for the MLP
+    (``mlp``) and a linear probe (``linear``) and every group of :data:`STAGE_GROUPS`: a
+    classifier per group, fitted on the group's training rows and scored on its test rows.
+    Each cell holds ``accuracy`` (percent), ``correct``, ``n`` (test images) and ``ci95`` (Wilson);
+    groups with no camera (no unseen cameras) are left out."""
     unknown = sorted(set(seen) - set(stages.cameras))
     if unknown:
         raise ValueError(f"seen cameras {unknown} are not in the data set {stages.cameras}")
     preprocess = preprocess_for(config, store)
     train_x = _embed_rows(encoder, preprocess, store, stages.train, stages.cameras)
     test_x = _embed_rows(encoder, preprocess, store, stages.test, stages.cameras)
-    mean, std = train_x.mean(0), train_x.std(0) + 1e-6
-    train_x, test_x = (train_x - mean) / std, (test_x - mean) / std
     seen_idx = [stages.cameras.index(c) for c in seen]
-    is_seen = np.isin(stages.test[:, 2], seen_idx)
-    groups = {"seen": is_seen, "seen+unseen": np.ones_like(is_seen), "unseen": ~is_seen}
-    result = {}
-    for name, width in (("mlp", hidden), ("linear", None)):
-        model = _fit_classifier(
-            train_x.astype(np.float32), stages.train[:, 3], hidden=width, epochs=epochs, seed=seed
-        )
-        with torch.no_grad():
-            predicted = model(torch.from_numpy(test_x.astype(np.float32))).argmax(1).numpy()
-        correct = predicted == stages.test[:, 3]
-        result[name] = {
-            g: float(100 * correct[mask].mean()) if mask.any() else float("nan")
-            for g, mask in groups.items()
-        }
+    cameras = {
+        "seen": (np.isin(stages.train[:, 2], seen_idx), np.isin(stages.test[:, 2], seen_idx)),
+        "all": (np.ones(len(stages.train), bool), np.ones(len(stages.test), bool)),
+    }
+    cameras["unseen"] = (~cameras["seen"][0], ~cameras["seen"][1])
+    result: dict[str, dict[str, dict[str, Any]]] = {"mlp": {}, "linear": {}}
+    for group, (train_on, test_on) in STAGE_GROUPS.items():
+        rows, test_rows = cameras[train_on][0], cameras[test_on][1]
+        if not rows.any() or not test_rows.any():
+            continue
+        for name, width in (("mlp", hidden), ("linear", None)):
+            predicted = classify(
+                train_x[rows],
+                stages.train[rows, 3],
+                test_x[test_rows],
+                hidden=width,
+                epochs=epochs,
+                seed=seed,
+            )
+            correct = int((predicted == stages.test[test_rows, 3]).sum())
+            n = int(test_rows.sum())
+            result[name][group] = {
+                "accuracy": 100 * correct / n,
+                "correct": correct,
+                "n": n,
+                "ci95": list(wilson_interval(correct, n)),
+            }
     return result
 
 

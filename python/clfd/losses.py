@@ -8,7 +8,9 @@ per-sample mean, and CMC gathers features to update its memory banks identically
 from __future__ import annotations
 
 import math
+from collections.abc import Sequence
 
+import numpy as np
 import torch
 import torch.distributed as dist
 import torch.nn.functional as F
@@ -132,6 +134,22 @@ class CMCLoss(nn.Module):
         self._update(f_a.detach(), camera_a, index)
         self._update(f_b.detach(), camera_b, index)
         return loss
+
+    @torch.no_grad()
+    def fill(self, embeddings: Sequence[Sequence[np.ndarray]]) -> None:
+        """Sets every bank entry: ``embeddings[d][c]`` holds the ``L_d x D`` embeddings of
+        demo ``d`` (in bank order) from camera ``c``."""
+        banks = torch.stack(
+            [
+                torch.from_numpy(np.concatenate([views[c] for views in embeddings]))
+                for c in range(self.banks.shape[0])
+            ]
+        )
+        if banks.shape != self.banks.shape:
+            raise ValueError(
+                f"CMC banks hold {tuple(self.banks.shape)} entries, got {tuple(banks.shape)}"
+            )
+        self.banks.copy_(F.normalize(banks.float(), dim=-1).to(self.banks.device))
 
     @torch.no_grad()
     def _update(self, features: torch.Tensor, camera: torch.Tensor, index: torch.Tensor) -> None:

@@ -29,13 +29,17 @@ import numpy as np
 import clfd
 from clfd import data, metrics
 from clfd.evaluate import (
+    STAGE_GROUPS,
     StageSet,
+    compare,
+    mean_interval,
     plot_alignment_curves,
     plot_embedding_projection,
     plot_nearest_neighbours,
     preprocess_for,
     split_alignment_error,
     stage_classification,
+    wilson_interval,
 )
 from clfd.rl import RLConfig, plot_rewards, train_agent
 from clfd.train import METHODS, TrainConfig, embed_frames, load_checkpoint, train
@@ -136,13 +140,36 @@ def _read_jsonl(path: pathlib.Path) -> list[dict[str, Any]]:
     return [json.loads(x) for x in path.read_text().splitlines() if x.strip()]
 
 
-def _mean_std(values: list[float]) -> tuple[float, float]:
-    return float(np.mean(values)), float(np.std(values)) if len(values) > 1 else 0.0
+# Bump when an evaluation row changes shape: cached rows of another format are recomputed.
+EVAL_FORMAT = 2
 
 
-def _cell(values: list[float]) -> str:
-    mean, std = _mean_std(values)
-    return f"{mean:.2f} ± {std:.2f}"
+def _cell(summary: dict[str, Any], unit: str = "") -> str:
+    """``mean [lo, hi]`` (95 % interval), or ``value (1 seed)`` where there is none."""
+    if summary["ci95"] is None:
+        return f"{summary['mean']:.2f}{unit} (1 seed)"
+    lo, hi = summary["ci95"]
+    return f"{summary['mean']:.2f}{unit} [{lo:.2f}, {hi:.2f}]"
+
+
+def _proportion(correct: list[int], n: list[int]) -> dict[str, Any]:
+    """Mean percentage over seeds with one 95 % interval for every proportion in the report
+    (accuracies, success rates): the Wilson interval of the pooled counts, widened to the
+    t-interval over seeds where there are two or more (so seed-to-seed spread counts too)."""
+    rates = [100 * c / m for c, m in zip(correct, n, strict=True)]
+    summary = mean_interval(rates)
+    lo, hi = wilson_interval(sum(correct), sum(n))
+    if summary["ci95"] is not None:
+        lo, hi = min(lo, summary["ci95"][0]), max(hi, summary["ci95"][1])
+    summary["ci95"] = [max(0.0, lo), min(100.0, hi)]
+    summary["images"] = sum(n)
+    return summary
+
+
+def _alignment_verdict(clfd: dict[str, Any], other: dict[str, Any]) -> str:
+    if clfd["ci95"] is None or other["ci95"] is None:
+        return "no verdict (1 seed, no interval)"
+    return compare(clfd["ci95"], other["ci95"], lower_is_better=True)
 
 
 def reproduce(
@@ -208,35 +235,52 @@ def reproduce(
     # 3. Evaluation --------------------------------------------------------------------------
     start = time.perf_counter()
     has_stages = all(d["has_robot_state"] for d in store.demos())
-    stages = None
-    if has_stages:
-        stages = StageSet.draw(
-            store, images=profile.stage_images, test_images=profile.stage_test_images, seed=0
-        )
+    stage_sets: dict[int, StageSet] = {}
+    if has_stages:  # one draw per seed: the seed follows every random choice of a run
+        for seed in profile.seeds:
+            stage_sets[seed] = StageSet.draw(
+                store, images=profile.stage_images, test_images=profile.stage_test_images, seed=seed
+            )
     results: dict[str, dict[str, Any]] = {}
     for method, encoder, seed in runs:
         name = _run_name(method, encoder, seed)
         cached = out / "eval" / f"{name}.json"
         best = out / "runs" / name / "best.pt"
         if cached.exists() and cached.stat().st_mtime >= best.stat().st_mtime:
-            results[name] = json.loads(cached.read_text())
-            continue
+            row = json.loads(cached.read_text())
+            if row.get("format") == EVAL_FORMAT:
+                results[name] = row
+                continue
         say(f"[3/5] evaluating {name}")
         model, config = load_checkpoint(best)
         history = _read_jsonl(out / "runs" / name / "metrics.jsonl")
-        row: dict[str, Any] = {
+        trained = [r for r in history if r["epoch"] > 0]
+        best_row = min(trained, key=lambda r: r["val_alignment_error"])
+        test = split_alignment_error(model, config, store, seen)
+        row = {
+            "format": EVAL_FORMAT,
             "method": method,
             "encoder": encoder,
             "seed": seed,
-            "best_val_alignment_error": min(r["val_alignment_error"] for r in history),
-            "test_alignment_error": split_alignment_error(model, config, store, seen),
+            "best_epoch": best_row["epoch"],
+            "last_epoch": trained[-1]["epoch"],
+            "best_val_alignment_error": best_row["val_alignment_error"],
+            "best_val_alignment_error_raw": best_row.get("val_alignment_error_raw"),
+            "test_alignment_error": test["normalised"],
+            "test_alignment_error_raw": test["raw"],
             "untrained_val_alignment_error": history[0]["val_alignment_error"],
             "train_wall_s": history[-1]["wall_s"],
-            "images_per_s": float(np.mean([r["images_per_s"] for r in history[1:]] or [0])),
+            "images_per_s": float(np.mean([r["images_per_s"] for r in trained] or [0])),
         }
-        if stages is not None:
+        if stage_sets:
             row["stage"] = stage_classification(
-                model, config, store, stages, seen=seen, epochs=profile.stage_epochs, seed=seed
+                model,
+                config,
+                store,
+                stage_sets[seed],
+                seen=seen,
+                epochs=profile.stage_epochs,
+                seed=seed,
             )
         cached.parent.mkdir(exist_ok=True)
         cached.write_text(json.dumps(row, indent=2))
@@ -245,31 +289,34 @@ def reproduce(
 
     # 4. Reinforcement learning ----------------------------------------------------------------
     start = time.perf_counter()
-    rl_results: dict[str, dict[str, Any]] = {}
+    rl_results: dict[str, list[dict[str, Any]]] = {}
     rl_encoder = profile.rl_encoder if profile.rl_encoder in profile.encoders else None
     if has_stages and profile.rl_episodes > 0:
-        agents = [
-            (m, _run_name(m, rl_encoder or profile.encoders[0], profile.seeds[0]))
-            for m in profile.methods
-        ] + [("oracle", "")]
-        for label, run in agents:
-            say(f"[4/5] DDPG + HER, {profile.rl_stage} stage: {label} {run}")
-            rl_results[label] = train_agent(
-                RLConfig(
-                    data=str(data_path),
-                    encoder=str(out / "runs" / run / "best.pt") if run else "",
-                    goal="embedding" if run else "box",
-                    stage=profile.rl_stage,
-                    out=str(out / "rl" / (run or "oracle")),
-                    episodes=profile.rl_episodes,
-                    max_steps=profile.rl_max_steps,
-                    eval_episodes=profile.rl_eval_episodes,
-                    camera=seen[0],
-                    progress=progress,
+        agents = [(m, rl_encoder or profile.encoders[0]) for m in profile.methods]
+        agents.append(("oracle", ""))
+        for label, encoder in agents:
+            for seed in profile.seeds:
+                run = _run_name(label, encoder, seed) if encoder else f"oracle-s{seed}"
+                say(f"[4/5] DDPG + HER, {profile.rl_stage} stage: {run}")
+                rl_results.setdefault(label, []).append(
+                    train_agent(
+                        RLConfig(
+                            data=str(data_path),
+                            encoder=str(out / "runs" / run / "best.pt") if encoder else "",
+                            goal="embedding" if encoder else "box",
+                            stage=profile.rl_stage,
+                            out=str(out / "rl" / run),
+                            episodes=profile.rl_episodes,
+                            max_steps=profile.rl_max_steps,
+                            eval_episodes=profile.rl_eval_episodes,
+                            camera=seen[0],
+                            seed=seed,
+                            progress=progress,
+                        )
+                    )
                 )
-            )
         plot_rewards(
-            {k: v["rewards"] for k, v in rl_results.items()},
+            {k: v[0]["rewards"] for k, v in rl_results.items()},
             out / "rl-rewards.png",
             f"DDPG + HER, {profile.rl_stage} stage",
         )
@@ -291,10 +338,14 @@ def reproduce(
         results,
         figures,
         wall,
-        stages,
+        stage_sets,
         rl_results,
     )
-    (out / "results.json").write_text(json.dumps(results, indent=2))
+    rl_rows = {
+        label: [{k: v for k, v in r.items() if k != "rewards"} for r in agent_runs]
+        for label, agent_runs in rl_results.items()
+    }
+    (out / "results.json").write_text(json.dumps({"runs": results, "rl": rl_rows}, indent=2))
     return path
 
 
@@ -371,6 +422,121 @@ def _adapter() -> str:
         return f"unavailable ({e})"
 
 
+def _alignment_summaries(
+    profile: Profile, results: dict[str, dict[str, Any]], encoder: str, method: str
+) -> dict[str, dict[str, Any]]:
+    rows = [results[_run_name(method, encoder, s)] for s in profile.seeds]
+    keys = (
+        "best_val_alignment_error",
+        "test_alignment_error",
+        "test_alignment_error_raw",
+        "untrained_val_alignment_error",
+    )
+    return {k: mean_interval([r[k] for r in rows]) for k in keys}
+
+
+def _stage_summary(
+    profile: Profile, results: dict[str, dict[str, Any]], encoder: str, method: str
+) -> dict[str, dict[str, dict[str, Any]]]:
+    """``out[classifier][group]``: :func:`_proportion` over seeds."""
+    rows = [results[_run_name(method, encoder, s)]["stage"] for s in profile.seeds]
+    return {
+        k: {
+            g: _proportion([r[k][g]["correct"] for r in rows], [r[k][g]["n"] for r in rows])
+            for g in rows[0][k]
+        }
+        for k in rows[0]
+    }
+
+
+def _rl_summary(runs: list[dict[str, Any]]) -> dict[str, Any]:
+    return _proportion(
+        [round(r["eval_success_rate"] * r["eval_episodes"]) for r in runs],
+        [r["eval_episodes"] for r in runs],
+    )
+
+
+def _threshold_verdict(summary: dict[str, Any], threshold: float) -> str:
+    lo, hi = summary["ci95"]
+    if lo >= threshold:
+        return "holds"
+    if hi < threshold:
+        return "does not hold"
+    return f"undecided (interval spans {threshold:.0f} %)"
+
+
+def _claims(
+    profile: Profile,
+    results: dict[str, dict[str, Any]],
+    stage_sets: dict[int, StageSet],
+    rl_results: dict[str, list[dict[str, Any]]],
+    unseen: list[str],
+) -> list[str]:
+    """The paper's claims beside our figures, each with a verdict that rests on intervals."""
+    lines = [
+        "## Claims",
+        "",
+        "Each of the paper's claims beside our figure and its 95 % interval. A verdict of "
+        "*beats* or *holds* is given only where the intervals separate (or clear the stated "
+        "threshold); *tie within noise* otherwise. Alignment: test-split error of the best "
+        "validation checkpoint, t-interval over seeds. Proportions: see *Statistics* below.",
+        "",
+        "| claim (paper's figure) | ours | verdict |",
+        "|---|---|---|",
+    ]
+    if "clfd" in profile.methods:
+        for encoder in profile.encoders:
+            ours = _alignment_summaries(profile, results, encoder, "clfd")["test_alignment_error"]
+            for other in (m for m in profile.methods if m != "clfd"):
+                theirs = _alignment_summaries(profile, results, encoder, other)
+                theirs = theirs["test_alignment_error"]
+                paper = PAPER_ALIGNMENT[("PickPlace", encoder)]
+                lines.append(
+                    f"| alignment, {encoder} encoder: CLfD below {other.upper()} "
+                    f"({paper['clfd']:.2f} vs {paper[other]:.2f} %) | "
+                    f"{_cell(ours, ' %')} vs {_cell(theirs, ' %')} | "
+                    f"{_alignment_verdict(ours, theirs)} |"
+                )
+    stage_encoder = "tcn" if "tcn" in profile.encoders else profile.encoders[0]
+    if stage_sets and unseen and "clfd" in profile.methods:
+        summary = _stage_summary(profile, results, stage_encoder, "clfd")["mlp"]
+        for group, paper in (("unseen", PAPER_STAGE["unseen"]), ("seen->unseen", None)):
+            label = (
+                f"stage classification on unseen cameras, trained on unseen ({paper} %)"
+                if paper
+                else "stage classification trained on seen cameras, tested on unseen "
+                "(viewpoint invariance; not in the paper)"
+            )
+            lines.append(
+                f"| {label}, CLfD, {stage_encoder} encoder, MLP, holds at >= 90 % | "
+                f"{_cell(summary[group], ' %')} | {_threshold_verdict(summary[group], 90)} |"
+            )
+    if "clfd" in rl_results:
+        clfd = _rl_summary(rl_results["clfd"])
+        others = {m: _rl_summary(rl_results[m]) for m in rl_results if m not in ("clfd",)}
+        versus = [f"{m.upper()} {_cell(s, ' %')}" for m, s in others.items() if m != "oracle"]
+        beaten = [
+            compare(clfd["ci95"], s["ci95"], lower_is_better=False)
+            for m, s in others.items()
+            if m != "oracle"
+        ]
+        if clfd["mean"] == 0:
+            verdict = "does not hold (the CLfD agent never succeeded)"
+        elif all(v == "beats" for v in beaten):
+            verdict = "holds"
+        elif any(v == "loses" for v in beaten):
+            verdict = "does not hold"
+        else:
+            verdict = "tie within noise"
+        oracle = f"; oracle {_cell(others['oracle'], ' %')}" if "oracle" in others else ""
+        lines.append(
+            f"| RL, {profile.rl_stage} stage: the CLfD-rewarded agent succeeds where TCN and "
+            f"CMC do not | CLfD {_cell(clfd, ' %')} vs {', '.join(versus)}{oracle} | "
+            f"{verdict} |"
+        )
+    return lines
+
+
 def _write_report(
     profile: Profile,
     out: pathlib.Path,
@@ -382,12 +548,13 @@ def _write_report(
     results: dict[str, dict[str, Any]],
     figures: dict[str, str],
     wall: dict[str, float],
-    stages: StageSet | None,
-    rl_results: dict[str, dict[str, Any]],
+    stage_sets: dict[int, StageSet],
+    rl_results: dict[str, list[dict[str, Any]]],
 ) -> pathlib.Path:
     manifest = data.manifest(store)
     source = manifest.get("source", "clfd-sim")
     dataset = "PickPlace" if source.startswith("clfd-sim") else source
+    seeds = list(profile.seeds)
     lines = [f"# CLfD reproduction: `{profile.name}` profile", ""]
     lines += [f"> {note}" for note in profile.notes] + [""]
     lines += [
@@ -395,51 +562,63 @@ def _write_report(
         f"{store.width}x{store.height} px, cameras {', '.join(store.cameras)}. Encoders are "
         f"trained on the seen cameras **{', '.join(seen)}**; unseen: {', '.join(unseen) or '-'}. "
         "Encoders start from random initialisation (no ImageNet weights on this machine; the "
-        "paper pre-trains on ImageNet).",
+        f"paper pre-trains on ImageNet). Seeds: {seeds} (n = {len(seeds)}).",
+        "",
+    ]
+    if dataset == "PickPlace":
+        lines += _claims(profile, results, stage_sets, rl_results, unseen) + [""]
+    lines += [
+        "## Statistics",
+        "",
+        "- Cells are `mean [95 % interval]` over seeds. Alignment errors: Student's t-interval "
+        "of the mean over seeds (none with one seed: `(1 seed)`, and no verdict). "
+        "Accuracies and success rates: the Wilson interval of the counts pooled over seeds, "
+        "widened to the t-interval over seeds where n >= 2.",
+        "- Every random choice of a run follows its seed: training, the stage-classification "
+        "draw and classifiers, and the RL agent.",
+        "- Alignment error is measured on L2-normalised embeddings (nearest neighbours by "
+        "cosine similarity) for every method, the geometry all three losses train in; the "
+        "raw-embedding error is the secondary column.",
+        "- The best checkpoint is the trained epoch with the lowest validation error (the "
+        "untrained epoch 0 never competes).",
         "",
         "## Alignment error (Table 1)",
         "",
-        f"Percent, lower is better; mean ± std over seeds {list(profile.seeds)}. *val* is the "
-        "lowest validation error seen during training (what the paper reports), *test* the "
-        "test-split error of that checkpoint; both over every ordered pair of seen cameras.",
+        "Percent, lower is better. *val*: the lowest validation error over trained epochs (what "
+        "the paper reports; optimistic, since it also picks the checkpoint); *test*: the "
+        "test-split error of that checkpoint (what the verdicts use); *test raw*: the same on "
+        "unnormalised embeddings. All over every ordered pair of seen cameras.",
         "",
-        "| data set | encoder | untrained (val) | "
-        + " | ".join(f"{m.upper()} val | {m.upper()} test" for m in profile.methods)
-        + " |",
-        "|---|---|---|" + "---|---|" * len(profile.methods),
+        "| data set | encoder | method | untrained (val) | val | test | test raw |",
+        "|---|---|---|---|---|---|---|",
     ]
-    verdicts = []
     for encoder in profile.encoders:
-        cells, best = [], {}
-        untrained = [
-            results[_run_name(m, encoder, s)]["untrained_val_alignment_error"]
-            for m in profile.methods
-            for s in profile.seeds
-        ]
         for method in profile.methods:
-            rows = [results[_run_name(method, encoder, s)] for s in profile.seeds]
-            val = [r["best_val_alignment_error"] for r in rows]
-            test = [r["test_alignment_error"] for r in rows]
-            best[method] = _mean_std(val)[0]
-            cells += [_cell(val), _cell(test)]
-        lines.append(f"| {dataset} | {encoder} | {_cell(untrained)} | " + " | ".join(cells) + " |")
-        if "clfd" in best:
-            others = {m: v for m, v in best.items() if m != "clfd"}
-            beaten = [m.upper() for m, v in others.items() if best["clfd"] < v]
-            lost = [m.upper() for m, v in others.items() if best["clfd"] >= v]
-            verdicts.append(
-                f"- {encoder}: CLfD {best['clfd']:.2f} % "
-                + (f"beats {', '.join(beaten)}" if beaten else "")
-                + ("; " if beaten and lost else "")
-                + (
-                    f"does **not** beat {', '.join(lost)} "
-                    f"({', '.join(f'{m.upper()} {others[m.lower()]:.2f} %' for m in lost)})"
-                    if lost
-                    else ""
-                )
+            s = _alignment_summaries(profile, results, encoder, method)
+            lines.append(
+                f"| {dataset} | {encoder} | {method.upper()} | "
+                f"{_cell(s['untrained_val_alignment_error'])} | "
+                f"{_cell(s['best_val_alignment_error'])} | {_cell(s['test_alignment_error'])} | "
+                f"{_cell(s['test_alignment_error_raw'])} |"
             )
-    lines += ["", "Verdict on our numbers (lowest validation error, mean over seeds):", ""]
-    lines += verdicts
+    unconverged = [
+        f"{name} (epoch {r['best_epoch']})"
+        for name, r in results.items()
+        if r["best_epoch"] == r["last_epoch"]
+    ]
+    lines += [
+        "",
+        "**Not converged** (best epoch is the last one: more epochs would likely lower the "
+        "error): " + (", ".join(unconverged) if unconverged else "none") + ".",
+    ]
+    if "cmc" in profile.methods:
+        lines += [
+            "",
+            "CMC's memory banks start from one pass of the untrained encoder over every "
+            "training (camera, step), not from random vectors as in the reference CMC (which "
+            "trains for hundreds of epochs): at small budgets most random entries would never "
+            "be written.",
+        ]
     lines += [
         "",
         "The paper's Table 1 (ImageNet-pretrained, 1000 epochs; **paper's numbers**, not ours):",
@@ -450,32 +629,42 @@ def _write_report(
     for (ds, enc), v in PAPER_ALIGNMENT.items():
         lines.append(f"| {ds} | {enc} | {v['tcn']:.2f} | {v['cmc']:.2f} | {v['clfd']:.2f} |")
 
-    if stages is not None:
+    if stage_sets:
+        first = stage_sets[seeds[0]]
+        groups = [g for g in STAGE_GROUPS if unseen or g == "seen"]
+        sample = _stage_summary(profile, results, profile.encoders[0], profile.methods[0])["mlp"]
+        counts = ", ".join(f"{g} {sample[g]['images']}" for g in groups if g in sample)
         lines += [
             "",
             "## Stage classification (Table 2)",
             "",
-            f"Accuracy in percent on {len(stages.test)} test images (test demos) after training "
-            f"on {len(stages.train)} images (train and val demos), both balanced over pick/place "
-            f"and the {len(stages.cameras)} cameras; classifiers trained on frozen embeddings of "
-            f"all cameras for {profile.stage_epochs} epochs. Seen: {', '.join(seen)}; unseen: "
-            f"{', '.join(unseen)}. Mean ± std over seeds.",
+            f"Pick/place accuracy in percent on frozen embeddings. Per seed: {len(first.train)} "
+            f"training images (train and val demos) and {len(first.test)} test images (test "
+            f"demos), balanced over the 2 stages and the {len(first.cameras)} cameras. As in "
+            "the paper, one classifier per group of cameras, trained and tested within it "
+            "(*seen*, *seen+unseen*, *unseen*); *seen->unseen* is trained on the seen cameras "
+            "only and tested on the unseen ones: the test of viewpoint invariance. "
+            f"{profile.stage_epochs} full-batch epochs. Seen: {', '.join(seen)}; unseen: "
+            f"{', '.join(unseen)}. Test images per cell, pooled over seeds: {counts}.",
             "",
-            "| encoder | method | MLP seen | MLP seen+unseen | MLP unseen | linear seen | "
-            "linear seen+unseen | linear unseen |",
-            "|---|---|---|---|---|---|---|---|",
         ]
-        for encoder in profile.encoders:
-            for method in profile.methods:
-                rows = [results[_run_name(method, encoder, s)]["stage"] for s in profile.seeds]
-                cells = [
-                    _cell([r[k][g] for r in rows]) if unseen or g == "seen" else "-"
-                    for k in ("mlp", "linear")
-                    for g in ("seen", "seen+unseen", "unseen")
-                ]
-                lines.append(f"| {encoder} | {method.upper()} | " + " | ".join(cells) + " |")
+        for classifier, title in (
+            ("mlp", "MLP (2 fully connected layers)"),
+            ("linear", "linear probe"),
+        ):
+            lines += [
+                f"{title}:",
+                "",
+                "| encoder | method | " + " | ".join(groups) + " |",
+                "|---|---|" + "---|" * len(groups),
+            ]
+            for encoder in profile.encoders:
+                for method in profile.methods:
+                    summary = _stage_summary(profile, results, encoder, method)[classifier]
+                    cells = [_cell(summary[g]) if g in summary else "-" for g in groups]
+                    lines.append(f"| {encoder} | {method.upper()} | " + " | ".join(cells) + " |")
+            lines.append("")
         lines += [
-            "",
             "The paper's Table 2 (CLfD, TCN encoder; **paper's numbers**): "
             + ", ".join(f"{k} {v}" for k, v in PAPER_STAGE.items())
             + ".",
@@ -490,32 +679,37 @@ def _write_report(
         ]
 
     if rl_results:
+        eval_episodes = profile.rl_eval_episodes
         lines += [
             "",
             f"## Reinforcement learning ({profile.rl_stage} stage)",
             "",
             f"DDPG + HER (stable-baselines3, gamma 0.99), {profile.rl_episodes} episodes of "
-            f"{profile.rl_max_steps} steps, reward -||f(s_t) - f(s_g)|| on the embeddings of "
-            f"camera {seen[0]}; the oracle's goal is the true box position. Success is the "
-            f"task's own test (box lifted and held); evaluation: {profile.rl_eval_episodes} "
-            "episodes on held-out validation demos, deterministic policy.",
+            f"{profile.rl_max_steps} steps per agent and seed, reward -||f(s_t) - f(s_g)|| on "
+            f"the embeddings of camera {seen[0]}; the oracle's goal is the true box position. "
+            "Success is the task's own test, the one that switches the world to the place "
+            "stage (box held, 2 cm clear of the table) or, for place, the box at rest on the "
+            f"goal. Evaluation: {eval_episodes} episodes per seed on held-out validation demos, "
+            "deterministic policy.",
             "",
-            "| agent | success, last 100 training episodes | evaluation success | evaluation "
-            "mean reward | env steps/s |",
-            "|---|---|---|---|---|",
+            "| agent | seeds | evaluation success | success, last 100 training episodes | "
+            "evaluation mean reward | env steps/s |",
+            "|---|---|---|---|---|---|",
         ]
-        for label, r in rl_results.items():
+        for label, agent_runs in rl_results.items():
+            train_success = mean_interval([100 * r["train_success_last_100"] for r in agent_runs])
+            reward = mean_interval([r["eval_mean_reward"] for r in agent_runs])
+            speed = np.mean([r["env_steps_per_s"] for r in agent_runs])
             lines.append(
-                f"| {label} | {100 * r['train_success_last_100']:.0f} % | "
-                f"{100 * r['eval_success_rate']:.0f} % | {r['eval_mean_reward']:.2f} | "
-                f"{r['env_steps_per_s']:.0f} |"
+                f"| {label} | {len(agent_runs)} | {_cell(_rl_summary(agent_runs), ' %')} | "
+                f"{train_success['mean']:.0f} % | {_cell(reward)} | {speed:.0f} |"
             )
         lines += [
             "",
             "Rewards of different encoders live in different embedding spaces, so "
             "compare success rates across agents, and reward curves only within one.",
         ]
-        figures["Accumulated reward per episode (DDPG + HER)"] = "rl-rewards.png"
+        figures["Accumulated reward per episode (DDPG + HER, first seed)"] = "rl-rewards.png"
 
     lines += ["", "## Pictures", ""]
     for caption, name in figures.items():
@@ -524,14 +718,15 @@ def _write_report(
     lines += [
         "## Runs",
         "",
-        "| run | train wall time | training img/s | untrained val AE |",
-        "|---|---|---|---|",
+        "| run | train wall time | training img/s | untrained val AE | best epoch / last |",
+        "|---|---|---|---|---|",
     ]
     for method, encoder, seed in runs:
         r = results[_run_name(method, encoder, seed)]
         lines.append(
             f"| {_run_name(method, encoder, seed)} | {r['train_wall_s']:.0f} s | "
-            f"{r['images_per_s']:.0f} | {r['untrained_val_alignment_error']:.2f} % |"
+            f"{r['images_per_s']:.0f} | {r['untrained_val_alignment_error']:.2f} % | "
+            f"{r['best_epoch']} / {r['last_epoch']} |"
         )
     lines += [
         "",
@@ -561,16 +756,14 @@ def _write_report(
     return path
 
 
-def alignment_table(results_path: str | os.PathLike[str]) -> str:
-    """The alignment table of a finished reproduction (for printing at the end of a run)."""
-    results = json.loads(pathlib.Path(results_path).read_text())
-    rows: dict[tuple[str, str], list[float]] = {}
-    for r in results.values():
-        rows.setdefault((r["encoder"], r["method"]), []).append(r["best_val_alignment_error"])
-    out = ["encoder   method  best val AE %  (mean over seeds)"]
-    for (encoder, method), values in sorted(rows.items()):
-        out.append(f"{encoder:<9} {method:<7} {np.mean(values):6.2f}")
-    return "\n".join(out)
+def claims_table(report_path: str | os.PathLike[str]) -> str:
+    """The claims section of a finished report (printed at the end of a run)."""
+    lines = pathlib.Path(report_path).read_text().splitlines()
+    if "## Claims" not in lines:
+        return "(no claims table: the data set is not the simulated pick-and-place task)"
+    start = lines.index("## Claims")
+    end = next((i for i in range(start + 1, len(lines)) if lines[i].startswith("## ")), len(lines))
+    return "\n".join(line for line in lines[start:end] if line.startswith("|"))
 
 
 def main(argv: list[str] | None = None) -> int:
@@ -597,7 +790,7 @@ def run(args: argparse.Namespace) -> int:
     out = args.out or f"reports/{profile.name}"
     started = time.perf_counter()
     path = reproduce(profile, out, data_dir=args.data, progress=not args.no_progress)
-    print(f"\n{alignment_table(path.parent / 'results.json')}\n")
+    print(f"\n{claims_table(path)}\n")
     print(f"report: {path} ({time.perf_counter() - started:.0f} s)")
     return 0
 

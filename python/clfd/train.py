@@ -2,14 +2,17 @@
 
 Read it top to bottom: the config, the run directory, then :func:`train`, which builds the
 encoder, its loss and the optimiser, resumes from ``last.pt`` when there is one, and loops over
-epochs. Every ``eval_every`` epochs it computes the validation alignment error (Rust kernels),
-writes ``last.pt`` and, when the error is the lowest so far, ``best.pt`` (the paper reports the
-lowest value), and appends a row to ``metrics.jsonl``.
+epochs. Every ``eval_every`` epochs it computes the validation alignment error (Rust kernels,
+on L2-normalised embeddings for every method: see :func:`validation_error`), appends a row to
+``metrics.jsonl`` and writes ``best.pt`` when the error is the lowest of the trained epochs so
+far (the paper reports the lowest value; the untrained epoch 0 is logged but never best), then
+``last.pt``. A kill at any moment leaves a directory that resumes consistently: rows after the
+checkpointed epoch are dropped and redone.
 
 A run directory holds::
 
     config.json     the resolved config (a rerun with other settings is refused)
-    metrics.jsonl   epoch, loss, val alignment error, images/s, wall time
+    metrics.jsonl   epoch, loss, val alignment error (normalised, and raw), images/s, wall time
     last.pt         everything needed to resume: a killed run continues where it stopped
     best.pt         the checkpoint with the lowest validation alignment error
 
@@ -285,6 +288,24 @@ def embed_frames(
     return result
 
 
+def unit_rows(embeddings: list[list[np.ndarray]]) -> list[list[np.ndarray]]:
+    """The same nested embeddings, each row L2-normalised (zero rows stay zero)."""
+    return [
+        [v / np.maximum(np.linalg.norm(v, axis=1, keepdims=True), 1e-12) for v in views]
+        for views in embeddings
+    ]
+
+
+def alignment_errors(embeddings: list[list[np.ndarray]]) -> dict[str, float]:
+    """Alignment error (percent) over every ordered camera pair of every demo, in the two
+    geometries: ``normalised`` (the rule for every method: nearest neighbours of L2-normalised
+    embeddings, i.e. by cosine similarity, the geometry all three losses train in) and ``raw``."""
+    return {
+        "normalised": float(metrics.alignment_error_set(unit_rows(embeddings))),
+        "raw": float(metrics.alignment_error_set(embeddings)),
+    }
+
+
 def validation_error(
     encoder: nn.Module,
     store: DemoStore,
@@ -293,14 +314,14 @@ def validation_error(
     cameras: Sequence[str],
     *,
     bf16: bool,
-) -> float:
-    """Alignment error (percent) over every ordered camera pair of every demo of ``split``."""
+) -> dict[str, float]:
+    """:func:`alignment_errors` of every demo of ``split``."""
     was_training = encoder.training
     encoder.eval()
     demos = FrameIndex(store, split).demos
     embeddings = embed_frames(encoder, store, preprocess, demos, cameras, bf16=bf16)
     encoder.train(was_training)
-    return float(metrics.alignment_error_set(embeddings))
+    return alignment_errors(embeddings)
 
 
 # ----------------------------------------------------------------------------------------------
@@ -366,15 +387,17 @@ def train(config: TrainConfig) -> TrainResult:
         config.encoder, embedding_dim=config.embedding_dim, weights=config.weights or None
     )
     head = ProjectionHead(config.embedding_dim, config.projection_dim)
-    cmc = CMCLoss(
-        len(cameras),
-        len(frames),
-        config.embedding_dim,
-        negatives=config.cmc_negatives,
-        temperature=config.cmc_temperature,
-        momentum=config.cmc_momentum,
-        seed=config.seed,
-    )
+    cmc = None
+    if config.method == "cmc":
+        cmc = CMCLoss(
+            len(cameras),
+            len(frames),
+            config.embedding_dim,
+            negatives=config.cmc_negatives,
+            temperature=config.cmc_temperature,
+            momentum=config.cmc_momentum,
+            seed=config.seed,
+        )
     trainable = Trainable(encoder, head if config.method == "clfd" else None)
     channels_last = bf16 or device.type == "cuda"
     trainable.to(device)
@@ -390,12 +413,20 @@ def train(config: TrainConfig) -> TrainResult:
         if trainable.head is not None:
             trainable.head.load_state_dict(state["head"])
         optimizer.load_state_dict(state["optimizer"])
-        cmc.load_state_dict(state["cmc"])
-        cmc.sampler.set_state(state["cmc_sampler"])
+        if cmc is not None:
+            cmc.load_state_dict(state["cmc"])
+            cmc.sampler.set_state(state["cmc_sampler"])
         torch.set_rng_state(state["torch_rng"])
         start_epoch, best_error, best_epoch = state["epoch"], state["best"], state["best_epoch"]
         history = _read_history(run_dir, upto_epoch=start_epoch)
-    cmc.to(device)
+    elif cmc is not None:
+        # A bank entry is written only when its (camera, step) is sampled: at small budgets most
+        # stay at their random start and CMC learns nothing. Start from the untrained encoder's
+        # embeddings instead (the reference CMC starts random but trains for hundreds of epochs).
+        cmc.fill(embed_frames(encoder.eval(), store, eval_preprocess, frames.demos, cameras))
+        encoder.train()
+    if cmc is not None:
+        cmc.to(device)
 
     model: nn.Module = trainable
     if world > 1 and device.type == "cuda":
@@ -432,24 +463,37 @@ def train(config: TrainConfig) -> TrainResult:
             "encoder": encoder.state_dict(),
             "head": trainable.head.state_dict() if trainable.head is not None else None,
             "optimizer": optimizer.state_dict(),
-            "cmc": cmc.state_dict(),
-            "cmc_sampler": cmc.sampler.get_state(),
+            "cmc": cmc.state_dict() if cmc is not None else None,
+            "cmc_sampler": cmc.sampler.get_state() if cmc is not None else None,
             "torch_rng": torch.get_rng_state(),
             "best": best_error,
             "best_epoch": best_epoch,
             "cameras": cameras,
         }
-        _save_atomically(state, last_path)
+        # best.pt first: a kill between the two writes resumes from the older last.pt and
+        # redoes this epoch (deterministically), so best.pt is never older than the log says.
         if best_epoch == epoch:
             _save_atomically(state, best_path)
+        _save_atomically(state, last_path)
 
     started = time.perf_counter() - (history[-1]["wall_s"] if history else 0.0)
+    if rank == 0:
+        for leftover in run_dir.glob("*.pt.partial"):  # a write a kill interrupted
+            leftover.unlink()
+        if start_epoch == 0:  # rows of a run killed before its first checkpoint
+            (run_dir / "metrics.jsonl").unlink(missing_ok=True)
     if start_epoch == 0 and rank == 0:
-        # The untrained encoder's error: the baseline every run improves on.
-        error = validation_error(encoder, store, eval_preprocess, "val", eval_cameras, bf16=bf16)
-        best_error, best_epoch = error, 0
+        # The untrained encoder's error: the baseline every run improves on (never "best").
+        errors = validation_error(encoder, store, eval_preprocess, "val", eval_cameras, bf16=bf16)
+        log(
+            {
+                "epoch": 0,
+                "val_alignment_error": errors["normalised"],
+                "val_alignment_error_raw": errors["raw"],
+                "wall_s": time.perf_counter() - started,
+            }
+        )
         checkpoint(0)
-        log({"epoch": 0, "val_alignment_error": error, "wall_s": time.perf_counter() - started})
     if world > 1:
         dist.barrier()
 
@@ -521,15 +565,16 @@ def train(config: TrainConfig) -> TrainResult:
                 "images_per_s": images / epoch_seconds,
             }
             if rank == 0:
-                error = validation_error(
+                errors = validation_error(
                     encoder, store, eval_preprocess, "val", eval_cameras, bf16=bf16
                 )
-                row["val_alignment_error"] = error
-                if error < best_error:
-                    best_error, best_epoch = error, epoch
+                row["val_alignment_error"] = errors["normalised"]
+                row["val_alignment_error_raw"] = errors["raw"]
+                if errors["normalised"] < best_error:
+                    best_error, best_epoch = errors["normalised"], epoch
                 row["wall_s"] = time.perf_counter() - started
+                log(row)  # before the checkpoint: a resume drops rows past the checkpoint
                 checkpoint(epoch)
-                log(row)
             if world > 1:
                 dist.barrier()
     return TrainResult(run_dir, best_error, best_epoch, config.epochs, history)
@@ -551,7 +596,7 @@ class Trainable(nn.Module):
 
 def _loss(
     config: TrainConfig,
-    cmc: CMCLoss,
+    cmc: CMCLoss | None,
     h: torch.Tensor,
     z: torch.Tensor | None,
     n: int,
@@ -571,6 +616,7 @@ def _loss(
             margin=config.margin,
             normalize=config.triplet_normalize,
         )
+    assert cmc is not None
     return cmc(h_anchor, h_positive, batch["index"], batch["camera_a"], batch["camera_b"])
 
 

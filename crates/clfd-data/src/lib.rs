@@ -47,6 +47,7 @@ pub mod writer_support {
                 },
                 success: false,
                 grasped: step >= 3,
+                picked: step >= 5,
                 gripper_command: 1.0,
                 action: if step == 0 { vec![] } else { vec![0.1; 8] },
             },

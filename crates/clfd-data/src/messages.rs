@@ -56,6 +56,10 @@ pub struct TaskState {
     /// The action that led to this step (7 joint velocities, gripper); empty at step 0.
     #[prost(double, repeated, tag = "6")]
     pub action: Vec<f64>,
+    /// The box is held and lifted clear of the table: the pick stage's success (absent, so
+    /// false, in files written before it existed).
+    #[prost(bool, tag = "7")]
+    pub picked: bool,
 }
 
 impl TaskState {
@@ -84,6 +88,7 @@ impl TaskState {
                     field("grasped", 4, Type::Bool, Label::Optional),
                     field("gripper_command", 5, Type::Double, Label::Optional),
                     field("action", 6, Type::Double, Label::Repeated),
+                    field("picked", 7, Type::Bool, Label::Optional),
                 ],
                 ..Default::default()
             }],

@@ -144,6 +144,8 @@ pub struct DemoStates {
     pub stage: Vec<u8>,
     pub success: Vec<bool>,
     pub grasped: Vec<bool>,
+    /// Held and lifted clear of the table (the pick stage's success).
+    pub picked: Vec<bool>,
     pub gripper_command: Vec<f32>,
     /// The action that led to each step (zeros at step 0).
     pub action: Vec<[f32; 8]>,
@@ -529,6 +531,7 @@ impl DemoFile {
             s.stage.push(u8::from(task.stage == "place"));
             s.success.push(task.success);
             s.grasped.push(task.grasped);
+            s.picked.push(task.picked);
             s.gripper_command.push(task.gripper_command as f32);
             let mut action = [0.0f32; 8];
             for (a, v) in action.iter_mut().zip(&task.action) {

@@ -141,7 +141,7 @@ impl DemoStore {
     /// The state arrays of demo `demo`: joint_positions (L x 7), joint_velocities (L x 7),
     /// finger_positions (L x 2), tcp_position, box_position, goal_position (L x 3),
     /// box_rotation (L x 4), action (L x 8), gripper_command (L), stage (L, 0 pick / 1 place),
-    /// success, grasped (L, bool).
+    /// success, grasped, picked (L, bool).
     fn states<'py>(&self, py: Python<'py>, demo: usize) -> PyResult<Bound<'py, PyDict>> {
         let s = py
             .detach(|| self.dataset.demo(demo)?.file.states())
@@ -159,6 +159,7 @@ impl DemoStore {
         d.set_item("stage", PyArray1::from_vec(py, s.stage))?;
         d.set_item("success", PyArray1::from_vec(py, s.success))?;
         d.set_item("grasped", PyArray1::from_vec(py, s.grasped))?;
+        d.set_item("picked", PyArray1::from_vec(py, s.picked))?;
         Ok(d)
     }
 

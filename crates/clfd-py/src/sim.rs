@@ -34,6 +34,7 @@ fn state_dict<'py>(py: Python<'py>, s: &clfd_sim::State) -> PyResult<Bound<'py, 
     )?;
     d.set_item("gripper_command", s.gripper_command)?;
     d.set_item("grasped", s.grasped)?;
+    d.set_item("picked", s.picked)?;
     d.set_item("tcp_position", PyArray1::from_slice(py, &s.tcp_position))?;
     d.set_item("box_position", PyArray1::from_slice(py, &s.box_position))?;
     d.set_item("box_rotation", PyArray1::from_slice(py, &s.box_rotation))?;

@@ -174,6 +174,7 @@ pub fn generate(options: &GenerateOptions) -> Result<GenerateReport, SimError> {
                                     .into(),
                                     success: state.success,
                                     grasped: state.grasped,
+                                    picked: state.picked,
                                     gripper_command: state.gripper_command as f64,
                                     action: action.map_or(Vec::new(), |a| {
                                         a.joint_velocities

@@ -26,7 +26,7 @@ pub use generate::{generate, GenerateOptions, GenerateReport};
 pub use render::{contact_sheet, Image, PendingFrame, Renderer, MAX_RESOLUTION};
 pub use robot::{bundled_panda_urdf, ARM_JOINTS};
 pub use scene::{Attachment, Lod, Scene, Visual, VisualShape};
-pub use world::{Action, Snapshot, Stage, State, World};
+pub use world::{Action, Snapshot, Stage, State, World, LIFT_CLEARANCE};
 
 /// Rapier's math types, re-exported so callers need not depend on rapier3d.
 pub use rapier3d::math::{Pose, Real, Rotation, Vector};

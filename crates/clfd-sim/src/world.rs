@@ -53,7 +53,12 @@ impl Action {
     }
 }
 
-/// The task stage: picking until the box is grasped and lifted, placing after.
+/// How far the box's bottom must be above the table, held in the gripper, for it to count as
+/// picked. One definition for the stage switch, the demos' stage boundary, the pick goal frame
+/// and the environment's pick success.
+pub const LIFT_CLEARANCE: f32 = 0.02;
+
+/// The task stage: picking until the box is picked ([`State::picked`]), placing after.
 #[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize, Deserialize)]
 pub enum Stage {
     Pick,
@@ -75,6 +80,9 @@ pub struct State {
     pub gripper_command: f32,
     /// Both fingers touch the box.
     pub grasped: bool,
+    /// Held in the gripper with its bottom at least [`LIFT_CLEARANCE`] above the table: the
+    /// pick stage's success test, and what switches the world to [`Stage::Place`].
+    pub picked: bool,
     /// The grasp point between the fingertips.
     pub tcp_position: [f32; 3],
     pub tcp_rotation: [f32; 4],
@@ -443,7 +451,7 @@ impl World {
             gripper,
         };
         self.dynamic.step += 1;
-        if self.dynamic.stage == Stage::Pick && self.box_lifted() {
+        if self.dynamic.stage == Stage::Pick && self.box_picked() {
             self.dynamic.stage = Stage::Place;
         }
         Ok(self.state())
@@ -481,9 +489,10 @@ impl World {
         self.touches_box(0) && self.touches_box(1)
     }
 
-    /// Held in the gripper with its bottom at least 2 cm above the table.
-    fn box_lifted(&self) -> bool {
-        self.grasped() && self.cube_pose().translation.z - self.config.cube.size / 2.0 > 0.02
+    /// See [`State::picked`].
+    fn box_picked(&self) -> bool {
+        self.grasped()
+            && self.cube_pose().translation.z - self.config.cube.size / 2.0 > LIFT_CLEARANCE
     }
 
     fn box_on_goal(&self) -> bool {
@@ -556,6 +565,7 @@ impl World {
             finger_positions,
             gripper_command: d.last_action.gripper,
             grasped: self.grasped(),
+            picked: self.box_picked(),
             tcp_position: vec3(tcp.translation),
             tcp_rotation: quat(tcp.rotation),
             box_position: vec3(cube.translation),
