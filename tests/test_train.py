@@ -352,3 +352,23 @@ def test_embed_writes_every_frame_of_every_camera(tiny_demos, tmp_path):
         assert list(f["cameras"]) == ["front", "wrist", "top"]
         assert (f["step"] == np.arange(steps)).all() and (f["demo"] == 1).all()
         assert np.isfinite(f["embeddings"]).all()
+
+
+class _RunsACommand:
+    """Unpickles to a call of os.system: what a crafted checkpoint can hide in its config."""
+
+    def __init__(self, marker: str) -> None:
+        self.marker = marker
+
+    def __reduce__(self):
+        return (os.system, (f"touch {self.marker}",))
+
+
+def test_a_checkpoint_whose_pickle_runs_a_command_is_refused_without_running_it(tmp_path):
+    # load_checkpoint used torch.load(weights_only=False): this file's config ran its command.
+    marker = tmp_path / "ran"
+    crafted = tmp_path / "best.pt"
+    torch.save({"encoder": {}, "config": _RunsACommand(str(marker))}, crafted)
+    with pytest.raises(DataError, match="refused without running"):
+        load_checkpoint(crafted)
+    assert not marker.exists()

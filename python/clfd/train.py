@@ -28,6 +28,7 @@ import json
 import math
 import os
 import pathlib
+import pickle
 import sys
 import time
 import tomllib
@@ -223,10 +224,18 @@ def _save_atomically(state: dict[str, Any], path: pathlib.Path) -> None:
 
 
 def _read_checkpoint(path: str | os.PathLike[str]) -> dict[str, Any]:
+    """A checkpoint's contents. Checkpoints are shared between people, so they are read with
+    ``weights_only=True``: tensors and plain data only (the config is a dict of plain values),
+    and a pickle that would build any other object, or run code, is refused."""
     try:
-        state = torch.load(path, map_location="cpu", weights_only=False)
+        state = torch.load(path, map_location="cpu", weights_only=True)
     except FileNotFoundError:
         raise
+    except pickle.UnpicklingError as e:
+        raise clfd.DataError(
+            f"checkpoint {os.fspath(path)} holds objects other than tensors and plain data; "
+            f"refused without running them (a clfd checkpoint never does): {e}"
+        ) from None
     except Exception as e:  # torch raises several types for truncated or foreign files
         raise clfd.DataError(f"checkpoint {os.fspath(path)} is unreadable ({e})") from None
     if not isinstance(state, dict) or "encoder" not in state or "config" not in state:
