@@ -42,6 +42,12 @@ pub enum MetricsError {
     TooFewViews { demo: usize, views: usize },
     #[error("no demos given")]
     NoDemos,
+    #[error("out: holds {values} values, which is not {rows} x {cols}")]
+    OutputSize {
+        values: usize,
+        rows: usize,
+        cols: usize,
+    },
     #[error("{origin}: unknown instruction set {name:?} (expected avx512, avx2 or baseline)")]
     UnknownIsa { origin: String, name: String },
     #[error("{origin}: this CPU cannot run the {name} kernels (it can run: {available})")]

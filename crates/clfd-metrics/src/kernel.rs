@@ -225,15 +225,23 @@ impl PackedReference {
     }
 
     /// Dot products of each query row with every reference column, row-major into `out`,
-    /// which holds `rows x cols` values when it returns (every element is written).
-    pub(crate) fn dot_chunk(&self, isa: Isa, rows: &[f32], out: &mut [MaybeUninit<f32>]) {
+    /// which holds `rows x cols` values when it returns (every element is written). With
+    /// `streaming`, whole aligned cache lines are written around the caches (for a matrix
+    /// too large to stay in them, which then costs one memory pass instead of two).
+    pub(crate) fn dot_chunk(
+        &self,
+        isa: Isa,
+        rows: &[f32],
+        out: &mut [MaybeUninit<f32>],
+        streaming: bool,
+    ) {
         match isa {
             // SAFETY: as in `nearest_chunk`.
             #[cfg(target_arch = "x86_64")]
-            Isa::Avx512 => unsafe { x86::dot_avx512(self, rows, out) },
+            Isa::Avx512 => unsafe { x86::dot_avx512(self, rows, out, streaming) },
             // SAFETY: as in `nearest_chunk`.
             #[cfg(target_arch = "x86_64")]
-            Isa::Avx2 => unsafe { x86::dot_avx2(self, rows, out) },
+            Isa::Avx2 => unsafe { x86::dot_avx2(self, rows, out, streaming) },
             _ => dot_baseline(self, rows, out),
         }
     }
@@ -567,6 +575,7 @@ mod x86 {
         reference: &PackedReference,
         rows: &[f32],
         out: &mut [MaybeUninit<f32>],
+        streaming: bool,
     ) {
         let cols = reference.cols;
         let queries = reference.queries(rows, R512);
@@ -591,16 +600,21 @@ mod x86 {
                         // SAFETY: the masked lanes are columns `c0..min(c0 + 16, cols)` of a
                         // row below `queries.rows`, inside `out` by the assertion above.
                         unsafe {
-                            _mm512_mask_storeu_ps(
-                                out.as_mut_ptr().add(row * cols + c0).cast(),
-                                mask,
-                                acc_r[h],
-                            );
+                            let at = out.as_mut_ptr().add(row * cols + c0).cast::<f32>();
+                            if streaming && mask == 0xffff && (at as usize) & 63 == 0 {
+                                // A whole cache line that is not read again: a streaming
+                                // store skips reading it in first.
+                                _mm512_stream_ps(at, acc_r[h]);
+                            } else {
+                                _mm512_mask_storeu_ps(at, mask, acc_r[h]);
+                            }
                         }
                     }
                 }
             }
         }
+        // Streaming stores are weakly ordered: make them visible before returning.
+        _mm_sfence();
     }
 
     /// # Safety
@@ -610,6 +624,7 @@ mod x86 {
         reference: &PackedReference,
         rows: &[f32],
         out: &mut [MaybeUninit<f32>],
+        streaming: bool,
     ) {
         let cols = reference.cols;
         let queries = reference.queries(rows, R256);
@@ -627,9 +642,13 @@ mod x86 {
                     let width = (cols - c0).min(8);
                     for (r, acc_r) in acc.iter().enumerate().take(valid_rows) {
                         let at = (t * R256 + r) * cols + c0;
-                        if width == 8 {
+                        let ptr = out[at..].as_mut_ptr().cast::<f32>();
+                        if width == 8 && streaming && (ptr as usize) & 31 == 0 {
+                            // SAFETY: columns `c0..c0 + 8` of a valid row, 32-byte aligned.
+                            unsafe { _mm256_stream_ps(ptr, acc_r[h]) };
+                        } else if width == 8 {
                             // SAFETY: columns `c0..c0 + 8` of a valid row, inside `out`.
-                            unsafe { _mm256_storeu_ps(out.as_mut_ptr().add(at).cast(), acc_r[h]) };
+                            unsafe { _mm256_storeu_ps(ptr, acc_r[h]) };
                         } else {
                             let mut lanes = [0.0f32; 8];
                             // SAFETY: `lanes` holds 8 values.
@@ -642,6 +661,8 @@ mod x86 {
                 }
             }
         }
+        // Streaming stores are weakly ordered: make them visible before returning.
+        _mm_sfence();
     }
 }
 

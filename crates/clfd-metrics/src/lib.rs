@@ -17,4 +17,4 @@ pub use embeddings::Embeddings;
 pub use error::MetricsError;
 pub use kernel::{instruction_set, Isa, ISA_VARIABLE};
 pub use neighbours::{nearest_neighbours, nearest_neighbours_with, Neighbours};
-pub use similarity::{cosine_similarity, cosine_similarity_with};
+pub use similarity::{cosine_similarity, cosine_similarity_into, cosine_similarity_with};

@@ -55,24 +55,23 @@ pub(crate) fn nearest_with_packed(
     packed: &PackedReference,
 ) -> Neighbours {
     let dim = query.dim();
-    let mut index = vec![0u32; query.len()];
+    let (mut index, mut distance) = (vec![0u32; query.len()], vec![0.0f32; query.len()]);
+    // One parallel pass: the winners' distances are taken while the chunk is in cache.
     index
         .par_chunks_mut(CHUNK_ROWS)
+        .zip(distance.par_chunks_mut(CHUNK_ROWS))
         .zip(query.data().par_chunks(CHUNK_ROWS * dim))
-        .for_each(|(out, rows)| packed.nearest_chunk(isa, rows, out));
-    let distance = index
-        .par_iter()
-        .enumerate()
-        .map(|(i, &j)| {
-            let sq: f32 = query
-                .row(i)
-                .iter()
-                .zip(reference.row(j as usize))
-                .map(|(a, b)| (a - b) * (a - b))
-                .sum();
-            sq.sqrt()
-        })
-        .collect();
+        .for_each(|((index, distance), rows)| {
+            packed.nearest_chunk(isa, rows, index);
+            for ((d, &j), q) in distance.iter_mut().zip(&*index).zip(rows.chunks_exact(dim)) {
+                let sq: f32 = q
+                    .iter()
+                    .zip(reference.row(j as usize))
+                    .map(|(a, b)| (a - b) * (a - b))
+                    .sum();
+                *d = sq.sqrt();
+            }
+        });
     Neighbours { index, distance }
 }
 

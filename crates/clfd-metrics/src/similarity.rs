@@ -1,9 +1,14 @@
 //! Cosine-similarity matrices.
 
+use std::mem::MaybeUninit;
+
 use rayon::prelude::*;
 
 use crate::kernel::{Centre, PackedReference, CHUNK_ROWS};
 use crate::{Embeddings, Isa, MetricsError};
+
+/// Matrices larger than this are written with streaming stores.
+const STREAMING_BYTES: usize = 32 << 20;
 
 /// Row-wise L2-normalised copy; a zero row stays zero, so its similarities are 0.
 fn normalised(x: &Embeddings<'_>) -> Vec<f32> {
@@ -33,19 +38,50 @@ pub fn cosine_similarity_with(
 ) -> Result<Vec<f32>, MetricsError> {
     let isa = isa.require("isa")?;
     a.check_same_dim(b)?;
-    let dim = a.dim();
-    let a_unit = normalised(a);
-    let packed = PackedReference::new(&normalised(b), b.len(), dim, Centre::No);
     // Not zeroed first: at large L, writing the matrix is most of the work.
     let total = a.len() * b.len();
     let mut out: Vec<f32> = Vec::with_capacity(total);
-    out.spare_capacity_mut()[..total]
-        .par_chunks_mut(CHUNK_ROWS * b.len())
-        .zip(a_unit.par_chunks(CHUNK_ROWS * dim))
-        .for_each(|(out, rows)| packed.dot_chunk(isa, rows, out));
-    // SAFETY: `dot_chunk` wrote every element of each chunk, and the chunks cover `total`.
+    fill(isa, a, b, &mut out.spare_capacity_mut()[..total]);
+    // SAFETY: `fill` wrote every one of the `total` elements.
     unsafe { out.set_len(total) };
     Ok(out)
+}
+
+/// [`cosine_similarity_with`] into a caller's `len(a) x len(b)` row-major buffer, so that a
+/// caller can reuse one, or hand over memory it allocated its own way (numpy's allocator
+/// asks the kernel for huge pages, which makes first touch of a large matrix cheaper).
+pub fn cosine_similarity_into(
+    isa: Isa,
+    a: &Embeddings<'_>,
+    b: &Embeddings<'_>,
+    out: &mut [f32],
+) -> Result<(), MetricsError> {
+    let isa = isa.require("isa")?;
+    a.check_same_dim(b)?;
+    if out.len() != a.len() * b.len() {
+        return Err(MetricsError::OutputSize {
+            values: out.len(),
+            rows: a.len(),
+            cols: b.len(),
+        });
+    }
+    // SAFETY: `MaybeUninit<f32>` has the layout of `f32`, and only initialised values are
+    // written through the view, so `out` stays initialised.
+    let view = unsafe { &mut *(out as *mut [f32] as *mut [MaybeUninit<f32>]) };
+    fill(isa, a, b, view);
+    Ok(())
+}
+
+/// Writes every element of the `len(a) x len(b)` similarity matrix into `out`.
+fn fill(isa: Isa, a: &Embeddings<'_>, b: &Embeddings<'_>, out: &mut [MaybeUninit<f32>]) {
+    let dim = a.dim();
+    let a_unit = normalised(a);
+    let packed = PackedReference::new(&normalised(b), b.len(), dim, Centre::No);
+    // Past the caches, write around them (measured on a Xeon at L = 10000: about half the time).
+    let streaming = std::mem::size_of_val(out) > STREAMING_BYTES;
+    out.par_chunks_mut(CHUNK_ROWS * b.len())
+        .zip(a_unit.par_chunks(CHUNK_ROWS * dim))
+        .for_each(|(out, rows)| packed.dot_chunk(isa, rows, out, streaming));
 }
 
 #[cfg(test)]
@@ -99,6 +135,41 @@ mod tests {
                 assert!((g - w).abs() < 1e-6, "{isa:?} at {i}: {g} vs {w}");
             }
         }
+    }
+
+    #[test]
+    fn large_matrices_written_with_streaming_stores_match_the_baseline() {
+        // 2900 x 2903 floats is past `STREAMING_BYTES`, and an odd width mixes aligned and
+        // unaligned rows.
+        let (la, lb, dim) = (2900, 2903, 8);
+        let a: Vec<f32> = (0..la * dim)
+            .map(|i| ((i * 37 % 101) as f32).sin())
+            .collect();
+        let b: Vec<f32> = (0..lb * dim)
+            .map(|i| ((i * 53 % 89) as f32).cos())
+            .collect();
+        assert!(la * lb * 4 > STREAMING_BYTES);
+        let ea = Embeddings::new("a", &a, la, dim).unwrap();
+        let eb = Embeddings::new("b", &b, lb, dim).unwrap();
+        let want = cosine_similarity_with(Isa::Baseline, &ea, &eb).unwrap();
+        for isa in Isa::supported() {
+            let mut got = vec![f32::NAN; la * lb];
+            cosine_similarity_into(isa, &ea, &eb, &mut got).unwrap();
+            let worst = got
+                .iter()
+                .zip(&want)
+                .map(|(g, w)| (g - w).abs())
+                .fold(0.0f32, f32::max);
+            assert!(worst < 1e-6, "{isa:?}: worst difference {worst}");
+        }
+    }
+
+    #[test]
+    fn a_wrongly_sized_output_is_an_error() {
+        let a = [1.0f32, 0.0, 0.0, 1.0];
+        let ea = Embeddings::new("a", &a, 2, 2).unwrap();
+        let err = cosine_similarity_into(Isa::Baseline, &ea, &ea, &mut [0.0; 3]).unwrap_err();
+        assert_eq!(err.to_string(), "out: holds 3 values, which is not 2 x 2");
     }
 
     #[test]

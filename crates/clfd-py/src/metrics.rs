@@ -139,12 +139,20 @@ fn cosine_similarity<'py>(
     let isa = kernel_path(isa)?;
     let (aa, ba) = (borrow_matrix("a", a)?, borrow_matrix("b", b)?);
     let (ea, eb) = (embeddings("a", &aa)?, embeddings("b", &ba)?);
-    let values = py
-        .detach(|| in_process_pool(|| clfd_metrics::cosine_similarity_with(isa, &ea, &eb)))
-        .map_err(Error::from)?;
-    let matrix = Array2::from_shape_vec((ea.len(), eb.len()), values)
-        .map_err(|e| invalid_input(e.to_string()))?;
-    Ok(matrix.into_pyarray(py))
+    // numpy allocates the result: its allocator asks for huge pages on large arrays, which
+    // makes the first touch of an L x L matrix far cheaper than a fresh Rust allocation.
+    // SAFETY: the array is not visible to Python until `cosine_similarity_into` below has
+    // written every element (or failed, and the array is dropped).
+    let matrix = unsafe { PyArray2::<f32>::new(py, [ea.len(), eb.len()], false) };
+    {
+        let mut view = matrix.readwrite();
+        let out = view
+            .as_slice_mut()
+            .map_err(|e| invalid_input(e.to_string()))?;
+        py.detach(|| in_process_pool(|| clfd_metrics::cosine_similarity_into(isa, &ea, &eb, out)))
+            .map_err(Error::from)?;
+    }
+    Ok(matrix)
 }
 
 /// The kernel path the metrics use here (`CLFD_ISA`, else the best this CPU has).
