@@ -41,3 +41,21 @@ def test_train_from_a_config_file_with_command_line_overrides(tiny_demos, tmp_pa
     )
     bad = _clfd("train", "--data", tiny_demos, "--method", "simclr", "--no-progress")
     assert bad.returncode != 0 and "method must be one of clfd, tcn, cmc" in bad.stderr
+
+
+def test_bad_gen_demos_flags_were_tracebacks_now_clear_errors_and_nothing_written(tmp_path):
+    out = tmp_path / "never"
+    for flags, message in (
+        (["--demos", "-3"], "demos must be an integer >= 1, got -3"),
+        (["--demos", "0"], "demos must be an integer >= 1, got 0"),
+        (["--res", "-5"], "resolution must be an integer >= 1, got -5"),
+        (["--jobs", "-1"], "jobs must be an integer >= 0, got -1"),
+        (["--shard", "3"], "--shard must be i/n, e.g. 0/2, got '3'"),
+        (["--shard", "2/2"], "shard must be (i, n) with 0 <= i < n"),
+        (["--splits", "1/1"], "--splits must be train/val/test"),
+        (["--cameras", "front,front"], "cameras are listed twice"),
+    ):
+        result = _clfd("gen-demos", "--out", str(out), *flags)
+        assert result.returncode == 2, (flags, result.stderr)
+        assert message in result.stderr and "Traceback" not in result.stderr, result.stderr
+    assert not out.exists()

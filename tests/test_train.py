@@ -256,6 +256,15 @@ def test_bad_runs_and_checkpoints_get_clear_errors(tiny_demos, tmp_path):
         _config(tiny_demos, tmp_path / "y", method="simclr").validate()
     with pytest.raises(ValueError, match="fewer than one batch"):
         train(_config(tiny_demos, tmp_path / "z", batch_size=4096))
+    # A refused run used to write config.json first, so the corrected rerun was "other settings".
+    with pytest.raises(ValueError, match="image_size must be at least 16"):
+        train(_config(tiny_demos, tmp_path / "z", image_size=7))
+    text = tmp_path / "weights.txt"
+    text.write_text("not weights\n")
+    with pytest.raises(ValueError, match="not a torch state dict"):
+        train(_config(tiny_demos, tmp_path / "z", weights=str(text)))
+    assert not (tmp_path / "z").exists()
+    train(_config(tiny_demos, tmp_path / "z", epochs=1))  # the corrected run is not refused
     truncated = tmp_path / "truncated.pt"
     truncated.write_bytes((tmp_path / "run/last.pt").read_bytes()[:5000])
     with pytest.raises(DataError, match="truncated.pt is unreadable"):

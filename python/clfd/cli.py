@@ -46,8 +46,8 @@ def gen_demos(args: argparse.Namespace) -> int:
         print(f"{args.out}: {len(problems)} problem(s)")
         return 1 if problems else 0
     cameras = None if args.cameras == "all" else args.cameras.split(",")
-    shard = tuple(int(x) for x in args.shard.split("/"))
-    splits = tuple(int(x) for x in args.splits.split("/"))
+    shard = _ints("--shard", args.shard, 2, "i/n, e.g. 0/2")
+    splits = _ints("--splits", args.splits, 3, "train/val/test, e.g. 100/25/25")
     report = data.generate(
         args.out,
         demos=args.demos,
@@ -66,6 +66,13 @@ def gen_demos(args: argparse.Namespace) -> int:
         f"{report['seconds']:.1f} s"
     )
     return 1 if report["given_up"] else 0
+
+
+def _ints(flag: str, text: str, count: int, form: str) -> tuple[int, ...]:
+    parts = text.split("/")
+    if len(parts) != count or not all(p.strip().isdigit() for p in parts):
+        raise clfd.InvalidInputError(f"{flag} must be {form}, got {text!r}")
+    return tuple(int(p) for p in parts)
 
 
 def embed(args: argparse.Namespace) -> int:

@@ -18,7 +18,7 @@ import sys
 from collections.abc import Sequence
 from typing import Any
 
-from clfd._native import DemoStore, generate_demos, verify_demos
+from clfd._native import DemoStore, InvalidInputError, generate_demos, verify_demos
 
 __all__ = ["DemoStore", "generate", "manifest", "panda_urdf", "verify"]
 
@@ -71,6 +71,18 @@ def generate(
         InvalidInputError: an unknown camera, a bad resolution or shard.
         DataError: the output exists with other settings, or a file cannot be written.
     """
+    for name, value, least in (("demos", demos, 1), ("resolution", resolution, 1),
+                               ("seed", seed, 0), ("jobs", jobs, 0)):  # fmt: skip
+        if isinstance(value, bool) or not isinstance(value, int) or value < least:
+            raise InvalidInputError(f"{name} must be an integer >= {least}, got {value!r}")
+    if len(shard) != 2 or not 0 <= shard[0] < shard[1]:
+        raise InvalidInputError(f"shard must be (i, n) with 0 <= i < n, got {shard!r}")
+    if len(splits) != 3 or min(splits) < 0 or sum(splits) == 0:
+        raise InvalidInputError(
+            f"splits must be 3 non-negative train/val/test proportions, got {splits!r}"
+        )
+    if cameras is not None and len(set(cameras)) != len(cameras):
+        raise InvalidInputError(f"cameras are listed twice: {list(cameras)}")
     return generate_demos(
         os.fspath(out),
         demos=demos,

@@ -143,8 +143,18 @@ def build_encoder(
     if weights:
         if not os.path.isfile(weights):
             raise FileNotFoundError(f"encoder weights {os.fspath(weights)!r} do not exist")
-        state = torch.load(weights, map_location="cpu", weights_only=True)
+        try:
+            state = torch.load(weights, map_location="cpu", weights_only=True)
+        except Exception as e:  # a text file gave KeyError, a foreign pickle UnpicklingError
+            raise ValueError(
+                f"encoder weights {os.fspath(weights)!r} are not a torch state dict file ({e!r})"
+            ) from None
         if isinstance(state, dict) and "state_dict" in state:
             state = state["state_dict"]
+        if not isinstance(state, dict):
+            raise ValueError(
+                f"encoder weights {os.fspath(weights)!r} hold a {type(state).__name__}, "
+                "not a state dict"
+            )
         encoder.load_backbone(state)  # type: ignore[operator]
     return encoder

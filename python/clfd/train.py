@@ -380,21 +380,31 @@ def train(config: TrainConfig) -> TrainResult:
         raise ValueError(
             f"{config.data} has no camera {', '.join(missing)} (it has {', '.join(store.cameras)})"
         )
-    if rank == 0:
-        run_dir.mkdir(parents=True, exist_ok=True)
-        _check_resumable(run_dir, config)
-        (run_dir / "config.json").write_text(json.dumps(dataclasses.asdict(config), indent=2))
 
+    # Everything that can refuse the run does so before anything is written: a refused run
+    # must not leave a config.json that then refuses the corrected rerun as "other settings".
     frames = FrameIndex(store, "train")
+    FrameIndex(store, "val")  # validation and best.pt need val demos
     preprocess = Preprocess(
         config.image_size or store.width, config.normalization, augment=config.augment
     )
     eval_preprocess = Preprocess(config.image_size or store.width, config.normalization)
-
+    first_plan = _epoch_plan(config, frames, cameras, 1).shard(rank, world, config.batch_size)
+    if len(first_plan) < config.batch_size:
+        raise ValueError(
+            f"the training split has {len(first_plan)} samples per epoch at frame stride "
+            f"{config.frame_stride}, fewer than one batch of {config.batch_size} (x{world} "
+            "processes): lower --batch-size"
+        )
     torch.manual_seed(config.seed)
     encoder = build_encoder(
         config.encoder, embedding_dim=config.embedding_dim, weights=config.weights or None
     )
+    if rank == 0:
+        _check_resumable(run_dir, config)
+        run_dir.mkdir(parents=True, exist_ok=True)
+        (run_dir / "config.json").write_text(json.dumps(dataclasses.asdict(config), indent=2))
+
     head = ProjectionHead(config.embedding_dim, config.projection_dim)
     cmc = None
     if config.method == "cmc":
@@ -508,15 +518,7 @@ def train(config: TrainConfig) -> TrainResult:
 
     views_per_sample = 3 if config.method == "tcn" else 2
     for epoch in range(start_epoch + 1, config.epochs + 1):
-        plan = EpochPlan.draw(
-            frames,
-            cameras,
-            seed=config.seed,
-            epoch=epoch,
-            frame_stride=config.frame_stride,
-            negative=config.negative,  # type: ignore[arg-type]
-            negative_window=config.negative_window,
-        ).shard(rank, world, config.batch_size)
+        plan = _epoch_plan(config, frames, cameras, epoch).shard(rank, world, config.batch_size)
         dataset = ViewPairs(
             store, plan, preprocess, with_negative=config.method == "tcn", seed=config.seed + epoch
         )
@@ -587,6 +589,20 @@ def train(config: TrainConfig) -> TrainResult:
             if world > 1:
                 dist.barrier()
     return TrainResult(run_dir, best_error, best_epoch, config.epochs, history)
+
+
+def _epoch_plan(
+    config: TrainConfig, frames: FrameIndex, cameras: Sequence[str], epoch: int
+) -> EpochPlan:
+    return EpochPlan.draw(
+        frames,
+        cameras,
+        seed=config.seed,
+        epoch=epoch,
+        frame_stride=config.frame_stride,
+        negative=config.negative,  # type: ignore[arg-type]
+        negative_window=config.negative_window,
+    )
 
 
 class Trainable(nn.Module):
