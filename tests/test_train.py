@@ -381,3 +381,19 @@ def test_a_checkpoint_whose_pickle_runs_a_command_is_refused_without_running_it(
     with pytest.raises(DataError, match="refused without running"):
         load_checkpoint(crafted)
     assert not marker.exists()
+
+
+def test_checkpoints_from_elsewhere_and_zero_temperatures_are_named_errors(tiny_demos, tmp_path):
+    train(_config(tiny_demos, tmp_path / "run", epochs=1))
+    state = torch.load(tmp_path / "run/best.pt", weights_only=True)
+    state["config"]["future_setting"] = 1  # was a TypeError from clfd embed
+    torch.save(state, tmp_path / "future.pt")
+    with pytest.raises(DataError, match="future.pt has config keys.*future_setting"):
+        load_checkpoint(tmp_path / "future.pt")
+    state = torch.load(tmp_path / "run/best.pt", weights_only=True)
+    state["config"]["embedding_dim"] = 16
+    torch.save(state, tmp_path / "other.pt")
+    with pytest.raises(DataError, match="other.pt: its weights do not fit"):
+        load_checkpoint(tmp_path / "other.pt")
+    with pytest.raises(ValueError, match="temperature must be a positive number, got 0"):
+        _config(tiny_demos, tmp_path / "t", temperature=0.0).validate()

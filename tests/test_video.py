@@ -115,6 +115,23 @@ def test_training_and_evaluation_run_on_imported_video_and_stage_paths_refuse(tm
         PandaPickPlaceEnv(str(out), goal="box", camera="view0", robot_urdf=None, goal_split="test")
 
 
+def test_import_resumed_with_another_seed_mixed_splits_now_refused(tmp_path):
+    # A resume with another --seed drew other splits for the demos not yet written: one
+    # sequence landed in train and test, two were lost. The settings are recorded and checked.
+    src = _make(tmp_path / "src", "frames", sequences=6)
+    out = tmp_path / "store"
+    first = import_videos(src, out, layout="frames", resolution=SIDE, splits=(4, 1, 1), seed=0,
+                          progress=False)  # fmt: skip
+    (out / "demo_00005.mcap").unlink()  # as if killed before the last demo
+    with pytest.raises(DataError, match="other settings.*seed: 0 -> 1"):
+        import_videos(src, out, layout="frames", resolution=SIDE, splits=(4, 1, 1), seed=1,
+                      progress=False)  # fmt: skip
+    again = import_videos(src, out, layout="frames", resolution=SIDE, splits=(4, 1, 1), seed=0,
+                          progress=False)  # fmt: skip
+    assert again["skipped"] == first["demos"] - 1
+    assert len(data.DemoStore(str(out))) == first["demos"]
+
+
 def test_views_of_different_length_are_trimmed_or_refused(tmp_path):
     src = tmp_path / "src"
     for s in range(3):

@@ -107,8 +107,17 @@ class TrainConfig:
         for name in ("batch_size", "epochs", "eval_every", "embedding_dim", "frame_stride"):
             if getattr(self, name) < 1:
                 raise ValueError(f"{name} must be at least 1, got {getattr(self, name)}")
-        if not (self.lr > 0 and math.isfinite(self.lr)):
-            raise ValueError(f"lr must be a positive number, got {self.lr}")
+        for name in ("lr", "temperature", "cmc_temperature"):
+            value = getattr(self, name)
+            if not (value > 0 and math.isfinite(value)):  # temperature 0 gave a NaN loss
+                raise ValueError(f"{name} must be a positive number, got {value}")
+        if not 0 <= self.cmc_momentum < 1:
+            raise ValueError(f"cmc_momentum must be in [0, 1), got {self.cmc_momentum}")
+        if self.cmc_negatives < 1 or self.margin < 0 or self.image_size < 0:
+            raise ValueError(
+                "cmc_negatives must be at least 1, margin and image_size not negative; got "
+                f"{self.cmc_negatives}, {self.margin}, {self.image_size}"
+            )
 
     def run_dir(self) -> pathlib.Path:
         return pathlib.Path(self.out or f"runs/{self.method}-{self.encoder}-s{self.seed}")
@@ -253,9 +262,22 @@ def load_checkpoint(
         DataError: the file is truncated, corrupt or not a clfd checkpoint.
     """
     state = _read_checkpoint(path)
+    known = {f.name for f in dataclasses.fields(TrainConfig)}
+    unknown = sorted(set(state["config"]) - known)
+    if unknown:
+        raise clfd.DataError(
+            f"checkpoint {os.fspath(path)} has config keys this clfd does not know "
+            f"({', '.join(unknown)}): made by another version ({state.get('clfd_version')})?"
+        )
     config = TrainConfig(**state["config"])
     encoder = build_encoder(config.encoder, embedding_dim=config.embedding_dim)
-    encoder.load_state_dict(state["encoder"])
+    try:
+        encoder.load_state_dict(state["encoder"])
+    except (RuntimeError, KeyError) as e:
+        raise clfd.DataError(
+            f"checkpoint {os.fspath(path)}: its weights do not fit a {config.encoder} encoder "
+            f"of {config.embedding_dim}-d embeddings ({str(e).splitlines()[0]})"
+        ) from None
     return encoder.to(device).eval(), config
 
 

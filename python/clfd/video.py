@@ -24,6 +24,8 @@ Cameras are named ``view0``, ``view1``, ...
 from __future__ import annotations
 
 import argparse
+import json
+import os
 import pathlib
 import re
 import sys
@@ -232,6 +234,20 @@ def import_videos(
     n_views = len(sequences[0].views)
     cameras = [f"view{i}" for i in range(n_views)]
     rate = fps or _video_fps(sequences[0].views[0]) or 30.0
+    _check_resumable_import(
+        out,
+        {
+            "src": str(src.resolve()),
+            "layout": layout,
+            "resolution": resolution,
+            "fps": rate,
+            "seed": seed,
+            "splits": list(splits),
+            "tolerance": tolerance,
+            "png": png,
+            "sequences": [[s.name, s.split or "train"] for s in sequences],
+        },
+    )
     _native.create_image_dataset(
         str(out),
         cameras=cameras,
@@ -275,6 +291,39 @@ def import_videos(
         "trimmed": trimmed,
         "skipped": skipped,
     }
+
+
+IMPORT_SETTINGS = "import-settings.json"
+
+
+def _check_resumable_import(out: pathlib.Path, settings: dict[str, object]) -> None:
+    """Records the import's settings (and which sequence went to which split) on the first
+    run, and refuses a resume with other ones: a resume with another ``--seed`` used to put a
+    sequence in two splits and lose others."""
+    path = out / IMPORT_SETTINGS
+    if path.exists():
+        try:
+            saved = json.loads(path.read_text())
+        except (OSError, json.JSONDecodeError) as e:
+            raise DataError(f"{path} is unreadable ({e}): delete {out} to import again") from None
+        changed = [k for k in settings if saved.get(k) != settings[k]]
+        if changed:
+            detail = ", ".join(
+                f"{k}: {saved.get(k)!r} -> {settings[k]!r}" if k != "sequences" else
+                "the sequences or their splits"
+                for k in changed
+            )  # fmt: skip
+            raise DataError(
+                f"{out} holds an import with other settings ({detail}); use another --out "
+                "or delete it"
+            )
+        return
+    if out.exists() and any(out.glob("demo_*.mcap")):
+        return  # an import from before settings were recorded: nothing to compare against
+    out.mkdir(parents=True, exist_ok=True)
+    tmp = path.with_name(path.name + ".partial")
+    tmp.write_text(json.dumps(settings, indent=2))
+    os.replace(tmp, path)
 
 
 def add_arguments(parser: argparse.ArgumentParser) -> None:
