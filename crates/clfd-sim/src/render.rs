@@ -107,8 +107,55 @@ fn fs_main(in: VsOut) -> FsOut {
 /// Corners (position, normal) of triangles, three per triangle.
 type Triangles = Vec<([f32; 3], [f32; 3])>;
 
-/// Triangles (counter-clockwise seen from outside) of a shape in its own frame.
-fn tessellate(shape: &VisualShape, lod_segments: usize) -> Result<Triangles, String> {
+/// At [`Lod::Low`] a mesh keeps about this fraction of its triangles...
+const LOW_MESH_RATIO: f32 = 0.3;
+/// ...unless that would move its surface by more than this fraction of its extent.
+const LOW_MESH_ERROR: f32 = 0.01;
+
+/// `tris` with fewer triangles (meshoptimizer's quadric simplifier on the welded mesh, flat
+/// normals recomputed), for the low level of detail: a collision mesh's triangles cost
+/// llvmpipe per-triangle setup and vertex work in every view, and at 128 px most are smaller
+/// than a pixel.
+fn simplified(tris: Triangles) -> Triangles {
+    let mut welded: HashMap<[u32; 3], u32> = HashMap::new();
+    let mut positions: Vec<[f32; 3]> = Vec::new();
+    let indices: Vec<u32> = tris
+        .iter()
+        .map(|(p, _)| {
+            *welded.entry(p.map(f32::to_bits)).or_insert_with(|| {
+                positions.push(*p);
+                (positions.len() - 1) as u32
+            })
+        })
+        .collect();
+    let Ok(adapter) = meshopt::VertexDataAdapter::new(bytemuck::cast_slice(&positions), 12, 0)
+    else {
+        return tris;
+    };
+    let target = ((indices.len() as f32 * LOW_MESH_RATIO) as usize / 3 * 3).max(3);
+    let kept = meshopt::simplify(
+        &indices,
+        &adapter,
+        target,
+        LOW_MESH_ERROR,
+        meshopt::SimplifyOptions::None,
+        None,
+    );
+    if kept.is_empty() {
+        return tris;
+    }
+    kept.chunks_exact(3)
+        .flat_map(|t| {
+            let p = [0, 1, 2].map(|i| Vec3::from_array(positions[t[i] as usize]));
+            let n = (p[1] - p[0]).cross(p[2] - p[0]).normalize_or_zero();
+            p.map(|q| (q.to_array(), n.to_array()))
+        })
+        .collect()
+}
+
+/// Triangles (counter-clockwise seen from outside) of a shape in its own frame; meshes are
+/// simplified at [`Lod::Low`].
+fn tessellate(shape: &VisualShape, lod_segments: usize, lod: Lod) -> Result<Triangles, String> {
     let mut tris = Vec::new();
     let mut quad = |a: Vec3, b: Vec3, c: Vec3, d: Vec3, na: Vec3, nb: Vec3, nc: Vec3, nd: Vec3| {
         for (p, n) in [(a, na), (b, nb), (c, nc), (a, na), (c, nc), (d, nd)] {
@@ -212,6 +259,9 @@ fn tessellate(shape: &VisualShape, lod_segments: usize) -> Result<Triangles, Str
             }
             if tris.is_empty() {
                 return Err(format!("mesh {} has no triangles", path.display()));
+            }
+            if lod == Lod::Low {
+                tris = simplified(tris);
             }
         }
     }
@@ -408,7 +458,7 @@ impl Renderer {
         let scene = world.scene(lod);
         let mut vertex_data = Vec::new();
         for (i, visual) in scene.visuals.iter().enumerate() {
-            let tris = tessellate(&visual.shape, SEGMENTS).map_err(SimError::Render)?;
+            let tris = tessellate(&visual.shape, SEGMENTS, lod).map_err(SimError::Render)?;
             vertex_data.extend(tris.into_iter().map(|(position, normal)| Vertex {
                 position,
                 normal,
@@ -1116,4 +1166,42 @@ pub fn contact_sheet(images: &[Image]) -> Image {
 fn log_adapter_once(name: &str) {
     static LOGGED: std::sync::Once = std::sync::Once::new();
     LOGGED.call_once(|| eprintln!("clfd renderer: using adapter {name}"));
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    /// A unit sphere as a fine mesh would come from an STL file: 128 x 32 bands.
+    fn fine_sphere() -> Triangles {
+        let mut tris = Vec::new();
+        let mut quad = |a: Vec3, b: Vec3, c: Vec3, d: Vec3, _: Vec3, _: Vec3, _: Vec3, _: Vec3| {
+            for p in [a, b, c, a, c, d] {
+                tris.push((p.to_array(), p.normalize().to_array()));
+            }
+        };
+        sphere_band(&mut quad, 1.0, 0.0, 0.0, -PI / 2.0, PI / 2.0, 128);
+        tris.retain(|(p, _)| p.iter().all(|v| v.is_finite()));
+        tris
+    }
+
+    #[test]
+    fn low_detail_meshes_keep_a_third_of_their_triangles_and_their_shape() {
+        let fine = fine_sphere();
+        let coarse = simplified(fine.clone());
+        let (before, after) = (fine.len() / 3, coarse.len() / 3);
+        assert!(
+            after <= before * 2 / 5 && after > 20,
+            "{before} -> {after} triangles"
+        );
+        for (p, n) in &coarse {
+            let r = Vec3::from_array(*p).length();
+            assert!((r - 1.0).abs() < 0.05, "corner at radius {r}");
+            let n = Vec3::from_array(*n);
+            assert!(
+                (n.length() - 1.0).abs() < 1e-4 || n == Vec3::ZERO,
+                "normal {n}"
+            );
+        }
+    }
 }

@@ -1,27 +1,43 @@
 """Five-view observations per second: ours against MuJoCo and PyBullet, same machine, same run.
 
-    python -m clfd.bench.render [--res 128 224] [--seconds 3]
+    python -m clfd.bench.render [--res 128 224] [--seconds 3] [--demos 8]
+                                [--part machine single] [--robot bundled real]
 
 One observation = one control step (20 Hz, 12 physics steps at 240 Hz) + the five cameras
 (wrist, front, top, overhead, right; the poses of clfd's default scene) rendered and read back.
-Ours: the scripted demonstrator in the bundled low-poly Panda scene, rendering pipelined
-with physics. MuJoCo (if installed): pybullet_data's Panda URDF with a table, a box and a goal
-pad, rendered through EGL with shadows and multisampling off, its fastest setting. PyBullet
-(if installed): the same scene with its TinyRenderer. The peers step with a fixed joint
-velocity sweep; physics is included in every figure.
+
+``--part machine`` (first, the figure that counts): the whole machine for both, store writes
+included. Ours: ``generate_demos`` with one job per core writing a data set (MCAP, zstd) to a
+temporary folder, for each robot (``bundled``: the low-poly Panda in the Rust crate; ``real``:
+example-robot-data's Panda, the Python default, drawn at the low level of detail from its
+simplified collision meshes). MuJoCo (if installed): one process per core, each stepping and
+rendering the same scene and appending every observation's raw RGB to a file; their rates are
+summed. MuJoCo is measured twice, between and after ours, and the mean is compared.
+
+``--part single``: one process each, render and physics only (no store): ours rendering
+pipelined with physics, MuJoCo and PyBullet (if installed).
+
+MuJoCo draws pybullet_data's Panda (3440 triangles) when pybullet is installed, else
+example-robot-data's collision meshes (the robot ``real`` loads); in both, a table, a box and
+a goal pad, rendered through EGL with shadows and multisampling off, its fastest setting, and
+stepped with a fixed joint velocity sweep. PyBullet uses its TinyRenderer. Physics is included
+in every figure. MuJoCo is not a dependency of clfd: ``pip install mujoco`` to compare.
 """
 
 from __future__ import annotations
 
 import argparse
+import multiprocessing
 import os
 import pathlib
+import re
 import tempfile
 import time
 
 import numpy as np
 
 from clfd import _native
+from clfd.data import panda_urdf
 
 TABLE = ([0.35, 0.0, -0.025], [0.7, 0.6, 0.025])
 BOX = ([0.5, 0.1, 0.025], 0.025)
@@ -81,24 +97,41 @@ def pybullet_rate(cameras, res: int, seconds: float) -> float:
     return steps / (time.perf_counter() - start)
 
 
-def mujoco_rate(cameras, res: int, seconds: float) -> float:
+def _mujoco_panda_spec():
+    """pybullet_data's Panda when pybullet is installed, else example-robot-data's (its STL
+    collision meshes: MuJoCo cannot read the DAE visuals). Returns (spec, description)."""
+    import mujoco
+
+    try:
+        import pybullet_data
+    except ImportError:
+        pybullet_data = None
+    if pybullet_data is not None:
+        urdf = pathlib.Path(pybullet_data.getDataPath()) / "franka_panda" / "panda.urdf"
+        text = urdf.read_text().replace("package://", "")
+        meshdir, what = f' meshdir="{urdf.parent}"', "pybullet_data's Panda"
+    else:
+        found = panda_urdf()
+        if found is None:
+            raise ImportError("neither pybullet_data nor example-robot-data is installed")
+        urdf = pathlib.Path(found)
+        # package://example-robot-data/robots/... lives under share/, four folders up.
+        text = urdf.read_text().replace("package://", f"{urdf.parents[4]}/")
+        text = re.sub(r"<visual>.*?</visual>", "", text, flags=re.S)
+        meshdir, what = "", "example-robot-data's Panda (collision meshes)"
+    # MuJoCo reads URDF but strips mesh directories unless told otherwise.
+    extension = f'<mujoco><compiler{meshdir} strippath="false"/></mujoco>'
+    text = text.replace('<robot name="panda">', f'<robot name="panda">{extension}', 1)
+    return mujoco.MjSpec.from_string(text), what
+
+
+def mujoco_rate(cameras, res: int, seconds: float, write_to: str | None = None) -> float:
+    """MuJoCo five-view observations/s in this process; with ``write_to``, every
+    observation's raw RGB images are appended to that file (the store write)."""
     os.environ.setdefault("MUJOCO_GL", "egl")
     import mujoco
-    import pybullet_data
 
-    urdf = pathlib.Path(pybullet_data.getDataPath()) / "franka_panda" / "panda.urdf"
-    text = urdf.read_text()
-    # MuJoCo reads URDF but strips mesh directories unless told otherwise.
-    extension = f'<mujoco><compiler meshdir="{urdf.parent}" strippath="false"/></mujoco>'
-    text = text.replace("package://", "").replace(
-        '<robot name="panda">', f'<robot name="panda">{extension}', 1
-    )
-    with tempfile.NamedTemporaryFile("w", suffix=".urdf", dir=urdf.parent, delete=False) as f:
-        f.write(text)
-    try:
-        spec = mujoco.MjSpec.from_file(f.name)
-    finally:
-        os.unlink(f.name)
+    spec, _ = _mujoco_panda_spec()
     world = spec.worldbody
     world.add_geom(
         type=mujoco.mjtGeom.mjGEOM_BOX, pos=TABLE[0], size=TABLE[1], rgba=[0.55, 0.42, 0.3, 1]
@@ -128,6 +161,7 @@ def mujoco_rate(cameras, res: int, seconds: float) -> float:
     model.vis.quality.offsamples = 0
     data = mujoco.MjData(model)
     renderer = mujoco.Renderer(model, res, res)
+    out = open(write_to, "wb") if write_to else None  # noqa: SIM115 (closed below)
     start, steps = time.perf_counter(), 0
     while time.perf_counter() - start < seconds:
         data.qvel[:7] = 0.5 * np.sin(steps * 0.05 + np.arange(7))
@@ -135,19 +169,48 @@ def mujoco_rate(cameras, res: int, seconds: float) -> float:
             mujoco.mj_step(model, data)
         for c in cameras:
             renderer.update_scene(data, camera=c["name"])
-            renderer.render()
+            image = renderer.render()
+            if out is not None:
+                out.write(image.tobytes())
         steps += 1
+    elapsed = time.perf_counter() - start
+    if out is not None:
+        out.close()
     renderer.close()
-    return steps / (time.perf_counter() - start)
+    return steps / elapsed
 
 
-def main() -> None:
-    parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
-    parser.add_argument("--res", type=int, nargs="+", default=[128, 224])
-    parser.add_argument("--seconds", type=float, default=3.0)
-    args = parser.parse_args()
-    for res in args.res:
-        ours = _native.render_throughput(res, args.seconds)
+def _mujoco_worker(args: tuple) -> float:
+    cameras, res, seconds, write_to = args
+    return mujoco_rate(cameras, res, seconds, write_to)
+
+
+def mujoco_machine_rate(cameras, res: int, seconds: float, processes: int, folder: str) -> float:
+    """MuJoCo on the whole machine: ``processes`` processes, each writing its observations,
+    started together; the sum of their rates."""
+    jobs = [
+        (cameras, res, seconds, os.path.join(folder, f"mujoco-{i}.rgb")) for i in range(processes)
+    ]
+    with multiprocessing.get_context("spawn").Pool(processes) as pool:
+        return float(sum(pool.map(_mujoco_worker, jobs)))
+
+
+def clfd_machine_rate(robot: str | None, res: int, demos: int, jobs: int, folder: str) -> float:
+    """Our generator on the whole machine: ``jobs`` workers writing a data set of ``demos``
+    five-view demos; observations (control steps) per second, start-up included."""
+    out = tempfile.mkdtemp(dir=folder)
+    start = time.perf_counter()
+    report = _native.generate_demos(
+        out, demos=demos, resolution=res, jobs=jobs, robot_urdf=robot, progress=False
+    )
+    elapsed = time.perf_counter() - start
+    return report["frames"] / 5 / elapsed
+
+
+def single(res_list: list[int], seconds: float) -> None:
+    print("one process each, render and physics only (no store):")
+    for res in res_list:
+        ours = _native.render_throughput(res, seconds)
         cameras = ours["cameras"]
         line = (
             f"{res}x{res}: clfd {ours['observations_per_s']:.0f} obs/s "
@@ -156,7 +219,7 @@ def main() -> None:
         )
         for name, rate in [("MuJoCo", mujoco_rate), ("PyBullet", pybullet_rate)]:
             try:
-                theirs = rate(cameras, res, args.seconds)
+                theirs = rate(cameras, res, seconds)
             except ImportError:
                 line += f"; {name} not installed"
                 continue
@@ -164,6 +227,58 @@ def main() -> None:
                 f"; {name} {theirs:.1f} obs/s (clfd is {ours['observations_per_s'] / theirs:.1f}x)"
             )
         print(line)
+
+
+def machine(res_list: list[int], seconds: float, demos: int, robots: list[str]) -> None:
+    cores = len(os.sched_getaffinity(0))
+    urdfs = {"bundled": None, "real": panda_urdf()}
+    if urdfs["real"] is None and "real" in robots:
+        print("example-robot-data is not installed: measuring the bundled Panda only")
+        robots = [r for r in robots if r != "real"]
+    cameras = _native.render_throughput(64, 0.05)["cameras"]
+    try:
+        import mujoco  # noqa: F401
+
+        _, mujoco_robot = _mujoco_panda_spec()
+    except ImportError:
+        mujoco_robot = None
+    print(
+        f"whole machine ({cores} cores, load average {os.getloadavg()[0]:.2f}), store writes "
+        f"included: clfd generate_demos with {cores} jobs, {demos} demos; MuJoCo "
+        + (f"{cores} processes, {mujoco_robot}" if mujoco_robot else "not installed")
+    )
+    with tempfile.TemporaryDirectory() as folder:
+        for res in res_list:
+            ours, theirs = {}, []
+            for robot in robots:
+                ours[robot] = clfd_machine_rate(urdfs[robot], res, demos, cores, folder)
+                if mujoco_robot:
+                    theirs.append(mujoco_machine_rate(cameras, res, seconds, cores, folder))
+            mj = float(np.mean(theirs)) if theirs else None
+            for robot, rate in ours.items():
+                line = f"{res}x{res} {robot:>8} Panda: clfd {rate:.0f} obs/s"
+                if mj:
+                    line += (
+                        f", MuJoCo {mj:.0f} obs/s (runs: {', '.join(f'{t:.0f}' for t in theirs)})"
+                    )
+                    line += f", clfd/MuJoCo {rate / mj:.2f}x"
+                print(line)
+    print(f"load average at the end: {os.getloadavg()[0]:.2f}")
+
+
+def main() -> None:
+    parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    parser.add_argument("--res", type=int, nargs="+", default=[128, 224])
+    parser.add_argument("--seconds", type=float, default=3.0)
+    parser.add_argument("--demos", type=int, default=8, help="demos per clfd whole-machine run")
+    parser.add_argument("--part", nargs="+", choices=["machine", "single"], default=None)
+    parser.add_argument("--robot", nargs="+", choices=["bundled", "real"], default=None)
+    args = parser.parse_args()
+    parts = args.part or ["machine", "single"]
+    if "machine" in parts:
+        machine(args.res, args.seconds, args.demos, args.robot or ["bundled", "real"])
+    if "single" in parts:
+        single(args.res, args.seconds)
 
 
 if __name__ == "__main__":
