@@ -107,6 +107,22 @@ def test_missing_camera_step_and_demo_are_value_errors(tiny_demos):
         data.DemoStore("/nonexistent/data/set")
 
 
+def test_negative_indices_and_batches_beyond_memory_were_crashes_now_invalid_input(tiny_demos):
+    store = data.DemoStore(tiny_demos)
+    with pytest.raises(clfd.InvalidInputError, match="step must not be negative, got -1"):
+        store.read_frame(0, -1, "front")  # was OverflowError
+    with pytest.raises(clfd.InvalidInputError, match="demo must not be negative"):
+        store.read_batch([-2], [0], ["front"])
+    with pytest.raises(clfd.InvalidInputError, match="demo must not be negative"):
+        store.states(-1)
+    # A batch larger than the machine's memory aborted the process in its allocation.
+    meminfo = pathlib.Path("/proc/meminfo").read_text().split()
+    available = int(meminfo[meminfo.index("MemAvailable:") + 1]) * 1024
+    n = available // (store.width * store.height * 3) + 1
+    with pytest.raises(clfd.InvalidInputError, match="more than the .* available"):
+        store.read_batch([0] * n, [0] * n, ["front"] * n)
+
+
 def test_a_corrupt_file_is_a_data_error_naming_it_and_verify_reports_it(tiny_demos, tmp_path):
     copy = tmp_path / "copy"
     shutil.copytree(tiny_demos, copy)

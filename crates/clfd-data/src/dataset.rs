@@ -95,6 +95,22 @@ impl Manifest {
         }
     }
 
+    /// Why a data set with this manifest could not be read, if it could not: an image size
+    /// out of bounds, no camera, or a camera twice.
+    pub fn check(&self) -> Result<(), String> {
+        crate::check_image_size(self.width, self.height)?;
+        let mut cameras = self.cameras.clone();
+        cameras.sort();
+        cameras.dedup();
+        if self.cameras.is_empty() || cameras.len() != self.cameras.len() {
+            return Err(format!(
+                "cameras {:?}: need at least one, each once",
+                self.cameras
+            ));
+        }
+        Ok(())
+    }
+
     /// The split of demo `index`.
     pub fn split_of(&self, index: usize) -> Split {
         if index < self.splits[0] {
@@ -137,6 +153,7 @@ impl Dataset {
     /// Writes `manifest.json` in `dir` (creating it), or checks that the one there matches:
     /// a resumed or sharded generation must not mix settings.
     pub fn create(dir: &Path, manifest: &Manifest) -> Result<(), DataError> {
+        manifest.check().map_err(DataError::InvalidInput)?;
         std::fs::create_dir_all(dir).map_err(|e| DataError::io(dir, e))?;
         let path = dir.join(MANIFEST);
         if path.exists() {
@@ -168,6 +185,10 @@ impl Dataset {
         let manifest: Manifest = serde_json::from_str(&text).map_err(|e| DataError::Manifest {
             path: path.clone(),
             reason: e.to_string(),
+        })?;
+        manifest.check().map_err(|reason| DataError::Manifest {
+            path: path.clone(),
+            reason,
         })?;
         if manifest.format != FORMAT || manifest.format_version != FORMAT_VERSION {
             return Err(DataError::Manifest {

@@ -23,6 +23,20 @@ pub use messages::{ImageEncoding, TaskState, Topics};
 pub use reader::{DemoFile, DemoMetadata, DemoStates};
 pub use writer::{DemoWriter, RobotRecord, StepRecord};
 
+/// The largest image side a data set may declare. Sizes come from files: a manifest of
+/// 65536 x 65536 overflowed a multiply and asked for 2 TB; one of 0 divided by zero.
+pub const MAX_IMAGE_SIDE: u32 = 16384;
+
+/// Why `width x height` images cannot be in a data set, if they cannot.
+pub(crate) fn check_image_size(width: u32, height: u32) -> Result<(), String> {
+    if !(1..=MAX_IMAGE_SIDE).contains(&width) || !(1..=MAX_IMAGE_SIDE).contains(&height) {
+        return Err(format!(
+            "images of {width}x{height}: each side must be in 1..={MAX_IMAGE_SIDE}"
+        ));
+    }
+    Ok(())
+}
+
 /// Helpers for tests of this crate and its users: a deterministic robot record per step.
 #[doc(hidden)]
 pub mod writer_support {

@@ -161,6 +161,8 @@ struct Location {
 /// An open demo file: memory-mapped, its indexes read, chunks decompressed on demand.
 pub struct DemoFile {
     path: PathBuf,
+    /// Kept open to notice a file truncated under the map (reading there would be SIGBUS).
+    file: File,
     mmap: memmap2::Mmap,
     summary: mcap::Summary,
     metadata: DemoMetadata,
@@ -175,6 +177,11 @@ type ChunkCache = (HashMap<usize, Arc<Vec<u8>>>, VecDeque<usize>);
 impl DemoFile {
     /// Opens a demo and reads its summary, metadata and message indexes.
     pub fn open(path: &Path) -> Result<Self, DataError> {
+        // A FIFO or device named like a demo would block or stream forever: regular files only.
+        let kind = std::fs::metadata(path).map_err(|e| DataError::io(path, e))?;
+        if !kind.is_file() {
+            return Err(DataError::corrupt(path, "not a regular file"));
+        }
         let file = File::open(path).map_err(|e| DataError::io(path, e))?;
         // SAFETY: the file is opened read-only and demo files are never modified after they
         // are renamed into place (writers write `*.partial` files).
@@ -215,6 +222,8 @@ impl DemoFile {
             .map_err(|e| DataError::corrupt(path, format!("metadata: {e}")))?;
         let metadata = DemoMetadata::from_map(&record.metadata)
             .map_err(|e| DataError::corrupt(path, format!("metadata: {e}")))?;
+        crate::check_image_size(metadata.width, metadata.height)
+            .map_err(|reason| DataError::corrupt(path, format!("metadata: {reason}")))?;
         if metadata.format_version != crate::FORMAT_VERSION {
             return Err(DataError::corrupt(
                 path,
@@ -281,6 +290,7 @@ impl DemoFile {
         }
         Ok(Self {
             path: path.into(),
+            file,
             mmap,
             summary,
             metadata,
@@ -309,6 +319,16 @@ impl DemoFile {
             if let Some(data) = cache.0.get(&chunk) {
                 return Ok(data.clone());
             }
+        }
+        let now = self.file.metadata().map_or(0, |m| m.len());
+        if now < self.mmap.len() as u64 {
+            return Err(DataError::corrupt(
+                &self.path,
+                format!(
+                    "truncated to {now} bytes while open (it had {}); reopen the data set",
+                    self.mmap.len()
+                ),
+            ));
         }
         let index = &self.summary.chunk_indexes[chunk];
         // Offsets come from the file: overflow means damage, not a bug.

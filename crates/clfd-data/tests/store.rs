@@ -324,3 +324,75 @@ fn randomly_damaged_files_never_panic_the_reader() {
         assert!(outcome.is_ok(), "round {round}: the reader panicked");
     }
 }
+
+fn manifest_with(width: u32, height: u32, cameras: Vec<String>) -> Manifest {
+    Manifest::new(
+        cameras,
+        width,
+        height,
+        ImageEncoding::Raw,
+        20.0,
+        1,
+        [1, 0, 0],
+        0,
+        "test",
+    )
+}
+
+#[test]
+fn issue_19_sizes_from_a_manifest_are_bounded_not_a_panic_or_a_2tb_allocation() {
+    for (width, height) in [(0, 16), (16, 0), (65536, 65536)] {
+        let dir = temp_dir(&format!("size-{width}x{height}"));
+        let good = manifest_with(W, H, cameras());
+        Dataset::create(&dir, &good).unwrap();
+        // Edit the file as a user (or damage) would: the reader must refuse it, naming it.
+        let path = dir.join("manifest.json");
+        let text = std::fs::read_to_string(&path).unwrap();
+        let text = text
+            .replace(&format!("\"width\": {W}"), &format!("\"width\": {width}"))
+            .replace(&format!("\"height\": {H}"), &format!("\"height\": {height}"));
+        std::fs::write(&path, text).unwrap();
+        let message = Dataset::open(&dir).err().expect("refused").to_string();
+        assert!(
+            message.contains("manifest.json") && message.contains("each side must be in"),
+            "{message}"
+        );
+        assert!(Dataset::create(&dir, &manifest_with(width, height, cameras())).is_err());
+    }
+}
+
+#[test]
+fn issue_19_a_camera_listed_twice_is_refused_before_anything_is_written() {
+    let dir = temp_dir("twice").join("set");
+    let twice = manifest_with(W, H, vec!["front".into(), "front".into()]);
+    let error = Dataset::create(&dir, &twice).unwrap_err().to_string();
+    assert!(error.contains("each once"), "{error}");
+    assert!(!dir.exists());
+}
+
+#[cfg(unix)]
+#[test]
+fn issue_19_a_fifo_named_like_a_demo_is_an_error_not_a_hang() {
+    let dir = temp_dir("fifo");
+    Dataset::create(&dir, &manifest_with(W, H, cameras())).unwrap();
+    let fifo = Dataset::demo_path(&dir, 0);
+    let made = std::process::Command::new("mkfifo")
+        .arg(&fifo)
+        .status()
+        .unwrap();
+    assert!(made.success());
+    let message = Dataset::open(&dir).err().expect("refused").to_string();
+    assert!(message.contains("not a regular file"), "{message}");
+}
+
+#[test]
+fn issue_19_a_demo_truncated_while_open_is_an_error_not_sigbus() {
+    let dir = temp_dir("truncate-open");
+    let path = write_demo(&dir, 0, 40, ImageEncoding::Raw);
+    let demo = DemoFile::open(&path).unwrap();
+    let length = std::fs::metadata(&path).unwrap().len();
+    let file = std::fs::OpenOptions::new().write(true).open(&path).unwrap();
+    file.set_len(length / 3).unwrap();
+    let message = demo.read_image(39, "front").unwrap_err().to_string();
+    assert!(message.contains("truncated"), "{message}");
+}

@@ -28,6 +28,34 @@ fn rows<'py, const N: usize>(
     Ok(array.into_pyarray(py))
 }
 
+/// A position or step from Python: negative values are refused (they were OverflowErrors).
+fn index(name: &str, value: i64) -> PyResult<usize> {
+    usize::try_from(value)
+        .map_err(|_| invalid_input(format!("{name} must not be negative, got {value}")))
+}
+
+/// The memory this machine can still hand out (Linux `MemAvailable`), if it says.
+fn available_memory() -> Option<u64> {
+    let text = std::fs::read_to_string("/proc/meminfo").ok()?;
+    let line = text.lines().find(|l| l.starts_with("MemAvailable:"))?;
+    let kib: u64 = line.split_whitespace().nth(1)?.parse().ok()?;
+    Some(kib * 1024)
+}
+
+/// Refuses an allocation the machine cannot hold before making it (4 million frames aborted
+/// the process).
+fn check_fits_in_memory(bytes: Option<u64>, what: &str) -> PyResult<()> {
+    let available = available_memory().unwrap_or(u64::MAX);
+    match bytes {
+        Some(b) if b <= available => Ok(()),
+        _ => Err(invalid_input(format!(
+            "{what} needs {} bytes, more than the {available} this machine has available; \
+             read fewer at a time",
+            bytes.map_or("more than 2^64".to_owned(), |b| b.to_string())
+        ))),
+    }
+}
+
 #[pymethods]
 impl DemoStore {
     #[new]
@@ -91,10 +119,11 @@ impl DemoStore {
     fn read_frame<'py>(
         &self,
         py: Python<'py>,
-        demo: usize,
-        step: usize,
+        demo: i64,
+        step: i64,
         camera: &str,
     ) -> PyResult<Bound<'py, numpy::PyArray3<u8>>> {
+        let (demo, step) = (index("demo", demo)?, index("step", step)?);
         let (w, h) = (self.width() as usize, self.height() as usize);
         let rgb = py
             .detach(|| self.dataset.demo(demo)?.file.read_image(step, camera))
@@ -109,8 +138,8 @@ impl DemoStore {
     fn read_batch<'py>(
         &self,
         py: Python<'py>,
-        demos: Vec<usize>,
-        steps: Vec<usize>,
+        demos: Vec<i64>,
+        steps: Vec<i64>,
         cameras: Vec<String>,
     ) -> PyResult<Bound<'py, numpy::PyArray4<u8>>> {
         if demos.len() != steps.len() || demos.len() != cameras.len() {
@@ -121,7 +150,17 @@ impl DemoStore {
                 cameras.len()
             )));
         }
+        let demos = demos
+            .into_iter()
+            .map(|d| index("demo", d))
+            .collect::<PyResult<Vec<_>>>()?;
+        let steps = steps
+            .into_iter()
+            .map(|s| index("step", s))
+            .collect::<PyResult<Vec<_>>>()?;
         let (w, h) = (self.width() as usize, self.height() as usize);
+        let bytes = (demos.len() as u64).checked_mul(h as u64 * w as u64 * 3);
+        check_fits_in_memory(bytes, &format!("reading {} frames of {w}x{h}", demos.len()))?;
         let mut out = vec![0u8; demos.len() * h * w * 3];
         py.detach(|| {
             let frames: Vec<(usize, usize, &str)> = demos
@@ -142,7 +181,8 @@ impl DemoStore {
     /// finger_positions (L x 2), tcp_position, box_position, goal_position (L x 3),
     /// box_rotation (L x 4), action (L x 8), gripper_command (L), stage (L, 0 pick / 1 place),
     /// success, grasped, picked (L, bool).
-    fn states<'py>(&self, py: Python<'py>, demo: usize) -> PyResult<Bound<'py, PyDict>> {
+    fn states<'py>(&self, py: Python<'py>, demo: i64) -> PyResult<Bound<'py, PyDict>> {
+        let demo = index("demo", demo)?;
         let s = py
             .detach(|| self.dataset.demo(demo)?.file.states())
             .map_err(Error::from)?;
