@@ -39,6 +39,9 @@ import numpy as np
 from clfd import _native
 from clfd.data import panda_urdf
 
+# MuJoCo picks its GL back end when first imported: headless EGL, before any import of it.
+os.environ.setdefault("MUJOCO_GL", "egl")
+
 TABLE = ([0.35, 0.0, -0.025], [0.7, 0.6, 0.025])
 BOX = ([0.5, 0.1, 0.025], 0.025)
 GOAL = ([0.4, -0.2, 0.002], [0.06, 0.06, 0.002])
@@ -128,7 +131,6 @@ def _mujoco_panda_spec():
 def mujoco_rate(cameras, res: int, seconds: float, write_to: str | None = None) -> float:
     """MuJoCo five-view observations/s in this process; with ``write_to``, every
     observation's raw RGB images are appended to that file (the store write)."""
-    os.environ.setdefault("MUJOCO_GL", "egl")
     import mujoco
 
     spec, _ = _mujoco_panda_spec()
