@@ -2,12 +2,24 @@
 
 from __future__ import annotations
 
+import json
+import math
+
 import gymnasium as gym
 import numpy as np
 import pytest
 from clfd import _native, data
-from clfd.env import ENV_ID, STAGES, PandaPickPlaceEnv, goal_frames, make_vector_env, stage_success
-from clfd.rl import RLConfig, train_agent
+from clfd.env import (
+    ENV_ID,
+    STAGES,
+    PandaPickPlaceEnv,
+    demo_transitions,
+    episode_steps,
+    goal_frames,
+    make_vector_env,
+    stage_success,
+)
+from clfd.rl import RLConfig, main, train_agent
 from clfd.train import TrainConfig, train
 
 
@@ -44,6 +56,35 @@ def test_sim_binding_steps_renders_and_restores():
         sim.step(np.full(8, np.nan, np.float32))
     with pytest.raises(ValueError, match="unknown camera"):
         sim.render(["side"], 32)
+
+
+def test_end_effector_commands_move_the_grasp_point_through_the_worlds_ik():
+    """+x, then -z, then a turn: each moves the grasp point (or hand) that way, about as far as
+    asked (the arm lags: the IK commands 80 % of the correction per step), the other axes still."""
+    sim = _native.Sim(seed=3)
+    state = sim.reset(3)
+    for axis, sign in ((0, 1.0), (2, -1.0)):
+        start = state["tcp_position"].copy()
+        command = np.zeros(5, np.float32)
+        command[axis], command[4] = sign * 0.01, 1.0
+        for _ in range(10):
+            state = sim.step(sim.end_effector_action(command))
+        moved = state["tcp_position"] - start
+        assert 0.06 < sign * moved[axis] < 0.11, (axis, moved)
+        others = np.delete(moved, axis)
+        assert np.abs(others).max() < 0.01, (axis, moved)
+    x_axis = lambda q: np.arctan2(2 * (q[0] * q[1] + q[3] * q[2]), 1 - 2 * (q[1] ** 2 + q[2] ** 2))  # noqa: E731
+    heading = x_axis(state["tcp_rotation"])
+    for _ in range(10):
+        state = sim.step(sim.end_effector_action(np.float32([0, 0, 0, 0.05, 1])))
+    assert 0.3 < x_axis(state["tcp_rotation"]) - heading < 0.55
+    action = sim.end_effector_action(np.float32([0, 0, 0.5, 0, -1]))  # far: the joints' limits
+    assert action.shape == (8,) and action[7] == -1.0
+    assert (np.abs(action[:7]) <= sim.joint_limits()[2] + 1e-6).all()
+    with pytest.raises(ValueError, match="expected 5 values"):
+        sim.end_effector_action(np.zeros(4, np.float32))
+    with pytest.raises(ValueError, match="NaN"):
+        sim.end_effector_action(np.float32([0, np.nan, 0, 0, 0]))
 
 
 def test_pick_goal_frames_were_unreachable_goal_states_pass_their_success_test(tmp_path):
@@ -134,10 +175,16 @@ def test_place_resets_have_the_box_in_the_gripper(small_demos):
 def test_bad_actions_and_mismatched_encoders_raise(small_demos, encoder):
     env = _env(small_demos, encoder=encoder)
     env.reset(seed=0)
-    with pytest.raises(ValueError, match=r"shape \(8,\)"):
+    with pytest.raises(ValueError, match=r"shape \(5,\)"):
         env.step(np.zeros(7, np.float32))
     with pytest.raises(ValueError, match="NaN"):
-        env.step(np.full(8, np.nan, np.float32))
+        env.step(np.full(5, np.nan, np.float32))
+    joint = _env(small_demos, encoder=encoder, actions="joint")
+    joint.reset(seed=0)
+    with pytest.raises(ValueError, match=r"shape \(8,\)"):
+        joint.step(np.zeros(5, np.float32))
+    with pytest.raises(ValueError, match="actions must be one of end_effector, joint"):
+        _env(small_demos, encoder=encoder, actions="torque")
     with pytest.raises(
         ValueError, match="gives 32-d embeddings but the environment expects embedding_dim=16"
     ):
@@ -148,18 +195,107 @@ def test_bad_actions_and_mismatched_encoders_raise(small_demos, encoder):
         _env(small_demos)
 
 
-def test_vector_env_encodes_all_environments_in_one_call(small_demos, encoder):
-    vec = make_vector_env(small_demos, 3, encoder=encoder, robot_urdf=None, max_steps=4)
-    obs = vec.reset(seed=0)
-    assert obs["observation"].shape == (3, 47)
-    single = _env(small_demos, encoder=encoder, max_steps=4)
-    single_obs, _ = single.reset(seed=0)
-    np.testing.assert_allclose(obs["desired_goal"][0], single_obs["desired_goal"], rtol=1e-5)
-    for _ in range(4):
-        obs, rewards, terminated, truncated, infos = vec.step(np.zeros((3, 8), np.float32))
-    assert truncated.all() and "final_observation" in infos[0] and rewards.shape == (3,)
-    with pytest.raises(ValueError, match=r"shape \(3, 8\)"):
-        vec.step(np.zeros((2, 8), np.float32))
+def test_vector_env_returns_what_gymnasiums_sync_vector_env_returns(small_demos, encoder):
+    """Gymnasium has no vector-env checker: ours is held to its own SyncVectorEnv (same-step
+    autoreset) over the same environments, step by step through two episode ends, and to the
+    VectorEnv API (batched spaces, info masks, final_obs, gym.make_vec)."""
+    kwargs = {"encoder": encoder, "robot_urdf": None, "max_steps": 3}
+    vec = make_vector_env(small_demos, 3, **kwargs)
+    assert isinstance(vec, gym.vector.VectorEnv)
+    sync = gym.vector.SyncVectorEnv(
+        [lambda: PandaPickPlaceEnv(small_demos, **kwargs) for _ in range(3)],
+        autoreset_mode=gym.vector.AutoresetMode.SAME_STEP,
+    )
+    assert vec.observation_space == sync.observation_space
+    assert vec.action_space == sync.action_space
+    obs, infos = vec.reset(seed=5)
+    expected, expected_infos = sync.reset(seed=5)
+    assert obs in vec.observation_space
+    for key in obs:
+        np.testing.assert_allclose(obs[key], expected[key], rtol=1e-4, atol=1e-5)
+    np.testing.assert_array_equal(infos["demo"], expected_infos["demo"])
+    vec.action_space.seed(0)
+    for step in range(7):
+        actions = vec.action_space.sample()
+        got = vec.step(actions)
+        want = sync.step(actions)
+        for key in got[0]:
+            np.testing.assert_allclose(got[0][key], want[0][key], rtol=1e-4, atol=1e-5)
+        np.testing.assert_allclose(got[1], want[1], rtol=1e-4, atol=1e-5)
+        np.testing.assert_array_equal(got[2], want[2])
+        np.testing.assert_array_equal(got[3], want[3])
+        assert got[1].dtype == want[1].dtype and got[3].dtype == np.bool_
+        assert got[4].keys() == want[4].keys(), step
+        if want[3].any():
+            np.testing.assert_array_equal(got[4]["_final_obs"], want[4]["_final_obs"])
+            for mine, theirs in zip(got[4]["final_obs"], want[4]["final_obs"], strict=True):
+                np.testing.assert_allclose(
+                    mine["achieved_goal"], theirs["achieved_goal"], atol=1e-5
+                )
+    assert step >= 2 * kwargs["max_steps"]
+    with pytest.raises(ValueError, match=r"shape \(3, 5\)"):
+        vec.step(np.zeros((2, 5), np.float32))
+    made = gym.make_vec(
+        ENV_ID, 2, vectorization_mode="vector_entry_point", demos=small_demos, **kwargs
+    )
+    assert isinstance(made, type(vec)) and made.num_envs == 2
+
+
+def test_episodes_last_one_and_a_half_demonstrated_stages_and_gym_make_says_so(small_demos):
+    store = data.DemoStore(small_demos)
+    for stage in STAGES:
+        longest = max(
+            goal - start
+            for goal, start in (
+                goal_frames(store, d, stage)[::-1] for d in range(len(store.demos()))
+            )
+        )
+        env = PandaPickPlaceEnv(small_demos, goal="box", stage=stage, robot_urdf=None)
+        assert env.max_steps == episode_steps(store, stage) == math.ceil(1.5 * longest)
+        made = gym.make(ENV_ID, demos=small_demos, goal="box", stage=stage, robot_urdf=None)
+        assert made.spec.max_episode_steps == env.max_steps
+    assert longest > 50  # the old fixed 50 steps were shorter than a demonstration
+    env = PandaPickPlaceEnv(small_demos, goal="box", robot_urdf=None, max_steps=4)
+    env.reset(seed=0)
+    truncated = [env.step(env.action_space.sample())[3] for _ in range(4)]
+    assert truncated == [False, False, False, True]
+
+
+@pytest.mark.parametrize("actions", ["end_effector", "joint"])
+def test_demo_transitions_through_the_envs_own_actions_do_the_stage(small_demos, actions):
+    """The goal demo, replayed closed-loop through the environment's action space, picks the
+    box (and places it), so the transitions that seed a replay buffer are successful ones."""
+    for stage in STAGES:
+        env = PandaPickPlaceEnv(
+            small_demos, goal="box", stage=stage, actions=actions, robot_urdf=None
+        )
+        for demo in env.goal_demos:
+            transitions = demo_transitions(env, demo, hold=3)
+            successes = [t[4]["is_success"] for t in transitions]
+            assert successes[-4:] == [True] * 4, (stage, actions, len(transitions))
+            assert not successes[0]
+            obs, action, reward, next_obs, info, expert = transitions[0]
+            assert obs in env.observation_space and action in env.action_space
+            assert reward == pytest.approx(
+                float(env.compute_reward(next_obs["achieved_goal"], next_obs["desired_goal"], info))
+            )
+
+
+def test_rl_refuses_no_episodes_and_a_run_directory_with_other_settings(small_demos, tmp_path):
+    for episodes in (0, -3):
+        with pytest.raises(ValueError, match="episodes must be at least 1"):
+            train_agent(RLConfig(data=small_demos, goal="box", episodes=episodes))
+        with pytest.raises(SystemExit):
+            main(["--data", small_demos, "--goal", "box", "--episodes", str(episodes)])
+    out = tmp_path / "run"
+    out.mkdir()
+    saved = {"data": small_demos, "goal": "box", "stage": "place", "episodes": 1}
+    (out / "config.json").write_text(json.dumps(saved))
+    with pytest.raises(
+        ValueError, match=r"holds a run with other settings \(.*stage: 'place' -> 'pick'"
+    ):
+        train_agent(RLConfig(data=small_demos, goal="box", robot_urdf="", out=str(out)))
+    assert not (out / "episodes.csv").exists()
 
 
 def test_ddpg_her_learns_to_reach_the_box_beyond_random(small_demos, tmp_path):

@@ -176,11 +176,21 @@ class Sim:
         """8 values (7 joint velocities in rad/s, gripper in [-1, 1]) for one control period.
 
         Returns step, time, joint_positions, joint_velocities, finger_positions,
-        gripper_command, grasped, picked, tcp_position, box_position, box_rotation, goal_position,
-        stage (0 pick / 1 place), success.
+        gripper_command, grasped, picked, tcp_position, tcp_rotation, box_position, box_rotation,
+        goal_position, stage (0 pick / 1 place), success.
 
         Raises:
             InvalidInputError: not 8 float32 values, or NaN/inf (the world is unchanged).
+        """
+    def end_effector_action(self, command: npt.NDArray[np.float32]) -> npt.NDArray[np.float32]:
+        """The 8-value joint action (for ``step``) of an end-effector command of 5 float32
+        values: the grasp point's displacement in metres (x, y, z, world frame) for one control
+        period, a turn of the downward-pointing hand about the vertical in radians, and the
+        gripper in [-1, 1]; turned into joint velocities (within the URDF limits, scaled
+        together) by the world's inverse kinematics, as the scripted demonstrator moves.
+
+        Raises:
+            InvalidInputError: not 5 float32 values, or NaN/inf.
         """
     def state(self) -> dict[str, object]: ...
     def snapshot(self) -> bytes:

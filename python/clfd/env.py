@@ -22,12 +22,28 @@ world's: :func:`stage_success` (pick: the box held with its bottom 2 cm clear of
 same test that switches the world to the place stage; place: the box at rest on the goal
 plane, released). The goal frame of each stage passes it.
 
-Actions are 8 values in [-1, 1]: 7 joint velocities as a fraction of ``max_speed`` times the
-URDF limits, and the gripper (-1 closes, +1 opens).
+Actions (``actions=``), all in [-1, 1], the gripper last (-1 closes, +1 opens):
+
+- ``end_effector`` (default): the grasp point's displacement per step, x, y, z in the world
+  frame as a fraction of ``ee_step`` metres, then (with ``yaw=True``, the default) the turn of
+  the downward-pointing hand about the vertical as a fraction of ``yaw_step`` radians. The
+  world's own inverse kinematics (the scripted demonstrator's) turns it into joint velocities;
+  the target is kept inside the workspace above the table. This is the convention of
+  Gymnasium-Robotics' Fetch tasks and panda-gym.
+- ``joint``: 7 joint velocities as a fraction of ``max_speed`` times the URDF limits: the
+  paper's setting (its actions are the 7 joint velocities and the gripper).
+
+Episodes are ``max_steps`` long; by default 1.5x the longest demonstrated stage in the data set
+(:func:`episode_steps`), which the environment also reports as ``spec.max_episode_steps``.
+``reset(options={"demo": i})`` starts from demo ``i``'s scene instead of a random goal demo;
+:func:`demo_transitions` replays a demo through this environment's actions (to seed a replay
+buffer).
 """
 
 from __future__ import annotations
 
+import dataclasses
+import math
 import os
 from collections.abc import Sequence
 from typing import Any
@@ -41,17 +57,45 @@ from clfd import _native
 from clfd.data import DemoStore, panda_urdf
 from clfd.datasets import FrameIndex, Preprocess
 
-__all__ = ["GOALS", "STAGES", "PandaPickPlaceEnv", "goal_frames", "stage_success"]
+__all__ = [
+    "ACTIONS",
+    "GOALS",
+    "STAGES",
+    "PandaPickPlaceEnv",
+    "VectorPandaEnv",
+    "demo_transitions",
+    "episode_steps",
+    "goal_frames",
+    "make_vector_env",
+    "stage_success",
+]
 
 STAGES = ("pick", "place")
 GOALS = ("embedding", "box", "reach")
+ACTIONS = ("end_effector", "joint")
 ENV_ID = "clfd/PandaPickPlace-v0"
+# Where end-effector actions may take the grasp point (metres, world frame): the reachable
+# part of the table in front of the robot, from the fingertips touching it to 50 cm above
+# (the start pose holds the grasp point 49 cm up).
+WORKSPACE_LOW = np.array([0.25, -0.38, 0.005])
+WORKSPACE_HIGH = np.array([0.78, 0.38, 0.5])
 
 
 class _Encoder:
-    """A trained encoder as the environment uses it: frames in, float32 embeddings out."""
+    """A trained encoder as the environment uses it: frames in, float32 embeddings out.
 
-    def __init__(self, checkpoint: str | os.PathLike[str], embedding_dim: int, device: str):
+    With ``optimize`` (the default) each input shape gets a frozen TorchScript graph made for
+    inference (batch norm folded into the convolutions, constants propagated: ``torch.jit.freeze``
+    + ``optimize_for_inference``) on its first call; the embeddings equal eager mode's to float
+    rounding (a test checks it). ``python -m clfd.bench.env`` measures the gain."""
+
+    def __init__(
+        self,
+        checkpoint: str | os.PathLike[str],
+        embedding_dim: int,
+        device: str,
+        optimize: bool = True,
+    ):
         from clfd.train import load_checkpoint
 
         self.model, self.config = load_checkpoint(checkpoint, device)
@@ -61,15 +105,28 @@ class _Encoder:
                 f"embeddings but the environment expects embedding_dim={embedding_dim}"
             )
         self.device = device
+        self.optimize = optimize
         self.preprocess: Preprocess | None = None
+        self._graphs: dict[tuple[int, ...], Any] = {}
+
+    def _graph(self, x: torch.Tensor) -> Any:
+        key = tuple(x.shape)
+        if key not in self._graphs:
+            with torch.no_grad():
+                traced = torch.jit.trace(self.model, x, check_trace=False)
+                self._graphs[key] = torch.jit.optimize_for_inference(torch.jit.freeze(traced))
+        return self._graphs[key]
 
     def __call__(self, frames: np.ndarray) -> np.ndarray:
         if self.preprocess is None:
             self.preprocess = Preprocess(
                 self.config.image_size or frames.shape[1], self.config.normalization
             )
+        x = self.preprocess(frames).to(self.device)
+        if self.optimize:
+            with torch.no_grad():
+                return self._graph(x)(x).float().cpu().numpy()
         with torch.inference_mode():
-            x = self.preprocess(frames).to(self.device)
             return self.model(x).float().cpu().numpy()
 
 
@@ -82,6 +139,31 @@ def stage_success(stage: str, state: dict[str, Any]) -> bool:
     if stage == "place":
         return bool(state["success"])
     raise ValueError(f"stage must be one of {', '.join(STAGES)}, got {stage!r}")
+
+
+def episode_steps(store: DemoStore, stage: str, factor: float = 1.5) -> int:
+    """Episode length for ``stage``: ``factor`` times its longest demonstration in the data
+    set (the stage boundary for pick, the steps after it for place), rounded up."""
+    lengths = [
+        goal - start
+        for demo, info in enumerate(store.demos())
+        if info["has_robot_state"]
+        for start, goal in [goal_frames(store, demo, stage)]
+    ]
+    if not lengths:
+        raise ValueError(f"{store.path}: no demos with robot state to take the episode length from")
+    return math.ceil(factor * max(lengths))
+
+
+def _yaw(quaternion: np.ndarray) -> np.ndarray:
+    """Heading (radians) of the x axis of ``[x, y, z, w]`` quaternions (leading axes kept)."""
+    x, y, z, w = np.moveaxis(np.asarray(quaternion, np.float64), -1, 0)
+    return np.arctan2(2 * (x * y + w * z), 1 - 2 * (y * y + z * z))
+
+
+def _quarter(angle: np.ndarray) -> np.ndarray:
+    """An angle folded into [-pi/4, pi/4): the box looks the same every quarter turn."""
+    return (np.asarray(angle) + np.pi / 4) % (np.pi / 2) - np.pi / 4
 
 
 def goal_frames(store: DemoStore, demo: int, stage: str) -> tuple[int, int]:
@@ -109,7 +191,11 @@ class PandaPickPlaceEnv(gym.Env):
         camera: str = "front",
         reward: str = "dense",
         threshold: float | None = None,
-        max_steps: int = 100,
+        max_steps: int | None = None,
+        actions: str = "end_effector",
+        yaw: bool = True,
+        ee_step: float = 0.02,
+        yaw_step: float = 0.1,
         max_speed: float = 0.5,
         goal_split: str = "test",
         embedding_dim: int = 32,
@@ -123,6 +209,12 @@ class PandaPickPlaceEnv(gym.Env):
             raise ValueError(f"goal must be one of {', '.join(GOALS)}, got {goal!r}")
         if reward not in ("dense", "sparse"):
             raise ValueError(f"reward must be dense or sparse, got {reward!r}")
+        if actions not in ACTIONS:
+            raise ValueError(f"actions must be one of {', '.join(ACTIONS)}, got {actions!r}")
+        if max_steps is not None and max_steps < 1:
+            raise ValueError(
+                f"max_steps must be at least 1 (or None: from the demos), got {max_steps}"
+            )
         if goal == "embedding" and encoder is None:
             raise ValueError("goal='embedding' needs an encoder checkpoint (encoder=PATH)")
         self.store = DemoStore(os.fspath(demos))
@@ -142,7 +234,9 @@ class PandaPickPlaceEnv(gym.Env):
         self.threshold = (
             threshold if threshold is not None else (0.05 if goal != "embedding" else 1.0)
         )
-        self.max_steps, self.max_speed = max_steps, max_speed
+        self.max_steps = max_steps if max_steps is not None else episode_steps(self.store, stage)
+        self.actions, self.yaw, self.max_speed = actions, yaw, max_speed
+        self.ee_step, self.yaw_step = ee_step, yaw_step
         self.render_mode = render_mode
         urdf = panda_urdf() if robot_urdf == "auto" else robot_urdf
         self.sim = _native.Sim(robot_urdf=os.fspath(urdf) if urdf else None, seed=0)
@@ -151,7 +245,8 @@ class PandaPickPlaceEnv(gym.Env):
         self._goals: dict[int, tuple[np.ndarray, bytes | None]] = {}
 
         goal_dim = embedding_dim if goal == "embedding" else 3
-        feature_dim = embedding_dim if goal == "embedding" else 6
+        # Oracle features: box, grasp point, box relative to it, hand-to-box yaw.
+        feature_dim = embedding_dim if goal == "embedding" else 10
         box = lambda n: spaces.Box(-np.inf, np.inf, shape=(n,), dtype=np.float32)  # noqa: E731
         self.observation_space = spaces.Dict(
             {
@@ -160,10 +255,24 @@ class PandaPickPlaceEnv(gym.Env):
                 "desired_goal": box(goal_dim),
             }
         )
-        self.action_space = spaces.Box(-1.0, 1.0, shape=(8,), dtype=np.float32)
+        self.action_dim = 8 if actions == "joint" else (5 if yaw else 4)
+        self.action_space = spaces.Box(-1.0, 1.0, shape=(self.action_dim,), dtype=np.float32)
+        self._spec: gym.envs.registration.EnvSpec | None = None
         self._state: dict[str, Any] = {}
         self._desired = np.zeros(goal_dim, np.float32)
         self._steps = 0
+
+    @property
+    def spec(self) -> gym.envs.registration.EnvSpec | None:
+        """``gym.make``'s spec, with ``max_episode_steps`` this environment's episode length
+        (derived from the demos, so no fixed number can be registered)."""
+        return self._spec
+
+    @spec.setter
+    def spec(self, value: gym.envs.registration.EnvSpec | None) -> None:
+        if value is not None and value.max_episode_steps is None:
+            value = dataclasses.replace(value, max_episode_steps=self.max_steps)
+        self._spec = value
 
     # -- goals ---------------------------------------------------------------------------------
 
@@ -212,7 +321,12 @@ class PandaPickPlaceEnv(gym.Env):
         self, *, seed: int | None = None, options: dict[str, Any] | None = None
     ) -> tuple[dict[str, np.ndarray], dict[str, Any]]:
         super().reset(seed=seed)
-        demo = self.goal_demos[int(self.np_random.integers(len(self.goal_demos)))]
+        if options and "demo" in options:
+            demo = int(options["demo"])
+            if demo not in self.goal_demos:
+                raise ValueError(f"demo {demo} is not one of the goal demos {self.goal_demos}")
+        else:
+            demo = self.goal_demos[int(self.np_random.integers(len(self.goal_demos)))]
         self._desired, snapshot = self._goal_for(demo)
         info = self._infos[demo]
         if snapshot is None:
@@ -262,14 +376,20 @@ class PandaPickPlaceEnv(gym.Env):
     def _advance(self, action: np.ndarray) -> None:
         """Checks and scales one action and steps the physics with it."""
         action = np.asarray(action, dtype=np.float32)
-        if action.shape != (8,):
-            raise ValueError(f"action must have shape (8,), got {action.shape}")
+        if action.shape != (self.action_dim,):
+            raise ValueError(f"action must have shape ({self.action_dim},), got {action.shape}")
         if not np.isfinite(action).all():
             raise ValueError(f"action has NaN or inf values: {action}")
         action = np.clip(action, -1.0, 1.0)
-        command = np.empty(8, np.float32)
-        command[:7] = action[:7] * self.max_speed * self.velocity_limits
-        command[7] = action[7]
+        if self.actions == "joint":
+            command = np.empty(8, np.float32)
+            command[:7] = action[:7] * self.max_speed * self.velocity_limits
+            command[7] = action[7]
+        else:
+            tcp = self._state["tcp_position"]
+            target = np.clip(tcp + action[:3] * self.ee_step, WORKSPACE_LOW, WORKSPACE_HIGH)
+            turn = action[3] * self.yaw_step if self.yaw else 0.0
+            command = self.sim.end_effector_action(np.float32([*(target - tcp), turn, action[-1]]))
         self._state = self.sim.step(command)
         self._steps += 1
 
@@ -284,7 +404,9 @@ class PandaPickPlaceEnv(gym.Env):
             assert self.encoder is not None
             embedding = self.encoder(self._frame())[0]
             return embedding, embedding
-        features = np.concatenate([s["box_position"], s["tcp_position"]]).astype(np.float32)
+        box, tcp = s["box_position"], s["tcp_position"]
+        turn = _quarter(_yaw(s["box_rotation"]) - _yaw(s["tcp_rotation"]))
+        features = np.concatenate([box, tcp, box - tcp, [turn]]).astype(np.float32)
         achieved = s["tcp_position"] if self.goal == "reach" else s["box_position"]
         return features, np.asarray(achieved, np.float32)
 
@@ -313,30 +435,128 @@ class PandaPickPlaceEnv(gym.Env):
         return obs, reward, self._steps >= self.max_steps, info
 
 
+def demo_transitions(
+    env: PandaPickPlaceEnv,
+    demo: int,
+    hold: int = 10,
+    tolerance: float = 0.01,
+    noise: float = 0.0,
+    rng: np.random.Generator | None = None,
+) -> list[
+    tuple[
+        dict[str, np.ndarray], np.ndarray, float, dict[str, np.ndarray], dict[str, Any], np.ndarray
+    ]
+]:
+    """Demo ``demo``'s stage replayed through ``env``'s own actions: ``(obs, action, reward,
+    next_obs, info, expert_action)`` per step, real transitions of this environment (its
+    rendering, encoder and rewards), to seed a replay buffer (Nair et al. 2018).
+
+    With ``noise`` the executed ``action`` is the expert's plus Gaussian noise of that standard
+    deviation (clipped to [-1, 1]) while ``expert_action`` stays the tracker's correction: the
+    demos then also show how to get back on the path (DART, Laskey et al. 2017), which a
+    cloned policy needs once it drifts.
+
+    Each step's action is the demo's own motion over its next row plus half the distance to
+    the demo's current row (closed-loop; a full correction oscillates with the arm's lag):
+    end-effector actions move the grasp point (the hand turned to the box), joint actions the
+    joints; the gripper gets the demo's command. The demo advances one row per
+    step once the grasp point is within ``tolerance`` metres of the row's (the arm lags the
+    demonstrator's commands, so a strict clock would close the gripper early); the episode
+    ends ``hold`` steps after the stage succeeds, or at ``env.max_steps``.
+    """
+    states = env.store.states(demo)
+    start, _ = goal_frames(env.store, demo, env.stage)
+    last = len(states["tcp_position"]) - 1  # beyond the goal too: the demo goes on lifting
+    dt = 1.0 / env.sim.control_hz()
+    obs, info = env.reset(options={"demo": demo})
+    out = []
+    row, held = start + 1, 0
+    for _ in range(env.max_steps):
+        s = env._state
+        action = np.empty(env.action_dim, np.float32)
+        if env.actions == "joint":
+            q = states["joint_positions"]
+            speed = (q[row] - q[row - 1] + 0.5 * (q[row - 1] - s["joint_positions"])) / dt
+            action[:7] = speed / (env.max_speed * env.velocity_limits)
+        else:
+            # The demo's own motion, plus half the error (a full correction oscillates).
+            tcp = states["tcp_position"]
+            motion = tcp[row] - tcp[row - 1] + 0.5 * (tcp[row - 1] - s["tcp_position"])
+            action[:3] = motion / env.ee_step
+            if env.yaw:
+                turn = _quarter(_yaw(s["box_rotation"]) - _yaw(s["tcp_rotation"]))
+                action[3] = turn / env.yaw_step
+        action[-1] = states["action"][row][7]
+        expert = np.clip(action, -1.0, 1.0)
+        action = expert
+        if noise:
+            jitter = (rng or np.random.default_rng()).normal(0.0, noise, expert.shape)
+            action = np.clip(expert + jitter, -1.0, 1.0).astype(np.float32)
+        next_obs, reward, _, truncated, info = env.step(action)
+        out.append((obs, action, float(reward), next_obs, info, expert))
+        obs = next_obs
+        distance = np.linalg.norm(env._state["tcp_position"] - states["tcp_position"][row])
+        if distance < tolerance:
+            row = min(row + 1, last)
+        held = held + 1 if info["is_success"] else 0
+        if held > hold or truncated:
+            break
+    return out
+
+
 def make_vector_env(demos: str | os.PathLike[str], num_envs: int, **kwargs: Any) -> VectorPandaEnv:
-    """``num_envs`` environments stepped together; their images are encoded in one batch."""
+    """``num_envs`` environments stepped together; their images are encoded in one batch.
+    Also ``gym.make_vec(ENV_ID, num_envs, vectorization_mode="vector_entry_point", ...)``."""
+    if num_envs < 1:
+        raise ValueError(f"num_envs must be at least 1, got {num_envs}")
     return VectorPandaEnv([PandaPickPlaceEnv(demos, **kwargs) for _ in range(num_envs)])
 
 
-class VectorPandaEnv:
-    """Several :class:`PandaPickPlaceEnv` stepped in lockstep, with the encoder run once per
-    call on all their images (that is where the time goes). Finished episodes reset
-    automatically; the final observation is in ``info["final_observation"]``."""
+class VectorPandaEnv(gym.vector.VectorEnv):
+    """Several :class:`PandaPickPlaceEnv` stepped in lockstep, a Gymnasium ``VectorEnv``: it
+    returns what ``gym.vector.SyncVectorEnv(..., autoreset_mode=SAME_STEP)`` of the same
+    environments returns (a test checks it step by step), but runs the encoder once per step
+    on all their images, which is where the time goes. A finished episode resets in the same
+    step; its last observation and info are in ``infos["final_obs"]`` / ``["final_info"]``."""
+
+    metadata = {"autoreset_mode": gym.vector.AutoresetMode.SAME_STEP, "render_modes": []}
 
     def __init__(self, envs: Sequence[PandaPickPlaceEnv]) -> None:
         self.envs = list(envs)
         self.num_envs = len(self.envs)
         self.single_observation_space = self.envs[0].observation_space
         self.single_action_space = self.envs[0].action_space
+        self.observation_space = gym.vector.utils.batch_space(
+            self.single_observation_space, self.num_envs
+        )
+        self.action_space = gym.vector.utils.batch_space(self.single_action_space, self.num_envs)
+        self.max_steps = self.envs[0].max_steps
 
-    def reset(self, seed: int | None = None) -> dict[str, np.ndarray]:
-        obs = [e.reset(seed=None if seed is None else seed + i)[0] for i, e in enumerate(self.envs)]
-        return {k: np.stack([o[k] for o in obs]) for k in obs[0]}
+    def reset(
+        self, *, seed: int | list[int | None] | None = None, options: dict[str, Any] | None = None
+    ) -> tuple[dict[str, np.ndarray], dict[str, Any]]:
+        seeds = (
+            [None if seed is None else seed + i for i in range(self.num_envs)]
+            if seed is None or isinstance(seed, int)
+            else list(seed)
+        )
+        if len(seeds) != self.num_envs:
+            raise ValueError(f"seed must be an int or {self.num_envs} seeds, got {seed!r}")
+        infos: dict[str, Any] = {}
+        observations = []
+        for i, (env, env_seed) in enumerate(zip(self.envs, seeds, strict=True)):
+            obs, info = env.reset(seed=env_seed, options=options)
+            observations.append(obs)
+            infos = self._add_info(infos, info, i)
+        return self._stack(observations), infos
 
-    def step(self, actions: np.ndarray):
+    def step(
+        self, actions: np.ndarray
+    ) -> tuple[dict[str, np.ndarray], np.ndarray, np.ndarray, np.ndarray, dict[str, Any]]:
         actions = np.asarray(actions, dtype=np.float32)
-        if actions.shape != (self.num_envs, 8):
-            raise ValueError(f"actions must have shape ({self.num_envs}, 8), got {actions.shape}")
+        expected = (self.num_envs, *self.single_action_space.shape)
+        if actions.shape != expected:
+            raise ValueError(f"actions must have shape {expected}, got {actions.shape}")
         # Physics for every env, then one render per env and one batched encoder call.
         for env, action in zip(self.envs, actions, strict=True):
             env._advance(action)
@@ -346,17 +566,38 @@ class VectorPandaEnv:
             features = [(e, e) for e in embeddings]
         else:
             features = [env._features() for env in self.envs]
-        results = []
-        for env, (feature, achieved) in zip(self.envs, features, strict=True):
+        infos: dict[str, Any] = {}
+        observations, rewards, truncations = [], [], []
+        for i, (env, (feature, achieved)) in enumerate(zip(self.envs, features, strict=True)):
             obs, reward, truncated, info = env._outcome(feature, achieved)
             if truncated:
-                info["final_observation"] = obs
-                obs, _ = env.reset()
-            results.append((obs, reward, truncated, info))
-        observations = {k: np.stack([r[0][k] for r in results]) for k in results[0][0]}
-        rewards = np.array([r[1] for r in results], np.float32)
-        truncated = np.array([r[2] for r in results])
-        return observations, rewards, np.zeros_like(truncated), truncated, [r[3] for r in results]
+                infos = self._add_info(infos, {"final_obs": obs, "final_info": info}, i)
+                obs, info = env.reset()
+            infos = self._add_info(infos, info, i)
+            observations.append(obs)
+            rewards.append(reward)
+            truncations.append(truncated)
+        truncated = np.array(truncations, np.bool_)
+        return (
+            self._stack(observations),
+            np.array(rewards, np.float64),
+            np.zeros_like(truncated),
+            truncated,
+            infos,
+        )
+
+    def _stack(self, observations: list[dict[str, np.ndarray]]) -> dict[str, np.ndarray]:
+        return {k: np.stack([o[k] for o in observations]) for k in self.single_observation_space}
 
 
-gym.register(ENV_ID, entry_point="clfd.env:PandaPickPlaceEnv")
+def _make_vector(num_envs: int = 1, **kwargs: Any) -> VectorPandaEnv:
+    """``gym.make_vec``'s vector entry point (it passes ``num_envs`` first)."""
+    kwargs.pop("render_mode", None)
+    return make_vector_env(kwargs.pop("demos"), num_envs, **kwargs)
+
+
+gym.register(
+    ENV_ID,
+    entry_point="clfd.env:PandaPickPlaceEnv",
+    vector_entry_point="clfd.env:_make_vector",
+)

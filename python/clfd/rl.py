@@ -4,9 +4,13 @@
     clfd rl --goal box --data data/demos --stage pick       # the oracle: true box position
 
 Read top to bottom: the config, the environment, the agent (stable-baselines3's DDPG with its
-HerReplayBuffer, gamma 0.99), a callback that logs each episode's accumulated reward and task
-success, training, then evaluation of the final policy on ``eval_episodes`` episodes of the
-held-out *validation* demos (scenes the agent never trained on). A run directory holds::
+HerReplayBuffer, gamma 0.99), optionally the goal demos' own transitions in its replay buffer
+(``demo_episodes``, Nair et al. 2018; off by default, as in the paper), a callback that logs
+each episode's accumulated reward and task success, training, then evaluation of the final
+policy on ``eval_episodes`` episodes of the held-out *validation* demos (scenes the agent
+never trained on). Actions are end-effector displacements by default (``actions``; the paper
+uses joint velocities, ``--actions joint``); episodes are 1.5x the longest demonstrated stage
+unless ``max_steps`` is given. A run directory holds::
 
     config.json      the settings
     episodes.csv     episode, steps, accumulated reward, success (the paper's curve)
@@ -43,10 +47,15 @@ class RLConfig:
     goal: str = "embedding"  # embedding | box (oracle) | reach (easy: gripper to the box)
     camera: str = "front"
     reward: str = "dense"  # dense -||a - g|| | sparse
+    actions: str = "end_effector"  # end_effector (Fetch / panda-gym) | joint (the paper's)
+    yaw: bool = True  # end-effector actions turn the hand about the vertical too
     episodes: int = 3000
-    max_steps: int = 50  # steps per episode
+    max_steps: int = 0  # steps per episode; 0 = 1.5x the longest demonstrated stage
     seed: int = 0
     robot_urdf: str = "auto"  # the robot the demos were made with ("" = bundled low-poly)
+    demo_episodes: int = 0  # goal-demo episodes put in the replay buffer first (0: paper)
+    demo_cloning: float = 0.0  # weight of a cloning loss on them (Nair et al.; 0: off)
+    demo_noise: float = 0.3  # action noise of the demo episodes after the first pass (DART)
     learning_starts: int = 200  # random-action steps before learning
     train_every: int = 1  # env steps per gradient step
     batch_size: int = 256
@@ -60,6 +69,52 @@ class RLConfig:
     def run_dir(self) -> pathlib.Path:
         return pathlib.Path(self.out or f"runs/rl-{self.goal}-{self.stage}-s{self.seed}")
 
+    def validate(self) -> None:
+        """Raises ValueError for settings no run can have, before anything is written."""
+        if self.episodes < 1:
+            raise ValueError(f"episodes must be at least 1, got {self.episodes}")
+        if self.max_steps < 0:
+            raise ValueError(f"max_steps must be 0 (from the demos) or more, got {self.max_steps}")
+        if self.eval_episodes < 0 or self.demo_episodes < 0:
+            raise ValueError(
+                f"eval_episodes and demo_episodes cannot be negative, got {self.eval_episodes} "
+                f"and {self.demo_episodes}"
+            )
+        if self.demo_cloning < 0 or (self.demo_cloning and not self.demo_episodes):
+            raise ValueError(
+                f"demo_cloning (got {self.demo_cloning}) must be 0, or positive with "
+                "demo_episodes > 0 (it clones the demo transitions)"
+            )
+        if self.checkpoint_every < 1 or self.batch_size < 1 or self.train_every < 1:
+            raise ValueError("checkpoint_every, batch_size and train_every must be at least 1")
+
+
+# Settings a rerun may change without making it another run.
+RESUMABLE_CHANGES = {"progress", "checkpoint_every", "episodes"}
+
+
+def _check_resumable(run_dir: pathlib.Path, config: RLConfig) -> None:
+    """Refuses a run directory that holds a run with other settings, naming them."""
+    saved_path = run_dir / "config.json"
+    if not saved_path.exists():
+        return
+    saved = json.loads(saved_path.read_text())
+    mine = dataclasses.asdict(config)
+    changed = {
+        k: (saved.get(k), v)
+        for k, v in mine.items()
+        if k not in RESUMABLE_CHANGES and saved.get(k) != v
+    }
+    finished = run_dir / "result.json"
+    if finished.exists() and saved.get("episodes") != config.episodes:
+        changed["episodes"] = (saved.get("episodes"), config.episodes)
+    if changed:
+        detail = ", ".join(f"{k}: {a!r} -> {b!r}" for k, (a, b) in changed.items())
+        raise ValueError(
+            f"{run_dir} holds a run with other settings ({detail}); use another --out "
+            "or delete the directory"
+        )
+
 
 def make_env(config: RLConfig, goal_split: str = "test"):
     from clfd.env import PandaPickPlaceEnv
@@ -71,10 +126,102 @@ def make_env(config: RLConfig, goal_split: str = "test"):
         goal=config.goal,
         camera=config.camera,
         reward=config.reward,
-        max_steps=config.max_steps,
+        max_steps=config.max_steps or None,
+        actions=config.actions,
+        yaw=config.yaw,
         goal_split=goal_split,
         robot_urdf=config.robot_urdf or None,
     )
+
+
+def demo_cloning_ddpg():
+    """stable-baselines3's DDPG plus the behaviour-cloning loss of Nair et al. 2018
+    ("Overcoming Exploration in RL with Demonstrations") with their Q filter: after each of
+    DDPG's updates, one more actor step on ``demo_cloning * ||pi(s) - a_demo||^2`` over a batch
+    of demo transitions, counted only where the critic rates the demo's action above the
+    policy's. With ``demo_cloning = 0`` (or no demos) it is DDPG unchanged."""
+    import torch
+    from stable_baselines3 import DDPG
+
+    class DemoCloningDDPG(DDPG):
+        demo_cloning: float = 0.0
+        q_filter: bool = False
+        demo_obs: dict[str, torch.Tensor] | None = None
+        demo_actions: torch.Tensor | None = None
+
+        def set_demos(
+            self,
+            obs: dict[str, np.ndarray],
+            actions: np.ndarray,
+            weight: float,
+            q_filter: bool = False,
+        ) -> None:
+            self.demo_obs = {k: torch.as_tensor(v) for k, v in obs.items()}
+            self.demo_actions = torch.as_tensor(actions)
+            self.demo_cloning, self.q_filter = weight, q_filter
+
+        def _excluded_save_params(self) -> list[str]:
+            return [*super()._excluded_save_params(), "demo_obs", "demo_actions"]
+
+        def train(self, gradient_steps: int, batch_size: int = 100) -> None:
+            super().train(gradient_steps, batch_size)
+            if self.demo_actions is None or not self.demo_cloning:
+                return
+            for _ in range(gradient_steps):
+                pick = torch.randint(len(self.demo_actions), (batch_size,))
+                obs = {k: v[pick] for k, v in self.demo_obs.items()}
+                demo = self.demo_actions[pick]
+                action = self.actor(obs)
+                error = ((action - demo) ** 2).sum(dim=1)
+                if self.q_filter:
+                    with torch.no_grad():
+                        q_demo = self.critic.q1_forward(obs, demo)
+                        better = (q_demo > self.critic.q1_forward(obs, action)).squeeze(1)
+                    error = better.float() * error
+                loss = self.demo_cloning * error.mean()
+                self.actor.optimizer.zero_grad()
+                loss.backward()
+                self.actor.optimizer.step()
+                self.logger.record("train/demo_cloning_loss", loss.item())
+
+    return DemoCloningDDPG
+
+
+def add_demo_episodes(
+    model, env, episodes: int, noise: float = 0.0, seed: int = 0
+) -> tuple[dict[str, np.ndarray], np.ndarray]:
+    """Puts ``episodes`` goal-demo episodes (cycling over ``env``'s goal demos, replayed through
+    its own actions: :func:`clfd.env.demo_transitions`) in the model's replay buffer, each
+    ending as a time-out so that its last value is bootstrapped; returns their observations
+    and the expert's actions (stacked), for the cloning loss. After one clean pass over the
+    demos, the executed actions get ``noise`` (see :func:`clfd.env.demo_transitions`)."""
+    from clfd.env import demo_transitions
+
+    def batch(x: dict[str, np.ndarray]) -> dict[str, np.ndarray]:
+        return {k: v[None] for k, v in x.items()}
+
+    observations: list[dict[str, np.ndarray]] = []
+    actions: list[np.ndarray] = []
+    rng = np.random.default_rng(seed)
+    for k in range(episodes):
+        # The first pass over the goal demos is clean; later ones add noise (DART).
+        demo = env.goal_demos[k % len(env.goal_demos)]
+        noisy = noise if k >= len(env.goal_demos) else 0.0
+        transitions = demo_transitions(env, demo, noise=noisy, rng=rng)
+        for t, (obs, action, reward, next_obs, info, expert) in enumerate(transitions):
+            last = t == len(transitions) - 1
+            model.replay_buffer.add(
+                batch(obs),
+                batch(next_obs),
+                action[None],
+                np.float32([reward]),
+                np.array([last]),
+                [{**info, "TimeLimit.truncated": last}],
+            )
+            observations.append(obs)
+            actions.append(expert)
+    stacked = {k: np.stack([o[k] for o in observations]) for k in observations[0]}
+    return stacked, np.stack(actions)
 
 
 def _episode_logger(path: pathlib.Path, total: int, progress: bool):
@@ -199,23 +346,33 @@ def train_agent(config: RLConfig) -> dict[str, Any]:
 
 
 def _train_agent(config: RLConfig) -> dict[str, Any]:
-    from stable_baselines3 import DDPG, HerReplayBuffer
+    from stable_baselines3 import HerReplayBuffer
     from stable_baselines3.common.noise import NormalActionNoise
 
+    config.validate()
     run_dir = config.run_dir()
-    run_dir.mkdir(parents=True, exist_ok=True)
+    _check_resumable(run_dir, config)
     if (run_dir / "result.json").exists():
         return json.loads((run_dir / "result.json").read_text())
+    env = make_env(config)  # refuses bad data, encoder or camera before anything is written
+    run_dir.mkdir(parents=True, exist_ok=True)
     (run_dir / "config.json").write_text(json.dumps(dataclasses.asdict(config), indent=2))
     started = time.perf_counter()
+    action_dim = env.action_space.shape[0]
 
-    env = make_env(config)
     checkpoint = run_dir / "checkpoint.zip"
     log = _episode_logger(run_dir / "episodes.csv", config.episodes, config.progress)
     log.save_every, log.checkpoint = config.checkpoint_every, checkpoint
+    DDPG = demo_cloning_ddpg()
     if checkpoint.exists() and (run_dir / "replay.pkl").exists():
         model = DDPG.load(checkpoint, env=env, device="cpu")
         model.load_replay_buffer(run_dir / "replay.pkl")
+        if config.demo_cloning:  # the demos are in the replay buffer; the cloning set is not
+            from clfd.env import demo_transitions
+
+            rows = [t for d in env.goal_demos for t in demo_transitions(env, d)]
+            obs = {k: np.stack([r[0][k] for r in rows]) for k in rows[0][0]}
+            model.set_demos(obs, np.stack([r[5] for r in rows]), config.demo_cloning)
     else:
         log.rows = []
         model = DDPG(
@@ -226,21 +383,35 @@ def _train_agent(config: RLConfig) -> dict[str, Any]:
                 "n_sampled_goal": config.her_goals,
                 "goal_selection_strategy": "future",
             },
+            # The whole run fits (SB3's default of 1e6 transitions costs seconds to allocate).
+            buffer_size=min(10**6, (config.episodes + config.demo_episodes) * env.max_steps + 1),
             gamma=0.99,
             learning_rate=config.learning_rate,
             batch_size=config.batch_size,
-            learning_starts=config.learning_starts,
+            # HER samples whole episodes: without demos in the buffer, wait for the first.
+            learning_starts=(
+                config.learning_starts
+                if config.demo_episodes
+                else max(config.learning_starts, env.max_steps + 1)
+            ),
             train_freq=(config.train_every, "step"),
-            action_noise=NormalActionNoise(np.zeros(8), config.action_noise * np.ones(8)),
+            action_noise=NormalActionNoise(
+                np.zeros(action_dim), config.action_noise * np.ones(action_dim)
+            ),
             policy_kwargs={"net_arch": [256, 256]},
             seed=config.seed,
             device="cpu",
             verbose=0,
         )
+        if config.demo_episodes:
+            obs, actions = add_demo_episodes(
+                model, env, config.demo_episodes, config.demo_noise, config.seed
+            )
+            model.set_demos(obs, actions, config.demo_cloning)
     remaining = config.episodes - len(log.rows)
     if remaining > 0:
         model.learn(
-            total_timesteps=remaining * config.max_steps + 1,
+            total_timesteps=remaining * env.max_steps + 1,
             callback=log,
             reset_num_timesteps=not checkpoint.exists(),
         )
@@ -255,7 +426,12 @@ def _train_agent(config: RLConfig) -> dict[str, Any]:
         "stage": config.stage,
         "goal": config.goal,
         "encoder": config.encoder,
+        "actions": config.actions,
+        "demo_episodes": config.demo_episodes,
+        "demo_cloning": config.demo_cloning,
         "episodes": len(log.rows),
+        "max_steps": env.max_steps,
+        "env_steps": sum(r["steps"] for r in log.rows),
         "train_success_last_100": float(np.mean([r["success"] for r in log.rows[-100:]])),
         "eval_success_rate": evaluation["success_rate"],
         "eval_mean_reward": evaluation["mean_reward"],
@@ -287,6 +463,11 @@ def main(argv: list[str] | None = None) -> int:
     config = RLConfig(**{f.name: getattr(args, f.name) for f in dataclasses.fields(RLConfig)})
     if not config.data:
         parser.error("--data DIR is required (the demos the goals come from)")
+    try:
+        config.validate()
+        _check_resumable(config.run_dir(), config)
+    except ValueError as e:
+        parser.error(str(e))
     result = train_agent(config)
     print(
         f"{config.run_dir()}: {result['episodes']} episodes, success over the last 100: "

@@ -36,6 +36,7 @@ fn state_dict<'py>(py: Python<'py>, s: &clfd_sim::State) -> PyResult<Bound<'py, 
     d.set_item("grasped", s.grasped)?;
     d.set_item("picked", s.picked)?;
     d.set_item("tcp_position", PyArray1::from_slice(py, &s.tcp_position))?;
+    d.set_item("tcp_rotation", PyArray1::from_slice(py, &s.tcp_rotation))?;
     d.set_item("box_position", PyArray1::from_slice(py, &s.box_position))?;
     d.set_item("box_rotation", PyArray1::from_slice(py, &s.box_rotation))?;
     d.set_item("goal_position", PyArray1::from_slice(py, &s.goal_position))?;
@@ -102,6 +103,38 @@ impl Sim {
         let world = &mut self.world;
         let state = py.detach(|| world.step(&action)).map_err(Error::from)?;
         state_dict(py, &state)
+    }
+
+    /// The joint-velocity action (8 values, as `step` takes) of an end-effector command of 5
+    /// values: the grasp point's displacement in metres (x, y, z, world frame) for one control
+    /// period, a turn of the downward-pointing hand about the vertical (radians) and the
+    /// gripper in [-1, 1]; turned into joint velocities by the world's inverse kinematics.
+    ///
+    /// Raises InvalidInputError for a wrong length or a NaN/inf value.
+    fn end_effector_action<'py>(
+        &self,
+        py: Python<'py>,
+        command: PyReadonlyArray1<'py, f32>,
+    ) -> PyResult<Bound<'py, PyArray1<f32>>> {
+        let values = command.as_slice().map_err(|_| {
+            invalid_input("command: expected a contiguous float32 array of 5 values")
+        })?;
+        let &[dx, dy, dz, yaw, gripper] = values else {
+            return Err(invalid_input(format!(
+                "command: expected 5 values (x, y, z displacement, yaw, gripper), got {}",
+                values.len()
+            )));
+        };
+        if let Some(bad) = values.iter().find(|v| !v.is_finite()) {
+            return Err(invalid_input(format!(
+                "command has NaN or inf values: {bad} in {values:?}"
+            )));
+        }
+        let world = &self.world;
+        let action = py.detach(|| world.end_effector_action([dx, dy, dz], yaw, gripper));
+        let mut out = action.joint_velocities.to_vec();
+        out.push(action.gripper);
+        Ok(PyArray1::from_vec(py, out))
     }
 
     /// The current state.

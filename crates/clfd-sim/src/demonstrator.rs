@@ -9,7 +9,7 @@
 use rapier3d::prelude::*;
 
 use crate::world::{Action, State, World};
-use crate::{SimError, ARM_JOINTS};
+use crate::SimError;
 
 /// Heights above the table (metres) of the demonstrator's waypoints.
 const HOVER_HEIGHT: f32 = 0.12;
@@ -24,9 +24,6 @@ const SLOW_SPEED: f32 = 0.08;
 const REACHED: f32 = 0.004;
 /// Control steps spent closing and opening the gripper.
 const GRIP_STEPS: u32 = 12;
-/// Fraction of the IK correction commanded per control step: a full correction overshoots
-/// on arms whose motors lag (the real Panda's inertias), and the carry then circles its goal.
-const IK_GAIN: f32 = 0.8;
 /// Give up after this many control steps.
 pub const MAX_DEMO_STEPS: u64 = 400;
 
@@ -164,18 +161,8 @@ impl Demonstrator {
         };
         let step = to_go.clamp_length_max(speed * dt);
         let target_tcp = Pose::from_parts(tcp + step, self.grasp_rotation);
-        let tcp_offset = world.config().robot.tcp_offset;
-        let target_hand = target_tcp * Pose::from_translation(Vector::new(0.0, 0.0, -tcp_offset));
-        let displacement = world.inverse_kinematics(&target_hand, 20);
-        let (_, _, limits) = world.joint_limits();
-        let mut velocities = [0.0; ARM_JOINTS];
-        let mut scale: f32 = 1.0;
-        for j in 0..ARM_JOINTS {
-            velocities[j] = IK_GAIN * displacement[j] / dt;
-            scale = scale.max(velocities[j].abs() / limits[j]);
-        }
         Action {
-            joint_velocities: velocities.map(|v| v / scale),
+            joint_velocities: world.joint_velocities_towards(&target_tcp),
             gripper: self.gripper(),
         }
     }

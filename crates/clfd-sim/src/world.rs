@@ -58,6 +58,14 @@ impl Action {
 /// and the environment's pick success.
 pub const LIFT_CLEARANCE: f32 = 0.02;
 
+/// Fraction of the inverse-kinematics correction commanded per control step: a full
+/// correction overshoots on arms whose motors lag (the real Panda's inertias), and a hand
+/// steered to a fixed point then circles it.
+pub(crate) const IK_GAIN: f32 = 0.8;
+
+/// Damped-least-squares iterations per inverse-kinematics solve.
+const IK_ITERATIONS: usize = 20;
+
 /// The task stage: picking until the box is picked ([`State::picked`]), placing after.
 #[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize, Deserialize)]
 pub enum Stage {
@@ -640,6 +648,46 @@ impl World {
             }
         }
         out
+    }
+
+    /// Joint velocities (rad/s) that move the grasp point towards `target_tcp` (position and
+    /// orientation) in one control period: the world's inverse kinematics from the current
+    /// joint angles, [`IK_GAIN`] of the correction, all joints scaled together so that none
+    /// exceeds its URDF velocity limit (the direction of motion is kept).
+    pub fn joint_velocities_towards(&self, target_tcp: &Pose) -> [f32; ARM_JOINTS] {
+        let dt = 1.0 / self.config.physics.control_hz;
+        let tcp_offset = self.config.robot.tcp_offset;
+        let target_hand = *target_tcp * Pose::from_translation(Vector::new(0.0, 0.0, -tcp_offset));
+        let displacement = self.inverse_kinematics(&target_hand, IK_ITERATIONS);
+        let limits = self.robot.velocity_limits;
+        let mut velocities = [0.0; ARM_JOINTS];
+        let mut scale: f32 = 1.0;
+        for j in 0..ARM_JOINTS {
+            velocities[j] = IK_GAIN * displacement[j] / dt;
+            scale = scale.max(velocities[j].abs() / limits[j]);
+        }
+        velocities.map(|v| v / scale)
+    }
+
+    /// The joint-velocity action of an end-effector command (the convention of
+    /// Gymnasium-Robotics' Fetch tasks and panda-gym): move the grasp point by `displacement`
+    /// (metres, world frame) in one control period with the hand pointing straight down,
+    /// turned by `yaw` (radians) about the world's vertical from its current heading, and
+    /// command the gripper with `gripper` (as [`Action::gripper`]). Turned into joint motion
+    /// by [`World::joint_velocities_towards`]; a target out of reach moves as far as the
+    /// joints allow.
+    pub fn end_effector_action(&self, displacement: [f32; 3], yaw: f32, gripper: f32) -> Action {
+        let tcp = self.tcp_pose();
+        // The hand points down as Rz(heading) * Rx(pi), so its x axis is the heading.
+        let x = tcp.rotation * Vector::X;
+        let heading = x.y.atan2(x.x);
+        let rotation = Rotation::from_rotation_z(heading + yaw)
+            * Rotation::from_rotation_x(std::f32::consts::PI);
+        let target = Pose::from_parts(tcp.translation + Vector::from_array(displacement), rotation);
+        Action {
+            joint_velocities: self.joint_velocities_towards(&target),
+            gripper,
+        }
     }
 
     /// The arm's joint limits (lower, upper) and velocity limits, from the URDF.
