@@ -108,9 +108,9 @@ fn fs_main(in: VsOut) -> FsOut {
 type Triangles = Vec<([f32; 3], [f32; 3])>;
 
 /// At [`Lod::Low`] a mesh keeps about this fraction of its triangles...
-const LOW_MESH_RATIO: f32 = 0.3;
+const LOW_MESH_RATIO: f32 = 0.15;
 /// ...unless that would move its surface by more than this fraction of its extent.
-const LOW_MESH_ERROR: f32 = 0.01;
+const LOW_MESH_ERROR: f32 = 0.02;
 
 /// `tris` with fewer triangles (meshoptimizer's quadric simplifier on the welded mesh, flat
 /// normals recomputed), for the low level of detail: a collision mesh's triangles cost
@@ -1186,7 +1186,7 @@ mod tests {
     }
 
     #[test]
-    fn low_detail_meshes_keep_a_third_of_their_triangles_and_their_shape() {
+    fn low_detail_meshes_keep_a_fraction_of_their_triangles_and_their_shape() {
         let fine = fine_sphere();
         let coarse = simplified(fine.clone());
         let (before, after) = (fine.len() / 3, coarse.len() / 3);
