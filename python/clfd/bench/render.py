@@ -12,7 +12,9 @@ temporary folder, for each robot (``bundled``: the low-poly Panda in the Rust cr
 example-robot-data's Panda, the Python default, drawn at the low level of detail from its
 simplified collision meshes). MuJoCo (if installed): one process per core, each stepping and
 rendering the same scene and appending every observation's raw RGB to a file; their rates are
-summed. MuJoCo is measured twice, between and after ours, and the mean is compared.
+summed. MuJoCo is measured twice, between and after ours, and the mean is compared. CPU ms
+per observation (all threads of every process, from getrusage / process_time) is printed
+beside each rate: on a machine shared with other work it is the steadier comparison.
 
 ``--part single``: one process each, render and physics only (no store): ours rendering
 pipelined with physics, MuJoCo and PyBullet (if installed).
@@ -31,6 +33,7 @@ import multiprocessing
 import os
 import pathlib
 import re
+import resource
 import tempfile
 import time
 
@@ -128,9 +131,18 @@ def _mujoco_panda_spec():
     return mujoco.MjSpec.from_string(text), what
 
 
-def mujoco_rate(cameras, res: int, seconds: float, write_to: str | None = None) -> float:
-    """MuJoCo five-view observations/s in this process; with ``write_to``, every
-    observation's raw RGB images are appended to that file (the store write)."""
+def mujoco_rate(cameras, res: int, seconds: float) -> float:
+    """MuJoCo five-view observations/s in this process, render and physics only."""
+    steps, elapsed, _ = mujoco_run(cameras, res, seconds)
+    return steps / elapsed
+
+
+def mujoco_run(
+    cameras, res: int, seconds: float, write_to: str | None = None
+) -> tuple[int, float, float]:
+    """Runs MuJoCo for about ``seconds``: (observations, wall seconds, CPU seconds of this
+    process, its GL threads included). With ``write_to``, every observation's raw RGB images
+    are appended to that file (the store write)."""
     import mujoco
 
     spec, _ = _mujoco_panda_spec()
@@ -164,7 +176,7 @@ def mujoco_rate(cameras, res: int, seconds: float, write_to: str | None = None) 
     data = mujoco.MjData(model)
     renderer = mujoco.Renderer(model, res, res)
     out = open(write_to, "wb") if write_to else None  # noqa: SIM115 (closed below)
-    start, steps = time.perf_counter(), 0
+    start, cpu, steps = time.perf_counter(), time.process_time(), 0
     while time.perf_counter() - start < seconds:
         data.qvel[:7] = 0.5 * np.sin(steps * 0.05 + np.arange(7))
         for _ in range(12):
@@ -175,38 +187,51 @@ def mujoco_rate(cameras, res: int, seconds: float, write_to: str | None = None) 
             if out is not None:
                 out.write(image.tobytes())
         steps += 1
-    elapsed = time.perf_counter() - start
+    elapsed, cpu = time.perf_counter() - start, time.process_time() - cpu
     if out is not None:
         out.close()
     renderer.close()
-    return steps / elapsed
+    return steps, elapsed, cpu
 
 
-def _mujoco_worker(args: tuple) -> float:
+def _mujoco_worker(args: tuple) -> tuple[int, float, float]:
     cameras, res, seconds, write_to = args
-    return mujoco_rate(cameras, res, seconds, write_to)
+    return mujoco_run(cameras, res, seconds, write_to)
 
 
-def mujoco_machine_rate(cameras, res: int, seconds: float, processes: int, folder: str) -> float:
+def mujoco_machine_rate(
+    cameras, res: int, seconds: float, processes: int, folder: str
+) -> tuple[float, float]:
     """MuJoCo on the whole machine: ``processes`` processes, each writing its observations,
-    started together; the sum of their rates."""
+    started together. Returns (the sum of their observations/s, CPU ms per observation)."""
     jobs = [
         (cameras, res, seconds, os.path.join(folder, f"mujoco-{i}.rgb")) for i in range(processes)
     ]
     with multiprocessing.get_context("spawn").Pool(processes) as pool:
-        return float(sum(pool.map(_mujoco_worker, jobs)))
+        runs = pool.map(_mujoco_worker, jobs)
+    steps = sum(r[0] for r in runs)
+    return sum(r[0] / r[1] for r in runs), 1e3 * sum(r[2] for r in runs) / steps
 
 
-def clfd_machine_rate(robot: str | None, res: int, demos: int, jobs: int, folder: str) -> float:
+def _cpu_seconds() -> float:
+    usage = resource.getrusage(resource.RUSAGE_SELF)
+    return usage.ru_utime + usage.ru_stime
+
+
+def clfd_machine_rate(
+    robot: str | None, res: int, demos: int, jobs: int, folder: str
+) -> tuple[float, float]:
     """Our generator on the whole machine: ``jobs`` workers writing a data set of ``demos``
-    five-view demos; observations (control steps) per second, start-up included."""
+    five-view demos. Returns (observations (control steps) per second, start-up included,
+    CPU ms per observation)."""
     out = tempfile.mkdtemp(dir=folder)
-    start = time.perf_counter()
+    start, cpu = time.perf_counter(), _cpu_seconds()
     report = _native.generate_demos(
         out, demos=demos, resolution=res, jobs=jobs, robot_urdf=robot, progress=False
     )
-    elapsed = time.perf_counter() - start
-    return report["frames"] / 5 / elapsed
+    elapsed, cpu = time.perf_counter() - start, _cpu_seconds() - cpu
+    steps = report["frames"] / 5
+    return steps / elapsed, 1e3 * cpu / steps
 
 
 def single(res_list: list[int], seconds: float) -> None:
@@ -256,14 +281,16 @@ def machine(res_list: list[int], seconds: float, demos: int, robots: list[str]) 
                 ours[robot] = clfd_machine_rate(urdfs[robot], res, demos, cores, folder)
                 if mujoco_robot:
                     theirs.append(mujoco_machine_rate(cameras, res, seconds, cores, folder))
-            mj = float(np.mean(theirs)) if theirs else None
-            for robot, rate in ours.items():
-                line = f"{res}x{res} {robot:>8} Panda: clfd {rate:.0f} obs/s"
-                if mj:
+            for robot, (rate, cpu) in ours.items():
+                line = f"{res}x{res} {robot:>8} Panda: clfd {rate:.0f} obs/s ({cpu:.2f} CPU ms/obs)"
+                if theirs:
+                    mj = float(np.mean([t[0] for t in theirs]))
+                    mj_cpu = float(np.mean([t[1] for t in theirs]))
+                    runs = ", ".join(f"{t[0]:.0f}" for t in theirs)
                     line += (
-                        f", MuJoCo {mj:.0f} obs/s (runs: {', '.join(f'{t:.0f}' for t in theirs)})"
+                        f", MuJoCo {mj:.0f} obs/s ({mj_cpu:.2f} CPU ms/obs; runs: {runs}), "
+                        f"clfd/MuJoCo {rate / mj:.2f}x by rate, {mj_cpu / cpu:.2f}x by CPU time"
                     )
-                    line += f", clfd/MuJoCo {rate / mj:.2f}x"
                 print(line)
     print(f"load average at the end: {os.getloadavg()[0]:.2f}")
 
