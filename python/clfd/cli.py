@@ -41,8 +41,8 @@ def gen_demos(args: argparse.Namespace) -> int:
 
     if args.check:
         problems = data.verify(args.out)
-        for path, problem in problems:
-            print(f"BAD {path}: {problem}")
+        for _, problem in problems:
+            print(f"BAD {problem}")  # every problem names its file
         print(f"{args.out}: {len(problems)} problem(s)")
         return 1 if problems else 0
     cameras = None if args.cameras == "all" else args.cameras.split(",")

@@ -142,11 +142,15 @@ pub fn demo_file_name(index: usize) -> String {
     format!("demo_{index:05}.mcap")
 }
 
+/// The index in a demo file's name; only names [`demo_file_name`] writes count (a stray
+/// `demo_2.mcap` beside `demo_00002.mcap` was listed twice).
 fn parse_index(name: &str) -> Option<usize> {
-    name.strip_prefix("demo_")?
+    let index = name
+        .strip_prefix("demo_")?
         .strip_suffix(".mcap")?
         .parse()
-        .ok()
+        .ok()?;
+    (demo_file_name(index) == name).then_some(index)
 }
 
 impl Dataset {
@@ -228,6 +232,7 @@ impl Dataset {
             .par_iter()
             .map(|&index| {
                 let file = DemoFile::open(&Self::demo_path(dir, index))?;
+                Self::check_against(&manifest, index, &file)?;
                 let split =
                     Split::parse(&file.metadata().split).unwrap_or(manifest.split_of(index));
                 Ok(DemoInfo { index, split, file })
@@ -284,31 +289,127 @@ impl Dataset {
     }
 
     /// Checks every file of `dir` (manifest, every demo, every message, every CRC) and returns
-    /// each problem found, by file; an empty list means the data set is sound.
+    /// each problem found, by file (each error's message names its file too); an empty list
+    /// means the data set is sound.
+    ///
+    /// Besides each file's own soundness (CRCs, every message decoded) it checks that each
+    /// demo's metadata matches the manifest (cameras, image size and encoding, its index), that
+    /// every `.mcap` file has a demo's name, that no `.partial` file is left by a killed writer,
+    /// and that the manifest's planned demos are all there.
     pub fn verify(dir: &Path) -> Vec<(PathBuf, DataError)> {
         let mut problems = Vec::new();
-        if let Err(e) = Self::read_manifest(dir) {
-            problems.push((dir.join(MANIFEST), e));
-        }
+        let manifest = match Self::read_manifest(dir) {
+            Ok(m) => Some(m),
+            Err(e) => {
+                problems.push((dir.join(MANIFEST), e));
+                None
+            }
+        };
         let entries: Vec<PathBuf> = match std::fs::read_dir(dir) {
             Ok(entries) => entries.filter_map(|e| e.ok().map(|e| e.path())).collect(),
             Err(e) => return vec![(dir.into(), DataError::io(dir, e))],
         };
-        let mut demo_paths: Vec<PathBuf> = entries
-            .into_iter()
-            .filter(|p| p.extension().is_some_and(|e| e == "mcap"))
-            .collect();
+        let name = |p: &Path| {
+            p.file_name()
+                .map_or(String::new(), |n| n.to_string_lossy().into())
+        };
+        let problem = |p: &Path, reason: String| (p.to_path_buf(), DataError::corrupt(p, reason));
+        let mut demo_paths = Vec::new();
+        for path in entries {
+            let file = name(&path);
+            if file.ends_with(".partial") {
+                problems.push(problem(
+                    &path,
+                    "left by an interrupted write (rerun the generation to resume, or delete \
+                     it if no generation is running)"
+                        .into(),
+                ));
+            } else if file.ends_with(".mcap") {
+                match parse_index(&file) {
+                    Some(index) => demo_paths.push((index, path)),
+                    None => problems.push(problem(
+                        &path,
+                        "not a demo file name (demo_NNNNN.mcap): it is not read".into(),
+                    )),
+                }
+            }
+        }
         demo_paths.sort();
         let mut checked: Vec<(PathBuf, DataError)> = demo_paths
             .par_iter()
-            .filter_map(|path| {
-                DemoFile::open(path)
-                    .and_then(|f| f.verify())
-                    .err()
-                    .map(|e| (path.clone(), e))
+            .filter_map(|(index, path)| {
+                let checked = DemoFile::open(path).and_then(|f| {
+                    f.verify()?;
+                    match &manifest {
+                        Some(m) => Self::check_against(m, *index, &f),
+                        None => Ok(()),
+                    }
+                });
+                checked.err().map(|e| (path.clone(), e))
             })
             .collect();
         problems.append(&mut checked);
+        if let Some(m) = &manifest {
+            let missing = (0..m.demos)
+                .filter(|i| !demo_paths.iter().any(|(j, _)| j == i))
+                .collect::<Vec<_>>();
+            if !missing.is_empty() {
+                problems.push(problem(
+                    &dir.join(MANIFEST),
+                    format!(
+                        "plans {} demos but {} are missing (first: {:?}); rerun the generation \
+                         to complete it",
+                        m.demos,
+                        missing.len(),
+                        &missing[..missing.len().min(5)]
+                    ),
+                ));
+            }
+        }
         problems
+    }
+
+    /// Whether demo file `f`, found as demo `index`, is what `manifest` describes.
+    fn check_against(manifest: &Manifest, index: usize, f: &DemoFile) -> Result<(), DataError> {
+        let m = f.metadata();
+        let mut differences = Vec::new();
+        if m.index != index {
+            differences.push(format!("index {} (its name says {index})", m.index));
+        }
+        if m.cameras != manifest.cameras {
+            differences.push(format!(
+                "cameras {:?} (manifest: {:?})",
+                m.cameras, manifest.cameras
+            ));
+        }
+        if (m.width, m.height) != (manifest.width, manifest.height) {
+            differences.push(format!(
+                "{}x{} images (manifest: {}x{})",
+                m.width, m.height, manifest.width, manifest.height
+            ));
+        }
+        if m.image_encoding != manifest.image_encoding {
+            differences.push(format!(
+                "{:?} images (manifest: {:?})",
+                m.image_encoding, manifest.image_encoding
+            ));
+        }
+        if index >= manifest.demos {
+            differences.push(format!(
+                "index {index} beyond the {} planned",
+                manifest.demos
+            ));
+        }
+        if differences.is_empty() {
+            Ok(())
+        } else {
+            Err(DataError::corrupt(
+                f.path(),
+                format!(
+                    "does not belong to this data set: {}",
+                    differences.join(", ")
+                ),
+            ))
+        }
     }
 }

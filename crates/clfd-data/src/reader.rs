@@ -565,6 +565,7 @@ impl DemoFile {
     /// Reads and decodes every message of the file, checking every chunk's CRC: the check
     /// behind `clfd-gen-demos --check`.
     pub fn verify(&self) -> Result<(), DataError> {
+        self.check_crcs()?;
         for chunk in 0..self.summary.chunk_indexes.len() {
             self.chunk(chunk)?;
         }
@@ -575,6 +576,48 @@ impl DemoFile {
         }
         if self.metadata.has_robot_state {
             self.states()?;
+        }
+        Ok(())
+    }
+}
+
+impl DemoFile {
+    /// The file's own CRCs: the data section's (in its DataEnd record: chunks and the message
+    /// indexes between them, which the reader trusts for random access) and the summary's (in
+    /// the footer). A flipped bit in a message index made steps read other steps' images
+    /// while every chunk still decoded, so decoding alone is not a check.
+    fn check_crcs(&self) -> Result<(), DataError> {
+        const FOOTER: usize = 1 + 8 + 8 + 8 + 4; // opcode, length, two offsets, summary CRC
+        const DATA_END: usize = 1 + 8 + 4; // opcode, length, data section CRC
+        let bytes = &self.mmap[..];
+        let corrupt = |what: &str| DataError::corrupt(&self.path, what.to_owned());
+        let footer = bytes
+            .len()
+            .checked_sub(8 + FOOTER)
+            .filter(|&f| bytes[f] == op::FOOTER)
+            .ok_or_else(|| corrupt("no footer record"))?;
+        let field = |at: usize, n: usize| -> u64 {
+            let mut v = [0u8; 8];
+            v[..n].copy_from_slice(&bytes[at..at + n]);
+            u64::from_le_bytes(v)
+        };
+        let summary_start = field(footer + 9, 8) as usize;
+        let summary_crc = field(footer + 25, 4) as u32;
+        if summary_start == 0 || summary_start > footer || summary_start < 8 + DATA_END {
+            return Err(corrupt("footer points outside the file"));
+        }
+        if summary_crc != 0 && crc32fast::hash(&bytes[summary_start..footer + 25]) != summary_crc {
+            return Err(corrupt("summary section CRC mismatch"));
+        }
+        let data_end = summary_start - DATA_END;
+        if bytes[data_end] != op::DATA_END {
+            return Err(corrupt("no data-end record before the summary"));
+        }
+        let data_crc = field(data_end + 9, 4) as u32;
+        if data_crc != 0 && crc32fast::hash(&bytes[..data_end]) != data_crc {
+            return Err(corrupt(
+                "data section CRC mismatch (a chunk or a message index is damaged)",
+            ));
         }
         Ok(())
     }

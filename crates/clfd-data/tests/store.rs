@@ -350,7 +350,10 @@ fn issue_19_sizes_from_a_manifest_are_bounded_not_a_panic_or_a_2tb_allocation() 
         let text = std::fs::read_to_string(&path).unwrap();
         let text = text
             .replace(&format!("\"width\": {W}"), &format!("\"width\": {width}"))
-            .replace(&format!("\"height\": {H}"), &format!("\"height\": {height}"));
+            .replace(
+                &format!("\"height\": {H}"),
+                &format!("\"height\": {height}"),
+            );
         std::fs::write(&path, text).unwrap();
         let message = Dataset::open(&dir).err().expect("refused").to_string();
         assert!(
@@ -395,4 +398,100 @@ fn issue_19_a_demo_truncated_while_open_is_an_error_not_sigbus() {
     file.set_len(length / 3).unwrap();
     let message = demo.read_image(39, "front").unwrap_err().to_string();
     assert!(message.contains("truncated"), "{message}");
+}
+
+fn three_demo_set(name: &str) -> PathBuf {
+    let dir = temp_dir(name);
+    let manifest = Manifest::new(
+        cameras(),
+        W,
+        H,
+        ImageEncoding::Raw,
+        20.0,
+        3,
+        [1, 1, 1],
+        100,
+        "test",
+    );
+    Dataset::create(&dir, &manifest).unwrap();
+    for i in 0..3 {
+        write_demo(&dir, i, 12, ImageEncoding::Raw);
+    }
+    assert!(Dataset::verify(&dir).is_empty());
+    dir
+}
+
+fn problems(dir: &std::path::Path) -> String {
+    Dataset::verify(dir)
+        .iter()
+        .map(|(p, e)| format!("{}: {e}\n", p.display()))
+        .collect()
+}
+
+#[test]
+fn issue_19_verify_missed_a_flipped_bit_in_a_message_index() {
+    let dir = three_demo_set("index-bit");
+    let path = Dataset::demo_path(&dir, 1);
+    let mut bytes = std::fs::read(&path).unwrap();
+    // A message index record: opcode, length, channel id, records length, then (log time,
+    // offset) pairs. Flip a bit of the first log time.
+    let summary = mcap::Summary::read(&bytes).unwrap().unwrap();
+    let index = &summary.chunk_indexes[0];
+    let at = *index.message_index_offsets.values().next().unwrap() as usize;
+    bytes[at + 1 + 8 + 2 + 4 + 1] ^= 0x01;
+    std::fs::write(&path, bytes).unwrap();
+    let report = problems(&dir);
+    assert!(report.contains("data section CRC mismatch"), "{report}");
+}
+
+#[test]
+fn issue_19_verify_reports_foreign_demos_stray_names_leftovers_and_missing_demos() {
+    let dir = three_demo_set("foreign");
+    // A demo of another data set (another resolution) copied in place of demo 2.
+    let other = temp_dir("foreign-other");
+    let path = other.join("demo_00002.mcap");
+    let mut writer =
+        DemoWriter::create(&path, &cameras(), W * 2, H, ImageEncoding::Raw, false).unwrap();
+    let image = vec![0u8; (W * 2 * H * 3) as usize];
+    writer
+        .write_step(&StepRecord {
+            step: 0,
+            time_ns: 0,
+            images: &[&image, &image],
+            robot: None,
+        })
+        .unwrap();
+    writer
+        .finish(&DemoMetadata {
+            format_version: clfd_data::FORMAT_VERSION,
+            index: 2,
+            seed: 0,
+            split: "test".into(),
+            success: true,
+            cameras: cameras(),
+            width: W * 2,
+            height: H,
+            image_encoding: ImageEncoding::Raw,
+            steps: 1,
+            stage_boundary: None,
+            control_hz: 20.0,
+            has_robot_state: false,
+            software: "test".into(),
+        })
+        .unwrap();
+    std::fs::copy(&path, Dataset::demo_path(&dir, 2)).unwrap();
+    std::fs::copy(Dataset::demo_path(&dir, 1), dir.join("demo_1.mcap")).unwrap();
+    std::fs::write(dir.join("demo_00003.mcap.partial"), b"half").unwrap();
+    std::fs::remove_file(Dataset::demo_path(&dir, 0)).unwrap();
+    let report = problems(&dir);
+    for expected in [
+        "demo_00002.mcap: not a readable MCAP demo: does not belong to this data set: 32x12",
+        "demo_1.mcap: not a readable MCAP demo: not a demo file name",
+        "demo_00003.mcap.partial: not a readable MCAP demo: left by an interrupted write",
+        "plans 3 demos but 1 are missing (first: [0])",
+    ] {
+        assert!(report.contains(expected), "{expected}\n---\n{report}");
+    }
+    let opened = Dataset::open(&dir).err().expect("refused").to_string();
+    assert!(opened.contains("demo_00002.mcap"), "{opened}");
 }

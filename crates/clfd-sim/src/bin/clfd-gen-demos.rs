@@ -88,8 +88,8 @@ fn run() -> Result<ExitCode, String> {
     }
     if let Some(dir) = check {
         let problems = Dataset::verify(&dir);
-        for (path, problem) in &problems {
-            println!("BAD {}: {problem}", path.display());
+        for (_, problem) in &problems {
+            println!("BAD {problem}"); // every problem names its file
         }
         let demos = Dataset::completed(&dir).map(|d| d.len()).unwrap_or(0);
         println!(
