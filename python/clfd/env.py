@@ -461,8 +461,10 @@ def demo_transitions(
     end-effector actions move the grasp point (the hand turned to the box), joint actions the
     joints; the gripper gets the demo's command. The demo advances one row per
     step once the grasp point is within ``tolerance`` metres of the row's (the arm lags the
-    demonstrator's commands, so a strict clock would close the gripper early); the episode
-    ends ``hold`` steps after the stage succeeds, or at ``env.max_steps``.
+    demonstrator's commands, so a strict clock would close the gripper early). Once the stage
+    succeeds the demo goes on for ``hold`` more rows (pick: lifting a little higher), then its
+    target stays put until ``env.max_steps``: success is judged at the episode's end, so the
+    demos show keeping it.
     """
     states = env.store.states(demo)
     start, _ = goal_frames(env.store, demo, env.stage)
@@ -470,7 +472,7 @@ def demo_transitions(
     dt = 1.0 / env.sim.control_hz()
     obs, info = env.reset(options={"demo": demo})
     out = []
-    row, held = start + 1, 0
+    row, held = start + 1, 0  # held: steps since the stage first succeeded
     for _ in range(env.max_steps):
         s = env._state
         action = np.empty(env.action_dim, np.float32)
@@ -496,10 +498,10 @@ def demo_transitions(
         out.append((obs, action, float(reward), next_obs, info, expert))
         obs = next_obs
         distance = np.linalg.norm(env._state["tcp_position"] - states["tcp_position"][row])
-        if distance < tolerance:
+        held += bool(held or info["is_success"])
+        if distance < tolerance and held <= hold:
             row = min(row + 1, last)
-        held = held + 1 if info["is_success"] else 0
-        if held > hold or truncated:
+        if truncated:
             break
     return out
 

@@ -59,6 +59,7 @@ class RLConfig:
     learning_starts: int = 200  # random-action steps before learning
     train_every: int = 1  # env steps per gradient step
     batch_size: int = 256
+    hidden: int = 256  # units of each of the two hidden layers of actor and critic
     learning_rate: float = 1e-3
     action_noise: float = 0.2
     her_goals: int = 4  # relabelled goals per transition ("future" strategy)
@@ -85,8 +86,10 @@ class RLConfig:
                 f"demo_cloning (got {self.demo_cloning}) must be 0, or positive with "
                 "demo_episodes > 0 (it clones the demo transitions)"
             )
-        if self.checkpoint_every < 1 or self.batch_size < 1 or self.train_every < 1:
-            raise ValueError("checkpoint_every, batch_size and train_every must be at least 1")
+        if min(self.checkpoint_every, self.batch_size, self.train_every, self.hidden) < 1:
+            raise ValueError(
+                "checkpoint_every, batch_size, train_every and hidden must be at least 1"
+            )
 
 
 # Settings a rerun may change without making it another run.
@@ -398,7 +401,7 @@ def _train_agent(config: RLConfig) -> dict[str, Any]:
             action_noise=NormalActionNoise(
                 np.zeros(action_dim), config.action_noise * np.ones(action_dim)
             ),
-            policy_kwargs={"net_arch": [256, 256]},
+            policy_kwargs={"net_arch": [config.hidden, config.hidden]},
             seed=config.seed,
             device="cpu",
             verbose=0,

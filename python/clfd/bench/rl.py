@@ -1,0 +1,186 @@
+"""Does reinforcement learning learn? DDPG + HER agents on the pick stage, then the place stage:
+the oracle (true box position) and agents rewarded by CLfD, TCN and CMC embeddings (TCN encoder
+backbone, as the paper's RL figure), several seeds each, the same budget for all; success on
+held-out scenes with 95 % Wilson intervals, and success-against-env-steps curves (PNG).
+
+    python -m clfd.bench.rl                               # the full run: about an hour, 2 cores
+    python -m clfd.bench.rl --episodes 40 --seeds 1 --eval-episodes 10 --agents oracle
+    python -m clfd.bench.rl --demo-episodes 20 --demo-cloning 1.0     # learning from the demos
+
+Without ``--data`` a data set is generated into ``data/bench-rl`` (64 px, front/top/overhead,
+held-out validation demos for evaluation, test demos for the training goals); the encoders are
+trained on it (``--encoder-epochs``) unless given as ``--encoder clfd=PATH`` (repeatable). Every
+run keeps its directory under ``--out``, so a rerun resumes and reuses finished agents. Prints
+a Markdown table and writes ``results.json``, ``success-<stage>.png`` to ``--out``.
+"""
+
+from __future__ import annotations
+
+import argparse
+import csv
+import json
+import pathlib
+import time
+from typing import Any
+
+import numpy as np
+
+from clfd import data
+from clfd.evaluate import wilson_interval
+from clfd.rl import RLConfig, train_agent
+
+METHODS = ("clfd", "tcn", "cmc")
+
+
+def _encoders(args: argparse.Namespace, data_path: pathlib.Path, out: pathlib.Path) -> dict:
+    """Checkpoint per embedding method: given, or trained here with a TCN backbone."""
+    from clfd.train import TrainConfig, train
+
+    given = dict(item.split("=", 1) for item in args.encoder)
+    checkpoints = {}
+    for method in [a for a in args.agents if a in METHODS]:
+        if method in given:
+            checkpoints[method] = given[method]
+            continue
+        run = train(
+            TrainConfig(
+                data=str(data_path),
+                out=str(out / "encoders" / method),
+                method=method,
+                encoder="tcn",
+                cameras=["front", "top", "overhead"],
+                epochs=args.encoder_epochs,
+                batch_size=16,
+                frame_stride=3,
+                progress=args.progress,
+            )
+        )
+        checkpoints[method] = str(run.run_dir / "best.pt")
+    return checkpoints
+
+
+def _curve(run_dir: pathlib.Path, window: int = 50) -> tuple[np.ndarray, np.ndarray]:
+    """(cumulative env steps, running success rate over the last ``window`` episodes)."""
+    with open(run_dir / "episodes.csv") as f:
+        rows = list(csv.DictReader(f))
+    steps = np.cumsum([int(r["steps"]) for r in rows])
+    success = np.array([int(r["success"]) for r in rows], float)
+    running = np.array([success[max(0, i - window + 1) : i + 1].mean() for i in range(len(rows))])
+    return steps, running
+
+
+def _plot(curves: dict[str, list[tuple[np.ndarray, np.ndarray]]], path: pathlib.Path, title: str):
+    from clfd.plots import pyplot, save_curves
+
+    fig, ax = pyplot().subplots(figsize=(6, 4), dpi=110)
+    for k, (label, runs) in enumerate(curves.items()):
+        for j, (steps, success) in enumerate(runs):
+            ax.plot(steps, success, color=f"C{k}", alpha=0.8, label=label if j == 0 else None)
+    ax.set_ylim(-0.02, 1.02)
+    save_curves(fig, ax, path, title=title, xlabel="env steps", ylabel="training success (last 50)")
+
+
+def main(argv: list[str] | None = None) -> dict[str, Any]:
+    parser = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
+    parser.add_argument("--data", default="data/bench-rl")
+    parser.add_argument("--demos", type=int, default=150, help="demos to generate (no --data)")
+    parser.add_argument("--out", default="runs/bench-rl")
+    parser.add_argument("--agents", default="oracle,clfd,tcn,cmc")
+    parser.add_argument("--stages", default="pick,place")
+    parser.add_argument("--seeds", type=int, default=3)
+    parser.add_argument("--episodes", type=int, default=150, help="per agent, seed and stage")
+    parser.add_argument("--eval-episodes", type=int, default=100, help="held-out scenes")
+    parser.add_argument("--actions", default="end_effector", choices=["end_effector", "joint"])
+    parser.add_argument("--demo-episodes", type=int, default=0)
+    parser.add_argument("--demo-cloning", type=float, default=0.0)
+    parser.add_argument("--encoder", action="append", default=[], help="METHOD=CHECKPOINT")
+    parser.add_argument("--encoder-epochs", type=int, default=4)
+    parser.add_argument("--camera", default="front")
+    parser.add_argument("--progress", action=argparse.BooleanOptionalAction, default=False)
+    args = parser.parse_args(argv)
+    args.agents = args.agents.split(",")
+    unknown = sorted(set(args.agents) - {"oracle", *METHODS})
+    if unknown:
+        parser.error(f"unknown agents {unknown}: choose from oracle, {', '.join(METHODS)}")
+    out = pathlib.Path(args.out)
+    out.mkdir(parents=True, exist_ok=True)
+    data_path = pathlib.Path(args.data)
+    started = time.perf_counter()
+    if not (data_path / "manifest.json").exists():
+        # Validation demos are the held-out evaluation scenes; test demos the training goals.
+        val = max(1, min(100, args.demos // 3))
+        test = max(1, args.demos // 6)
+        data.generate(
+            data_path,
+            demos=args.demos,
+            resolution=64,
+            cameras=["front", "top", "overhead"],
+            splits=(args.demos - val - test, val, test),
+            progress=args.progress,
+        )
+    checkpoints = _encoders(args, data_path, out)
+
+    results: dict[str, Any] = {"args": vars(args), "stages": {}}
+    for stage in args.stages.split(","):
+        rows, curves = {}, {}
+        for agent in args.agents:
+            runs = []
+            for seed in range(args.seeds):
+                config = RLConfig(
+                    data=str(data_path),
+                    encoder=checkpoints.get(agent, ""),
+                    goal="box" if agent == "oracle" else "embedding",
+                    stage=stage,
+                    out=str(out / stage / f"{agent}-s{seed}"),
+                    camera=args.camera,
+                    actions=args.actions,
+                    episodes=args.episodes,
+                    eval_episodes=args.eval_episodes,
+                    demo_episodes=args.demo_episodes,
+                    demo_cloning=args.demo_cloning,
+                    seed=seed,
+                    progress=args.progress,
+                )
+                result = train_agent(config)
+                runs.append(result)
+                curves.setdefault(agent, []).append(_curve(config.run_dir()))
+            successes = sum(round(r["eval_success_rate"] * r["eval_episodes"]) for r in runs)
+            n = sum(r["eval_episodes"] for r in runs)
+            low, high = (v / 100 for v in wilson_interval(successes, n))  # percent -> fraction
+            rows[agent] = {
+                "eval_success": successes / max(n, 1),
+                "interval": [low, high],
+                "eval_episodes": n,
+                "per_seed": [r["eval_success_rate"] for r in runs],
+                "train_success_last_100": [r["train_success_last_100"] for r in runs],
+                "env_steps": int(np.mean([r["env_steps"] for r in runs])),
+                "env_steps_per_s": float(np.mean([r["env_steps_per_s"] for r in runs])),
+            }
+        _plot(curves, out / f"success-{stage}.png", f"DDPG + HER, {stage} stage")
+        results["stages"][stage] = rows
+    results["wall_s"] = time.perf_counter() - started
+    (out / "results.json").write_text(json.dumps(results, indent=2))
+
+    print(
+        f"\n## DDPG + HER: {args.episodes} episodes x {args.seeds} seeds per agent, "
+        f"{args.actions} actions, demo episodes {args.demo_episodes} (cloning "
+        f"{args.demo_cloning}), wall {results['wall_s'] / 60:.1f} min\n"
+    )
+    header = "| stage | agent | held-out success (95 % CI) | per seed | training, last 100 |"
+    print(header + " env steps/s |")
+    print("|---|---|---|---|---|---|")
+    for stage, rows in results["stages"].items():
+        for agent, row in rows.items():
+            low, high = row["interval"]
+            print(
+                f"| {stage} | {agent} | {100 * row['eval_success']:.0f} % "
+                f"[{100 * low:.0f}, {100 * high:.0f}] of {row['eval_episodes']} | "
+                f"{', '.join(f'{100 * s:.0f}' for s in row['per_seed'])} | "
+                f"{', '.join(f'{100 * s:.0f}' for s in row['train_success_last_100'])} | "
+                f"{row['env_steps_per_s']:.0f} |"
+            )
+    return results
+
+
+if __name__ == "__main__":
+    main()
