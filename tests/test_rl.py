@@ -369,3 +369,13 @@ def test_oracle_learns_to_pick_from_the_goal_demo_with_end_effector_actions(smal
         if outcomes[-1] > 0:
             break
     assert max(outcomes) > 0, outcomes
+
+
+def test_frozen_encoder_graph_gives_the_eager_embeddings(small_demos, encoder):
+    env = _env(small_demos, encoder=encoder)
+    frames = data.DemoStore(small_demos).read_batch([0, 0, 1], [0, 5, 9], ["front"] * 3)
+    env.encoder.optimize = True
+    frozen = env.encoder(frames)
+    env.encoder.optimize = False
+    np.testing.assert_allclose(frozen, env.encoder(frames), rtol=1e-4, atol=1e-4)
+    assert frozen.shape == (3, 32) and frozen.dtype == np.float32

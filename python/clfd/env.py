@@ -45,6 +45,7 @@ from __future__ import annotations
 import dataclasses
 import math
 import os
+import warnings
 from collections.abc import Sequence
 from typing import Any
 
@@ -84,17 +85,19 @@ WORKSPACE_HIGH = np.array([0.78, 0.38, 0.5])
 class _Encoder:
     """A trained encoder as the environment uses it: frames in, float32 embeddings out.
 
-    With ``optimize`` (the default) each input shape gets a frozen TorchScript graph made for
-    inference (batch norm folded into the convolutions, constants propagated: ``torch.jit.freeze``
-    + ``optimize_for_inference``) on its first call; the embeddings equal eager mode's to float
-    rounding (a test checks it). ``python -m clfd.bench.env`` measures the gain."""
+    With ``optimize`` each input shape gets a frozen TorchScript graph made for inference
+    (batch norm folded into the convolutions, constants propagated: ``torch.jit.freeze`` +
+    ``optimize_for_inference``) on its first call; the embeddings equal eager mode's to float
+    rounding (a test checks it). Off by default: ``python -m clfd.bench.env`` measured no gain
+    over eager inference mode at 64 px with 1 thread, and a collapse with 2 threads on a busy
+    machine. What matters is the thread count: 1 torch thread (``clfd rl`` sets it)."""
 
     def __init__(
         self,
         checkpoint: str | os.PathLike[str],
         embedding_dim: int,
         device: str,
-        optimize: bool = True,
+        optimize: bool = False,
     ):
         from clfd.train import load_checkpoint
 
@@ -112,7 +115,8 @@ class _Encoder:
     def _graph(self, x: torch.Tensor) -> Any:
         key = tuple(x.shape)
         if key not in self._graphs:
-            with torch.no_grad():
+            with torch.no_grad(), warnings.catch_warnings():
+                warnings.simplefilter("ignore", FutureWarning)  # TorchScript is "deprecated"
                 traced = torch.jit.trace(self.model, x, check_trace=False)
                 self._graphs[key] = torch.jit.optimize_for_inference(torch.jit.freeze(traced))
         return self._graphs[key]

@@ -1,5 +1,6 @@
-"""Environment steps per second: with rendering and encoding, single and vectorised, against
-stepping the physics alone, all in this process.
+"""Environment steps per second: with rendering and encoding (eager and frozen-graph encoder,
+1 and all torch threads), single and vectorised, against stepping the physics alone, all in
+this process, as ratios (the machine's load is printed with them).
 
     python -m clfd.bench.env [--data DIR] [--encoder CHECKPOINT] [--envs 4] [--seconds 5]
 
@@ -11,6 +12,7 @@ how well it is trained).
 from __future__ import annotations
 
 import argparse
+import os
 import pathlib
 import time
 
@@ -59,35 +61,62 @@ def main() -> None:
     urdf = data.panda_urdf()
     rng = np.random.default_rng(0)
 
-    def actions(n: int) -> np.ndarray:
-        return rng.uniform(-1, 1, size=(n, 8)).astype(np.float32)
+    def actions_of(n: int, dim: int) -> np.ndarray:
+        return rng.uniform(-1, 1, size=(n, dim)).astype(np.float32)
 
     sim = _native.Sim(robot_urdf=urdf, seed=0)
     zero = np.zeros(8, np.float32)
     physics = _rate(lambda: sim.step(zero), args.seconds)
-    oracle = PandaPickPlaceEnv(path, goal="box", max_steps=10**9)
-    oracle.reset(seed=0)
-    oracle_rate = _rate(lambda: oracle.step(actions(1)[0]), args.seconds)
-    single = PandaPickPlaceEnv(path, encoder=encoder, camera=args.camera, max_steps=10**9)
-    single.reset(seed=0)
-    single_rate = _rate(lambda: single.step(actions(1)[0]), args.seconds)
-    vec = make_vector_env(path, args.envs, encoder=encoder, camera=args.camera, max_steps=10**9)
-    vec.reset(seed=0)
-    vec_rate = _rate(lambda: vec.step(actions(args.envs)), args.seconds, per_call=args.envs)
+    rows: list[tuple[str, float]] = [("physics only (`Sim.step`, joint velocities)", physics)]
+    for actions in ("joint", "end_effector"):
+        oracle = PandaPickPlaceEnv(path, goal="box", actions=actions, max_steps=10**9)
+        oracle.reset(seed=0)
+        dim = oracle.action_dim
+        rows.append(
+            (
+                f"env, oracle goal, {actions} actions (no rendering)",
+                _rate(lambda e=oracle, d=dim: e.step(actions_of(1, d)[0]), args.seconds),
+            )
+        )
+    threads = torch.get_num_threads()
+    for optimize in (False, True):
+        for n in sorted({1, threads}):
+            torch.set_num_threads(n)
+            single = PandaPickPlaceEnv(path, encoder=encoder, camera=args.camera, max_steps=10**9)
+            single.encoder.optimize = optimize
+            single.reset(seed=0)
+            what = "frozen graph" if optimize else "eager"
+            rows.append(
+                (
+                    f"env, render + encode ({what}, {n} torch threads), single",
+                    _rate(lambda e=single: e.step(actions_of(1, 5)[0]), args.seconds),
+                )
+            )
+    for n in sorted({1, threads}):
+        torch.set_num_threads(n)
+        vec = make_vector_env(path, args.envs, encoder=encoder, camera=args.camera, max_steps=10**9)
+        vec.reset(seed=0)
+        rows.append(
+            (
+                f"env, render + encode (frozen graph, {n} torch threads), {args.envs} vectorised",
+                _rate(
+                    lambda e=vec: e.step(actions_of(args.envs, 5)),
+                    args.seconds,
+                    per_call=args.envs,
+                ),
+            )
+        )
+    torch.set_num_threads(threads)
 
+    load = os.getloadavg()[0]
     print(
-        f"\n## Environment steps/s ({store.width} px {args.camera} camera, "
-        f"{torch.get_num_threads()} torch threads)\n"
+        f"\n## Environment steps/s ({store.width} px {args.camera} camera, {os.cpu_count()} "
+        f"cores, load average {load:.1f} at the end)\n"
     )
     print("| what | steps/s | vs physics only |")
     print("|---|---|---|")
-    print(f"| physics only (`Sim.step`) | {physics:.0f} | 1.00x |")
-    print(f"| env, oracle goal (no rendering) | {oracle_rate:.0f} | {oracle_rate / physics:.2f}x |")
-    print(f"| env, render + encode, single | {single_rate:.1f} | {single_rate / physics:.2f}x |")
-    print(
-        f"| env, render + encode, {args.envs} vectorised | {vec_rate:.1f} | "
-        f"{vec_rate / physics:.2f}x (vs single {vec_rate / single_rate:.2f}x) |"
-    )
+    for what, rate in rows:
+        print(f"| {what} | {rate:.1f} | {rate / physics:.2f}x |")
 
 
 if __name__ == "__main__":
