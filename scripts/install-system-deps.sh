@@ -6,7 +6,7 @@ set -euo pipefail
 packages=(build-essential pkg-config mesa-vulkan-drivers libvulkan1 libegl1)
 
 if ! command -v cargo >/dev/null 2>&1; then
-  echo "error: cargo not found. Install Rust 1.85 or newer (https://rustup.rs) and re-run." >&2
+  echo "error: cargo not found. Install Rust 1.89 or newer (https://rustup.rs) and re-run." >&2
   exit 1
 fi
 

@@ -17,7 +17,7 @@ mod messages;
 mod reader;
 mod writer;
 
-pub use dataset::{Dataset, DemoInfo, Manifest, Split, FORMAT_VERSION};
+pub use dataset::{demo_file_name, Dataset, DemoInfo, Manifest, Split, FORMAT_VERSION};
 pub use error::DataError;
 pub use messages::{ImageEncoding, TaskState, Topics};
 pub use reader::{DemoFile, DemoMetadata, DemoStates};

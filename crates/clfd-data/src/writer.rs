@@ -103,7 +103,8 @@ fn encode_png(rgb: &[u8], width: u32, height: u32) -> Result<Vec<u8>, String> {
 }
 
 impl DemoWriter {
-    /// Starts `path` (written as `path.partial` until [`DemoWriter::finish`]).
+    /// Starts `path`, written as `path.<pid>-<n>.partial` (a name no other writer, in this
+    /// process or another, uses) until [`DemoWriter::finish`] renames it into place.
     pub fn create(
         path: &Path,
         cameras: &[String],
@@ -117,7 +118,9 @@ impl DemoWriter {
                 "image size {width}x{height}"
             )));
         }
-        let partial = path.with_extension("mcap.partial");
+        static WRITERS: std::sync::atomic::AtomicU64 = std::sync::atomic::AtomicU64::new(0);
+        let n = WRITERS.fetch_add(1, std::sync::atomic::Ordering::Relaxed);
+        let partial = path.with_extension(format!("mcap.{}-{n}.partial", std::process::id()));
         let file = File::create(&partial).map_err(|e| DataError::io(&partial, e))?;
         let mcap_error = |e: mcap::McapError| DataError::corrupt(&partial, e);
         let mut writer = mcap::WriteOptions::new()

@@ -54,6 +54,48 @@ fn data_error(e: clfd_data::DataError) -> SimError {
     SimError::Data(e)
 }
 
+/// The exclusive right to write one demo, held as an advisory lock on `demo_NNNNN.mcap.lock`
+/// for as long as the value lives; the system drops it when the process dies, so a killed
+/// writer never blocks a resume. Shards (and two runs by mistake) share a directory safely:
+/// each demo is written by one writer, and only the holder removes that demo's leftovers.
+struct DemoClaim {
+    _lock: std::fs::File,
+}
+
+impl DemoClaim {
+    /// The claim on demo `index`, or `None` while another live writer holds it.
+    fn take(out: &std::path::Path, index: usize) -> Result<Option<Self>, SimError> {
+        let demo = Dataset::demo_path(out, index);
+        let path = demo.with_extension("mcap.lock");
+        let io = |e: std::io::Error| {
+            SimError::Data(clfd_data::DataError::Io {
+                path: path.clone(),
+                source: e,
+            })
+        };
+        let lock = std::fs::OpenOptions::new()
+            .create(true)
+            .truncate(false)
+            .write(true)
+            .open(&path)
+            .map_err(io)?;
+        match lock.try_lock() {
+            Ok(()) => {}
+            Err(std::fs::TryLockError::WouldBlock) => return Ok(None),
+            Err(std::fs::TryLockError::Error(e)) => return Err(io(e)),
+        }
+        // Leftovers of a killed writer of this demo: nobody else can be writing them now.
+        let prefix = format!("{}.", clfd_data::demo_file_name(index));
+        for entry in std::fs::read_dir(out).map_err(io)?.flatten() {
+            let name = entry.file_name().to_string_lossy().into_owned();
+            if name.starts_with(&prefix) && name.ends_with(".partial") {
+                let _ = std::fs::remove_file(entry.path());
+            }
+        }
+        Ok(Some(Self { _lock: lock }))
+    }
+}
+
 /// Generates (or resumes) the data set described by `options`.
 pub fn generate(options: &GenerateOptions) -> Result<GenerateReport, SimError> {
     let start = Instant::now();
@@ -104,14 +146,6 @@ pub fn generate(options: &GenerateOptions) -> Result<GenerateReport, SimError> {
         "clfd-sim",
     );
     Dataset::create(&options.out, &manifest).map_err(data_error)?;
-    // Leftovers of a killed run.
-    if let Ok(entries) = std::fs::read_dir(&options.out) {
-        for entry in entries.flatten() {
-            if entry.path().to_string_lossy().ends_with(".mcap.partial") {
-                let _ = std::fs::remove_file(entry.path());
-            }
-        }
-    }
     let done = Dataset::completed(&options.out).map_err(data_error)?;
     let todo: Vec<usize> = (0..options.demos)
         .filter(|i| i % shards == shard && !done.contains(i))
@@ -131,6 +165,7 @@ pub fn generate(options: &GenerateOptions) -> Result<GenerateReport, SimError> {
     }
     let next = AtomicUsize::new(0);
     let frames = AtomicUsize::new(0);
+    let elsewhere = AtomicUsize::new(0);
     let failed = Mutex::new(Vec::new());
     let given_up = Mutex::new(Vec::new());
     let first_error: Mutex<Option<SimError>> = Mutex::new(None);
@@ -147,6 +182,16 @@ pub fn generate(options: &GenerateOptions) -> Result<GenerateReport, SimError> {
                         let Some(&index) = todo.get(i) else {
                             return Ok(());
                         };
+                        let Some(_claim) = DemoClaim::take(&options.out, index)? else {
+                            elsewhere.fetch_add(1, Ordering::Relaxed);
+                            bar.inc(1);
+                            continue; // another live writer has it
+                        };
+                        if Dataset::demo_path(&options.out, index).exists() {
+                            elsewhere.fetch_add(1, Ordering::Relaxed);
+                            bar.inc(1);
+                            continue; // finished by another writer since we listed
+                        }
                         let mut success = false;
                         for attempt in 0..MAX_ATTEMPTS {
                             let seed = options.seed + index as u64 + attempt * options.demos as u64;
@@ -262,9 +307,10 @@ pub fn generate(options: &GenerateOptions) -> Result<GenerateReport, SimError> {
     failed_seeds.sort_unstable();
     let mut given_up = given_up.into_inner().unwrap_or_default();
     given_up.sort_unstable();
+    let elsewhere = elsewhere.into_inner();
     let report = GenerateReport {
-        written: todo.len() - given_up.len(),
-        skipped,
+        written: todo.len() - given_up.len() - elsewhere,
+        skipped: skipped + elsewhere,
         failed_seeds,
         given_up,
         frames: frames.into_inner(),
