@@ -218,3 +218,15 @@ def test_a_common_offset_does_not_change_a_zero_alignment_error(offset):
         np.testing.assert_array_equal(index, np.arange(300), err_msg=isa)
     assert metrics.alignment_error(a, b) == 0.0
     assert metrics.alignment_error_set([[a, b, a]]) == 0.0
+
+
+def test_complex_huge_and_oversized_inputs_were_accepted_misreported_or_aborted():
+    a = np.ones((4, 3), dtype=np.float32)
+    with pytest.raises(clfd.InvalidInputError, match="complex values"):
+        metrics.nearest_neighbours(a.astype(np.complex64), a)
+    with pytest.raises(clfd.InvalidInputError, match="do not fit float32"):
+        metrics.alignment_error(np.full((4, 3), 1e300), a)  # was "NaN or inf"
+    # 200k x 32 against itself: a 160 GB result that aborted the process.
+    big = np.zeros((200_000, 32), dtype=np.float32)
+    with pytest.raises(clfd.InvalidInputError, match="more than the .* available"):
+        metrics.cosine_similarity(big, big)

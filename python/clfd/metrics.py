@@ -40,6 +40,15 @@ def _as_f32_matrix(x: npt.ArrayLike, name: str) -> npt.NDArray[np.float32]:
         return x
     if hasattr(x, "detach") and hasattr(x, "cpu"):  # a torch tensor
         x = x.detach().cpu().numpy()
+    x = np.asarray(x)
+    if np.iscomplexobj(x):  # the cast would drop the imaginary part with only a warning
+        raise InvalidInputError(f"{name}: complex values ({x.dtype}); embeddings are real")
+    if x.dtype.kind == "f" and x.dtype.itemsize > 4 and x.size:
+        biggest = float(np.nanmax(np.abs(x), initial=0.0))
+        if np.isfinite(biggest) and biggest > float(np.finfo(np.float32).max):
+            raise InvalidInputError(
+                f"{name}: values up to {biggest:.3g} do not fit float32 (max 3.4e38)"
+            )  # was reported as "NaN or inf" after the cast
     try:
         return np.ascontiguousarray(x, dtype=np.float32)
     except (TypeError, ValueError) as e:
@@ -100,9 +109,30 @@ def cosine_similarity(
     ``isa`` as in ``nearest_neighbours``.
 
     Raises:
-        InvalidInputError: as ``nearest_neighbours``.
+        InvalidInputError: as ``nearest_neighbours``, or a result larger than the memory this
+            machine has available (200k x 200k was a 160 GB allocation that aborted).
     """
-    return _native.cosine_similarity(_as_f32_matrix(a, "a"), _as_f32_matrix(b, "b"), isa=isa)
+    a, b = _as_f32_matrix(a, "a"), _as_f32_matrix(b, "b")
+    if a.ndim == 2 and b.ndim == 2:
+        _check_fits_in_memory(4 * a.shape[0] * b.shape[0], f"a {a.shape[0]} x {b.shape[0]} result")
+    return _native.cosine_similarity(a, b, isa=isa)
+
+
+def _available_memory() -> int | None:
+    try:
+        fields = open("/proc/meminfo").read().split()
+        return int(fields[fields.index("MemAvailable:") + 1]) * 1024
+    except (OSError, ValueError):
+        return None
+
+
+def _check_fits_in_memory(nbytes: int, what: str) -> None:
+    available = _available_memory()
+    if available is not None and nbytes > available:
+        raise InvalidInputError(
+            f"{what} needs {nbytes / 2**30:.1f} GiB, more than the {available / 2**30:.1f} GiB "
+            "this machine has available: compare in blocks of rows"
+        )
 
 
 def instruction_set() -> str:
