@@ -101,7 +101,10 @@ def _check_resumable(run_dir: pathlib.Path, config: RLConfig) -> None:
     saved_path = run_dir / "config.json"
     if not saved_path.exists():
         return
-    saved = json.loads(saved_path.read_text())
+    # A run saved before a setting existed had that setting's default, except the actions:
+    # they were joint velocities before end-effector actions came.
+    saved = {**dataclasses.asdict(RLConfig()), "actions": "joint"}
+    saved.update(json.loads(saved_path.read_text()))
     mine = dataclasses.asdict(config)
     changed = {
         k: (saved.get(k), v)
