@@ -158,7 +158,8 @@ def test_a_killed_generation_resumes_and_matches_an_uninterrupted_one(tmp_path):
 
 
 def test_generation_with_other_settings_into_the_same_directory_is_refused(tiny_demos):
-    with pytest.raises(clfd.DataError, match="other settings"):
+    # The message used to list every setting that might differ; it names the ones that do.
+    with pytest.raises(clfd.DataError, match=r"other settings \(cameras: .*width: 32 -> 64"):
         data.generate(tiny_demos, demos=3, resolution=64, progress=False)
 
 

@@ -24,11 +24,13 @@ from __future__ import annotations
 
 import argparse
 import dataclasses
+import errno
 import json
 import math
 import os
 import pathlib
 import pickle
+import shutil
 import sys
 import time
 import tomllib
@@ -225,10 +227,23 @@ def _init_distributed(device: torch.device) -> tuple[int, int]:
 def _save_atomically(state: dict[str, Any], path: pathlib.Path) -> None:
     """Write to a temporary file, fsync, then rename: a kill never leaves a half checkpoint."""
     tmp = path.with_name(path.name + ".partial")
-    with open(tmp, "wb") as f:
-        torch.save(state, f)
-        f.flush()
-        os.fsync(f.fileno())
+    try:
+        with open(tmp, "wb") as f:
+            torch.save(state, f)
+            f.flush()
+            os.fsync(f.fileno())
+    except (OSError, RuntimeError) as e:
+        tmp.unlink(missing_ok=True)
+        # A full disk surfaces from torch as "[enforce fail at inline_container.cc] unexpected
+        # pos": say what it is.
+        free = shutil.disk_usage(path.parent).free
+        if isinstance(e, OSError) and e.errno == errno.ENOSPC or free < 64 << 20:
+            raise OSError(
+                errno.ENOSPC,
+                f"the disk is full writing {path} ({free >> 20} MiB free); the previous "
+                "checkpoint is intact: free space and rerun to resume",
+            ) from None
+        raise
     os.replace(tmp, path)
 
 

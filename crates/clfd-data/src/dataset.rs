@@ -167,11 +167,32 @@ impl Dataset {
                 ..manifest.clone()
             };
             if existing != same {
+                let (old, new) = (
+                    serde_json::to_value(&existing).unwrap_or_default(),
+                    serde_json::to_value(&same).unwrap_or_default(),
+                );
+                let changed: Vec<String> = [
+                    "cameras",
+                    "width",
+                    "height",
+                    "image_encoding",
+                    "control_hz",
+                    "demos",
+                    "splits",
+                    "seed",
+                    "source",
+                    "format_version",
+                ]
+                .iter()
+                .filter(|k| old.get(**k) != new.get(**k))
+                .map(|k| format!("{k}: {} -> {}", old[*k], new[*k]))
+                .collect();
                 return Err(DataError::Manifest {
                     path,
-                    reason: "exists with other settings (cameras, resolution, demos, splits or \
-                             seed); use another --out or the same settings"
-                        .into(),
+                    reason: format!(
+                        "exists with other settings ({}); use another --out or the same settings",
+                        changed.join(", ")
+                    ),
                 });
             }
             return Ok(());

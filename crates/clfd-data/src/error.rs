@@ -35,9 +35,24 @@ pub enum DataError {
 
 impl DataError {
     pub(crate) fn io(path: impl Into<PathBuf>, source: std::io::Error) -> Self {
+        // "No space left on device" reads as a generic I/O failure to many users.
+        let source = if source.kind() == std::io::ErrorKind::StorageFull {
+            std::io::Error::new(source.kind(), format!("the disk is full ({source})"))
+        } else {
+            source
+        };
         Self::Io {
             path: path.into(),
             source,
+        }
+    }
+
+    /// An error of the MCAP writer: I/O (a full disk, say) stays I/O, naming the file; only
+    /// the writer's own complaints are format errors.
+    pub(crate) fn writing(path: impl Into<PathBuf>, error: mcap::McapError) -> Self {
+        match error {
+            mcap::McapError::Io(source) => Self::io(path, source),
+            other => Self::corrupt(path, other),
         }
     }
 

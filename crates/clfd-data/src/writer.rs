@@ -122,7 +122,7 @@ impl DemoWriter {
         let n = WRITERS.fetch_add(1, std::sync::atomic::Ordering::Relaxed);
         let partial = path.with_extension(format!("mcap.{}-{n}.partial", std::process::id()));
         let file = File::create(&partial).map_err(|e| DataError::io(&partial, e))?;
-        let mcap_error = |e: mcap::McapError| DataError::corrupt(&partial, e);
+        let mcap_error = |e: mcap::McapError| DataError::writing(&partial, e);
         let mut writer = mcap::WriteOptions::new()
             .compression(Some(mcap::Compression::Zstd))
             .chunk_size(Some(CHUNK_SIZE))
@@ -205,7 +205,7 @@ impl DemoWriter {
         };
         writer
             .write_to_known_channel(&header, data)
-            .map_err(|e| DataError::corrupt(&self.partial, e))
+            .map_err(|e| DataError::writing(&self.partial, e))
     }
 
     /// Appends one control step.
@@ -316,7 +316,7 @@ impl DemoWriter {
             return Err(DataError::InvalidInput("demo already finished".into()));
         };
         let partial = self.partial.clone();
-        let mcap_error = |e: mcap::McapError| DataError::corrupt(&partial, e);
+        let mcap_error = |e: mcap::McapError| DataError::writing(&partial, e);
         writer
             .write_metadata(&mcap::records::Metadata {
                 name: DemoMetadata::RECORD.into(),
