@@ -12,6 +12,12 @@ held-out validation demos for evaluation, test demos for the training goals); th
 trained on it (``--encoder-epochs``) unless given as ``--encoder clfd=PATH`` (repeatable). Every
 run keeps its directory under ``--out``, so a rerun resumes and reuses finished agents. Prints
 a Markdown table and writes ``results.json``, ``success-<stage>.png`` to ``--out``.
+
+Run so far only at a tiny budget (the full run is about an hour and has not been run):
+``--demos 24 --agents oracle,clfd --stages pick --seeds 1 --episodes 10 --eval-episodes 10
+--demo-episodes 12 --demo-cloning 1.0 --encoder-epochs 1``, 6.2 min on 2 busy cores (load
+average 5-6): oracle and CLfD 0/10 on held-out scenes (95 % interval 0-28 %); 54 and 24 env
+steps/s with learning. Ten episodes over four training scenes do not generalise to new ones.
 """
 
 from __future__ import annotations
@@ -146,7 +152,7 @@ def main(argv: list[str] | None = None) -> dict[str, Any]:
                 curves.setdefault(agent, []).append(_curve(config.run_dir()))
             successes = sum(round(r["eval_success_rate"] * r["eval_episodes"]) for r in runs)
             n = sum(r["eval_episodes"] for r in runs)
-            low, high = (v / 100 for v in wilson_interval(successes, n))  # percent -> fraction
+            low, high = (max(0.0, v / 100) for v in wilson_interval(successes, n))  # fractions
             rows[agent] = {
                 "eval_success": successes / max(n, 1),
                 "interval": [low, high],
