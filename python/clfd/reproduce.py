@@ -80,8 +80,11 @@ class Profile:
     rl_encoder: str = "tcn"  # the paper's RL figure uses the TCN encoder
     rl_stage: str = "pick"
     rl_episodes: int = 3000
-    rl_max_steps: int = 50
+    rl_max_steps: int = 0  # 0: 1.5x the longest demonstrated stage
     rl_eval_episodes: int = 100
+    rl_actions: str = "end_effector"  # or "joint", the paper's joint velocities
+    rl_demo_episodes: int = 0  # goal-demo episodes seeding the replay buffer (0: the paper's)
+    rl_demo_cloning: float = 0.0
     notes: tuple[str, ...] = field(default_factory=tuple)
 
 
@@ -94,16 +97,16 @@ PROFILES = {
         image_sizes={"resnet18": 0, "tcn": 0},
         methods=METHODS,
         encoders=("resnet18", "tcn"),
-        seeds=(0,),
+        seeds=(0, 1),
         epochs=4,
         batch_size=16,
         lr=1e-4,
         frame_stride=3,
         eval_every=1,
-        stage_images=1000,
-        stage_test_images=100,
-        rl_episodes=20,
-        rl_eval_episodes=10,
+        stage_images=2000,
+        stage_test_images=500,
+        rl_episodes=10,
+        rl_eval_episodes=5,
         notes=(
             "quick profile: a smoke-sized run of the whole chain on a 2-core CPU (10 demos at "
             "64 px, 4 short epochs on every 3rd step, 1 seed); its numbers show the chain "
@@ -124,6 +127,7 @@ PROFILES = {
         lr=3e-4,
         frame_stride=1,
         eval_every=25,
+        rl_actions="joint",
         notes=(
             "paper profile: the paper's settings (150 demos, 1000 epochs, batch 32, "
             "validation every 25 epochs); meant for a GPU",
@@ -309,6 +313,9 @@ def reproduce(
                             episodes=profile.rl_episodes,
                             max_steps=profile.rl_max_steps,
                             eval_episodes=profile.rl_eval_episodes,
+                            actions=profile.rl_actions,
+                            demo_episodes=profile.rl_demo_episodes,
+                            demo_cloning=profile.rl_demo_cloning,
                             camera=seen[0],
                             seed=seed,
                             progress=progress,
@@ -680,13 +687,32 @@ def _write_report(
 
     if rl_results:
         eval_episodes = profile.rl_eval_episodes
+        first = next(iter(rl_results.values()))[0]
+        agent_steps = first.get("max_steps", profile.rl_max_steps)
+        action_text = (
+            "joint-velocity actions (the paper's)"
+            if profile.rl_actions == "joint"
+            else "end-effector actions (gripper displacement, yaw and gripper, through the "
+            "world's IK; the paper uses joint velocities)"
+        )
+        demo_text = (
+            f"{profile.rl_demo_episodes} goal-demo episodes seeding the replay buffer"
+            + (
+                f" with a cloning loss of weight {profile.rl_demo_cloning}"
+                if profile.rl_demo_cloning
+                else ""
+            )
+            if profile.rl_demo_episodes
+            else "no demonstrations (the paper's setting)"
+        )
         lines += [
             "",
             f"## Reinforcement learning ({profile.rl_stage} stage)",
             "",
             f"DDPG + HER (stable-baselines3, gamma 0.99), {profile.rl_episodes} episodes of "
-            f"{profile.rl_max_steps} steps per agent and seed, reward -||f(s_t) - f(s_g)|| on "
-            f"the embeddings of camera {seen[0]}; the oracle's goal is the true box position. "
+            f"{agent_steps} steps per agent and seed, {action_text}, {demo_text}, reward "
+            f"-||f(s_t) - f(s_g)|| on the embeddings of camera {seen[0]}; the oracle's goal is "
+            "the true box position. "
             "Success is the task's own test, the one that switches the world to the place "
             "stage (box held, 2 cm clear of the table) or, for place, the box at rest on the "
             f"goal. Evaluation: {eval_episodes} episodes per seed on held-out validation demos, "

@@ -1,0 +1,160 @@
+"""Fault injection: kills at many moments, concurrent writers, a corpus of damaged files.
+
+    .venv/bin/python scripts/fault-injection.py [--kills 12] [--damaged 200] [--out DIR]
+
+Not part of `make test` (it takes several minutes). Each part prints what it did and the
+counts; the script exits 1 if anything was lost or a damaged file went undetected.
+
+1. generation: `clfd gen-demos` killed (SIGKILL) at random moments, then rerun; the result must
+   be byte-identical to an uninterrupted run and pass `--check`.
+2. concurrent writers: shards 0/2 and 1/2 and a duplicate full run on one directory at once;
+   every demo present once, `--check` clean.
+3. training: `clfd train` killed at random moments, then rerun to the end; `metrics.jsonl` must
+   hold each epoch exactly once, `best.pt` must be the best logged trained epoch, no `.partial`.
+4. damaged files: truncations and single-bit flips of a demo; `verify` must report every one,
+   and the undamaged demos beside it must still read.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import os
+import pathlib
+import random
+import shutil
+import signal
+import subprocess
+import sys
+import tempfile
+import time
+
+import torch
+from clfd import data
+
+CLI = [sys.executable, "-m", "clfd.cli"]
+GEN = ["--demos", "4", "--res", "24", "--cameras", "front,top", "--jobs", "2", "--splits", "2/1/1"]
+
+
+def run(args: list[str], **kw) -> subprocess.CompletedProcess:
+    return subprocess.run(args, capture_output=True, text=True, check=False, **kw)
+
+
+def killed_at(args: list[str], delay: float) -> None:
+    proc = subprocess.Popen(args, stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)
+    time.sleep(delay)
+    if proc.poll() is None:
+        os.kill(proc.pid, signal.SIGKILL)
+    proc.wait()
+
+
+def generation(root: pathlib.Path, kills: int, rng: random.Random) -> tuple[int, int]:
+    reference = root / "gen-reference"
+    started = time.perf_counter()
+    assert run([*CLI, "gen-demos", "--out", str(reference), *GEN]).returncode == 0
+    duration = time.perf_counter() - started
+    survived = 0
+    for k in range(kills):
+        out = root / f"gen-killed-{k}"
+        for _ in range(rng.randint(1, 3)):  # killed once to three times before finishing
+            killed_at([*CLI, "gen-demos", "--out", str(out), *GEN], rng.uniform(0.5, duration))
+        finished = run([*CLI, "gen-demos", "--out", str(out), *GEN])
+        same = all(
+            (out / p.name).read_bytes() == p.read_bytes() for p in reference.glob("demo_*.mcap")
+        )
+        if finished.returncode == 0 and same and not data.verify(out):
+            survived += 1
+        else:
+            print(f"  LOST: {out} ({finished.stderr.strip()[-200:]})")
+    print(f"generation: {survived} of {kills} killed runs resumed byte-identical")
+    return survived, kills
+
+
+def concurrent_writers(root: pathlib.Path) -> tuple[int, int]:
+    out = root / "shared"
+    writers = [
+        subprocess.Popen(
+            [*CLI, "gen-demos", "--out", str(out), *GEN, *extra], stderr=subprocess.PIPE
+        )
+        for extra in (["--shard", "0/2"], ["--shard", "1/2"], [])
+    ]
+    codes = [w.wait() for w in writers]
+    problems = data.verify(out)
+    demos = len(data.DemoStore(str(out))) if not problems else 0
+    ok = codes == [0, 0, 0] and not problems and demos == 4
+    print(f"concurrent writers: exit codes {codes}, {demos} of 4 demos, {len(problems)} problems")
+    return int(ok), 1
+
+
+def training(root: pathlib.Path, kills: int, rng: random.Random) -> tuple[int, int]:
+    store = root / "gen-reference"
+    args = ["--data", str(store), "--cameras", "front,top", "--batch-size", "8", "--epochs", "4",
+            "--frame-stride", "2", "--no-progress"]  # fmt: skip
+    consistent = 0
+    for k in range(kills):
+        out = root / f"train-killed-{k}"
+        cmd = [*CLI, "train", *args, "--out", str(out)]
+        for _ in range(rng.randint(1, 3)):
+            killed_at(cmd, rng.uniform(2.0, 25.0))
+        finished = run(cmd)
+        rows = [json.loads(x) for x in (out / "metrics.jsonl").read_text().splitlines()]
+        epochs = [r["epoch"] for r in rows]
+        trained = [r for r in rows if r["epoch"] > 0]
+        best_logged = min(trained, key=lambda r: r["val_alignment_error"])["epoch"]
+        best = torch.load(out / "best.pt", weights_only=True)["epoch"]
+        leftovers = list(out.glob("*.partial"))
+        if finished.returncode == 0 and epochs == list(range(5)) and best == best_logged:
+            consistent += not leftovers
+        else:
+            print(f"  INCONSISTENT: {out}: epochs {epochs}, best.pt {best}, logged {best_logged}")
+    print(f"training: {consistent} of {kills} killed runs consistent after the rerun")
+    return consistent, kills
+
+
+def damaged_files(root: pathlib.Path, count: int, rng: random.Random) -> tuple[int, int]:
+    source = root / "gen-reference"
+    detected = 0
+    for k in range(count):
+        out = root / "damaged"
+        shutil.rmtree(out, ignore_errors=True)
+        shutil.copytree(source, out)
+        victim = out / "demo_00001.mcap"
+        raw = bytearray(victim.read_bytes())
+        if k % 4 == 0:
+            del raw[rng.randrange(len(raw)) :]  # truncated
+        else:
+            raw[rng.randrange(len(raw))] ^= 1 << rng.randrange(8)  # one flipped bit
+        victim.write_bytes(raw)
+        problems = data.verify(out)
+        found = [p for p, _ in problems if pathlib.Path(p).name == "demo_00001.mcap"]
+        others_fine = len(problems) == len(found)
+        detected += bool(found) and others_fine
+        if not found:
+            print(f"  UNDETECTED damage {k}")
+    print(f"damaged files: {detected} of {count} detected, the other demos unaffected")
+    return detected, count
+
+
+def main() -> int:
+    parser = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
+    parser.add_argument("--kills", type=int, default=12)
+    parser.add_argument("--damaged", type=int, default=200)
+    parser.add_argument("--seed", type=int, default=0)
+    parser.add_argument("--out", default=None, help="work directory (default: a temporary one)")
+    args = parser.parse_args()
+    rng = random.Random(args.seed)
+    root = pathlib.Path(args.out or tempfile.mkdtemp(prefix="clfd-faults-"))
+    root.mkdir(parents=True, exist_ok=True)
+    results = [
+        generation(root, args.kills, rng),
+        concurrent_writers(root),
+        training(root, args.kills, rng),
+        damaged_files(root, args.damaged, rng),
+    ]
+    good, total = sum(r[0] for r in results), sum(r[1] for r in results)
+    print(f"\nall: {good} of {total} survived or detected; work directory {root}")
+    return 0 if good == total else 1
+
+
+if __name__ == "__main__":
+    sys.exit(main())
