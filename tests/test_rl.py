@@ -299,6 +299,38 @@ def test_rl_refuses_no_episodes_and_a_run_directory_with_other_settings(small_de
     assert not (out / "episodes.csv").exists()
 
 
+def test_rl_killed_after_its_last_checkpoint_could_never_finish(small_demos, tmp_path, monkeypatch):
+    # The rerun found every episode in the checkpoint, skipped learning and then failed on
+    # every attempt with "'EpisodeLog' object has no attribute 'model'".
+    import clfd.rl
+
+    config = RLConfig(
+        data=small_demos, goal="box", robot_urdf="", out=str(tmp_path / "run"), episodes=2,
+        max_steps=8, learning_starts=4, batch_size=8, checkpoint_every=1, eval_episodes=1,
+        progress=False,
+    )  # fmt: skip
+
+    def killed(*args, **kwargs):
+        raise KeyboardInterrupt  # as if killed during evaluation, after the last checkpoint
+
+    monkeypatch.setattr(clfd.rl, "evaluate_policy", killed)
+    with pytest.raises(KeyboardInterrupt):
+        train_agent(config)
+    assert (tmp_path / "run/checkpoint.zip").exists()
+    monkeypatch.undo()
+    result = train_agent(config)
+    assert result["episodes"] == 2 and (tmp_path / "run/result.json").exists()
+
+
+def test_rl_without_val_demos_fails_before_training(tmp_path):
+    out = tmp_path / "noval"
+    data.generate(out, demos=2, resolution=16, cameras=["front"], splits=(1, 0, 1),
+                  robot_urdf=None, jobs=2, progress=False)  # fmt: skip
+    with pytest.raises(ValueError, match="no demos in split 'val'"):
+        train_agent(RLConfig(data=str(out), goal="box", robot_urdf="", out=str(tmp_path / "r")))
+    assert not (tmp_path / "r").exists()
+
+
 def test_ddpg_her_learns_to_reach_the_box_beyond_random(small_demos, tmp_path):
     from clfd.rl import evaluate_policy, make_env
 

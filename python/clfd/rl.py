@@ -361,6 +361,8 @@ def _train_agent(config: RLConfig) -> dict[str, Any]:
     if (run_dir / "result.json").exists():
         return json.loads((run_dir / "result.json").read_text())
     env = make_env(config)  # refuses bad data, encoder or camera before anything is written
+    # Evaluation needs val demos: find out now, not after all the training.
+    eval_env = make_env(config, goal_split="val")
     run_dir.mkdir(parents=True, exist_ok=True)
     (run_dir / "config.json").write_text(json.dumps(dataclasses.asdict(config), indent=2))
     started = time.perf_counter()
@@ -421,11 +423,12 @@ def _train_agent(config: RLConfig) -> dict[str, Any]:
             callback=log,
             reset_num_timesteps=not checkpoint.exists(),
         )
-    log.save()
+        log.save()
+    # else: killed after its last checkpoint, which holds every episode: nothing to redo (the
+    # logger, never started, used to fail here on every rerun).
     model.save(run_dir / "policy.zip")
     train_seconds = time.perf_counter() - started
 
-    eval_env = make_env(config, goal_split="val")
     evaluation = evaluate_policy(model, eval_env, config.eval_episodes, seed=10_000)
     rewards = [r["reward"] for r in log.rows]
     result = {
