@@ -11,7 +11,11 @@ counts; the script exits 1 if anything was lost or a damaged file went undetecte
    every demo present once, `--check` clean.
 3. training: `clfd train` killed at random moments, then rerun to the end; `metrics.jsonl` must
    hold each epoch exactly once, `best.pt` must be the best logged trained epoch, no `.partial`.
-4. damaged files: truncations and single-bit flips of a demo; `verify` must report every one,
+4. reinforcement learning: `clfd rl` (the oracle) killed at random moments, then rerun: it
+   must finish with every episode logged once.
+5. a full disk: generation and training on a tiny tmpfs must say the disk is full, naming
+   the file (root only).
+6. damaged files: truncations and single-bit flips of a demo; `verify` must report every one,
    and the undamaged demos beside it must still read.
 """
 
@@ -111,6 +115,55 @@ def training(root: pathlib.Path, kills: int, rng: random.Random) -> tuple[int, i
     return consistent, kills
 
 
+def reinforcement_learning(root: pathlib.Path, kills: int, rng: random.Random) -> tuple[int, int]:
+    store = root / "gen-reference"
+    args = ["--data", str(store), "--goal", "box", "--episodes", "6", "--max-steps", "20",
+            "--learning-starts", "10", "--batch-size", "16", "--checkpoint-every", "2",
+            "--eval-episodes", "1", "--no-progress"]  # fmt: skip
+    finished = 0
+    for k in range(kills):
+        out = root / f"rl-killed-{k}"
+        cmd = [*CLI, "rl", *args, "--out", str(out)]
+        for _ in range(rng.randint(1, 3)):
+            killed_at(cmd, rng.uniform(2.0, 20.0))
+        result = run(cmd)
+        rows = (out / "episodes.csv").read_text().splitlines()[1:] if result.returncode == 0 else []
+        if result.returncode == 0 and (out / "result.json").exists() and len(rows) == 6:
+            finished += 1
+        else:
+            print(f"  NOT FINISHED: {out} ({result.stderr.strip()[-300:]})")
+    print(f"reinforcement learning: {finished} of {kills} killed runs finished on rerun")
+    return finished, kills
+
+
+def full_disk(root: pathlib.Path) -> tuple[int, int]:
+    """Generation and training on a tiny tmpfs (needs root to mount; skipped otherwise)."""
+    if os.geteuid() != 0:
+        print("full disk: skipped (mounting a small tmpfs needs root)")
+        return 0, 0
+    said = 0
+    for size, cmd in (
+        ("300k", [*CLI, "gen-demos", *GEN, "--res", "64", "--out"]),
+        ("2m", [*CLI, "train", "--data", str(root / "gen-reference"), "--cameras", "front,top",
+                "--epochs", "1", "--no-progress", "--out"]),
+    ):  # fmt: skip
+        mount = root / f"full-{size}"
+        mount.mkdir(exist_ok=True)
+        subprocess.run(
+            ["mount", "-t", "tmpfs", "-o", f"size={size}", "tmpfs", str(mount)], check=True
+        )
+        try:
+            result = run([*cmd, str(mount / "out")])
+        finally:
+            subprocess.run(["umount", str(mount)], check=False)
+        ok = result.returncode == 2 and "the disk is full" in result.stderr
+        said += ok and str(mount / "out") in result.stderr
+        if not ok:
+            print(f"  UNCLEAR: {cmd[3]}: {result.stderr.strip()[-300:]}")
+    print(f"full disk: {said} of 2 commands said the disk is full and named the file")
+    return said, 2
+
+
 def damaged_files(root: pathlib.Path, count: int, rng: random.Random) -> tuple[int, int]:
     source = root / "gen-reference"
     detected = 0
@@ -149,6 +202,8 @@ def main() -> int:
         generation(root, args.kills, rng),
         concurrent_writers(root),
         training(root, args.kills, rng),
+        reinforcement_learning(root, args.kills, rng),
+        full_disk(root),
         damaged_files(root, args.damaged, rng),
     ]
     good, total = sum(r[0] for r in results), sum(r[1] for r in results)
