@@ -84,15 +84,19 @@ _T95 = (12.706, 4.303, 3.182, 2.776, 2.571, 2.447, 2.365, 2.306, 2.262, 2.228, 2
         2.060, 2.056, 2.052, 2.048, 2.045, 2.042)  # fmt: skip
 
 
-def mean_interval(values: Sequence[float]) -> dict[str, Any]:
+def mean_interval(
+    values: Sequence[float], bounds: tuple[float, float] = (-np.inf, np.inf)
+) -> dict[str, Any]:
     """``n``, ``mean`` and, where ``n >= 2``, the sample ``std`` and the 95 % t-interval of
-    the mean (``ci95``); with one value there is no interval (``std``, ``ci95``: None)."""
+    the mean (``ci95``, clipped to ``bounds``, the range the quantity can take); with one
+    value there is no interval (``std``, ``ci95``: None)."""
     x = np.asarray(values, dtype=np.float64)
     out: dict[str, Any] = {"n": len(x), "mean": float(x.mean()), "std": None, "ci95": None}
     if len(x) >= 2:
         std = float(x.std(ddof=1))
         half = (_T95[len(x) - 2] if len(x) - 1 <= len(_T95) else 1.96) * std / np.sqrt(len(x))
-        out.update(std=std, ci95=[float(x.mean() - half), float(x.mean() + half)])
+        lo, hi = max(bounds[0], x.mean() - half), min(bounds[1], x.mean() + half)
+        out.update(std=std, ci95=[float(lo), float(hi)])
     return out
 
 
@@ -103,7 +107,7 @@ def wilson_interval(correct: int, n: int, z: float = 1.96) -> tuple[float, float
     p = correct / n
     centre = (p + z * z / (2 * n)) / (1 + z * z / n)
     half = z * np.sqrt(p * (1 - p) / n + z * z / (4 * n * n)) / (1 + z * z / n)
-    return (float(100 * (centre - half)), float(100 * (centre + half)))
+    return (float(max(0.0, 100 * (centre - half))), float(min(100.0, 100 * (centre + half))))
 
 
 def compare(a: Sequence[float], b: Sequence[float], *, lower_is_better: bool) -> str:

@@ -109,8 +109,9 @@ PROFILES = {
         rl_eval_episodes=5,
         notes=(
             "quick profile: a smoke-sized run of the whole chain on a 2-core CPU (10 demos at "
-            "64 px, 4 short epochs on every 3rd step, 1 seed); its numbers show the chain "
-            "works and the early trend, not the paper's converged values",
+            "64 px, 4 short epochs on every 3rd step, 2 seeds, 10 RL episodes); its numbers "
+            "show the chain works and the early trend, not the paper's converged values: with "
+            "2 seeds the intervals are wide (t quantile 12.7) and most verdicts are ties",
         ),
     ),
     "paper": Profile(
@@ -161,11 +162,11 @@ def _proportion(correct: list[int], n: list[int]) -> dict[str, Any]:
     (accuracies, success rates): the Wilson interval of the pooled counts, widened to the
     t-interval over seeds where there are two or more (so seed-to-seed spread counts too)."""
     rates = [100 * c / m for c, m in zip(correct, n, strict=True)]
-    summary = mean_interval(rates)
+    summary = mean_interval(rates, bounds=(0.0, 100.0))
     lo, hi = wilson_interval(sum(correct), sum(n))
     if summary["ci95"] is not None:
         lo, hi = min(lo, summary["ci95"][0]), max(hi, summary["ci95"][1])
-    summary["ci95"] = [max(0.0, lo), min(100.0, hi)]
+    summary["ci95"] = [lo, hi]
     summary["images"] = sum(n)
     return summary
 
@@ -439,7 +440,7 @@ def _alignment_summaries(
         "test_alignment_error_raw",
         "untrained_val_alignment_error",
     )
-    return {k: mean_interval([r[k] for r in rows]) for k in keys}
+    return {k: mean_interval([r[k] for r in rows], bounds=(0.0, 100.0)) for k in keys}
 
 
 def _stage_summary(
