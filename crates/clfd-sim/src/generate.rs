@@ -105,6 +105,10 @@ pub fn generate(options: &GenerateOptions) -> Result<GenerateReport, SimError> {
             "shard {shard}/{shards}: needs 0 <= i < n"
         )));
     }
+    if options.demos == 0 {
+        // Accepted before, it wrote a data set of nothing that later steps failed on.
+        return Err(SimError::Config("demos must be at least 1".into()));
+    }
     World::new(options.scene.clone())?; // a bad config or URDF fails here, before any thread
     let all: Vec<String> = options
         .scene
