@@ -59,3 +59,17 @@ def test_bad_gen_demos_flags_were_tracebacks_now_clear_errors_and_nothing_writte
         assert result.returncode == 2, (flags, result.stderr)
         assert message in result.stderr and "Traceback" not in result.stderr, result.stderr
     assert not out.exists()
+
+
+def test_rendering_without_xdg_runtime_dir_prints_no_mesa_error():
+    # Mesa printed "error: XDG_RUNTIME_DIR is invalid or not set" twice per process; users
+    # read "error". The extension gives the process a private runtime directory instead.
+    import os
+
+    env = {k: v for k, v in os.environ.items() if k != "XDG_RUNTIME_DIR"}
+    code = "from clfd import _native; print(_native.Sim(seed=0).render(['front'], 16).shape)"
+    result = subprocess.run(
+        [sys.executable, "-c", code], capture_output=True, text=True, env=env, check=False
+    )
+    assert result.returncode == 0 and "(1, 16, 16, 3)" in result.stdout, result.stderr
+    assert "XDG_RUNTIME_DIR" not in result.stderr and "error" not in result.stderr.lower()

@@ -15,6 +15,7 @@ use pyo3::prelude::*;
 #[pymodule]
 fn _native(m: &Bound<'_, PyModule>) -> PyResult<()> {
     m.add("__version__", env!("CARGO_PKG_VERSION"))?;
+    clfd_sim::ensure_runtime_dir(); // import is single-threaded; rendering comes later
     errors::register(m)?;
     metrics::register(m)?;
     data::register(m)?;

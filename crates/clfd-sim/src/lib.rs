@@ -23,7 +23,9 @@ pub use config::{
 pub use demonstrator::{record_demo, DemoSummary, Demonstrator};
 pub use error::SimError;
 pub use generate::{generate, GenerateOptions, GenerateReport};
-pub use render::{contact_sheet, Image, PendingFrame, Renderer, MAX_RESOLUTION};
+pub use render::{
+    contact_sheet, ensure_runtime_dir, Image, PendingFrame, Renderer, MAX_RESOLUTION,
+};
 pub use robot::{bundled_panda_urdf, ARM_JOINTS};
 pub use scene::{Attachment, Lod, Scene, Visual, VisualShape};
 pub use world::{Action, Snapshot, Stage, State, World, LIFT_CLEARANCE};

@@ -20,6 +20,30 @@ use crate::{SimError, World};
 
 /// Largest width or height accepted for one view.
 pub const MAX_RESOLUTION: u32 = 4096;
+
+/// Gives the process a private `XDG_RUNTIME_DIR` when it has none (or one it cannot write).
+/// Mesa's Vulkan driver prints `error: XDG_RUNTIME_DIR is invalid or not set` twice per
+/// process otherwise, which users read as a failure; headless rendering never needs one.
+/// Call it while the process has one thread (start of `main`, module import): it sets an
+/// environment variable. Idempotent.
+pub fn ensure_runtime_dir() {
+    let usable = std::env::var_os("XDG_RUNTIME_DIR").is_some_and(|dir| {
+        std::fs::metadata(&dir).is_ok_and(|m| m.is_dir() && !m.permissions().readonly())
+    });
+    if usable {
+        return;
+    }
+    let user = std::env::var("USER").unwrap_or_else(|_| "user".into());
+    let dir = std::env::temp_dir().join(format!("clfd-runtime-{user}"));
+    if std::fs::create_dir_all(&dir).is_ok() {
+        #[cfg(unix)]
+        {
+            use std::os::unix::fs::PermissionsExt;
+            let _ = std::fs::set_permissions(&dir, std::fs::Permissions::from_mode(0o700));
+        }
+        std::env::set_var("XDG_RUNTIME_DIR", &dir);
+    }
+}
 const CAMERA_SLOT: u64 = 256;
 const COLOR_FORMAT: wgpu::TextureFormat = wgpu::TextureFormat::Rgba8Unorm;
 const DEPTH_FORMAT: wgpu::TextureFormat = wgpu::TextureFormat::Depth32Float;

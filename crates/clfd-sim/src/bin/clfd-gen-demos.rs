@@ -128,6 +128,7 @@ fn run() -> Result<ExitCode, String> {
 }
 
 fn main() -> ExitCode {
+    clfd_sim::ensure_runtime_dir();
     match run() {
         Ok(code) => code,
         Err(e) => {

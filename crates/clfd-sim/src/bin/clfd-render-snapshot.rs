@@ -80,6 +80,7 @@ fn run() -> Result<(), String> {
 }
 
 fn main() -> ExitCode {
+    clfd_sim::ensure_runtime_dir();
     match run() {
         Ok(()) => ExitCode::SUCCESS,
         Err(e) => {
