@@ -112,27 +112,7 @@ def cosine_similarity(
         InvalidInputError: as ``nearest_neighbours``, or a result larger than the memory this
             machine has available (200k x 200k was a 160 GB allocation that aborted).
     """
-    a, b = _as_f32_matrix(a, "a"), _as_f32_matrix(b, "b")
-    if a.ndim == 2 and b.ndim == 2:
-        _check_fits_in_memory(4 * a.shape[0] * b.shape[0], f"a {a.shape[0]} x {b.shape[0]} result")
-    return _native.cosine_similarity(a, b, isa=isa)
-
-
-def _available_memory() -> int | None:
-    try:
-        fields = open("/proc/meminfo").read().split()
-        return int(fields[fields.index("MemAvailable:") + 1]) * 1024
-    except (OSError, ValueError):
-        return None
-
-
-def _check_fits_in_memory(nbytes: int, what: str) -> None:
-    available = _available_memory()
-    if available is not None and nbytes > available:
-        raise InvalidInputError(
-            f"{what} needs {nbytes / 2**30:.1f} GiB, more than the {available / 2**30:.1f} GiB "
-            "this machine has available: compare in blocks of rows"
-        )
+    return _native.cosine_similarity(_as_f32_matrix(a, "a"), _as_f32_matrix(b, "b"), isa=isa)
 
 
 def instruction_set() -> str:

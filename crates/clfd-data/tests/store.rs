@@ -402,17 +402,11 @@ fn issue_19_a_demo_truncated_while_open_is_an_error_not_sigbus() {
 
 fn three_demo_set(name: &str) -> PathBuf {
     let dir = temp_dir(name);
-    let manifest = Manifest::new(
-        cameras(),
-        W,
-        H,
-        ImageEncoding::Raw,
-        20.0,
-        3,
-        [1, 1, 1],
-        100,
-        "test",
-    );
+    let manifest = Manifest {
+        demos: 3,
+        splits: [1, 1, 1],
+        ..manifest_with(W, H, cameras())
+    };
     Dataset::create(&dir, &manifest).unwrap();
     for i in 0..3 {
         write_demo(&dir, i, 12, ImageEncoding::Raw);

@@ -116,39 +116,16 @@ mod tests {
         }
     }
 
-    #[test]
-    fn every_supported_path_agrees_with_the_baseline() {
-        let (la, lb, dim) = (61, 75, 32);
+    /// Every supported path's `la x lb` matrix of fixed `dim`-d inputs against the baseline's,
+    /// written through `cosine_similarity_into` (so both the regular and the streaming-store
+    /// writes are covered, depending on the size).
+    fn assert_every_path_matches_the_baseline(la: usize, lb: usize, dim: usize) {
         let a: Vec<f32> = (0..la * dim)
             .map(|i| ((i * 37 % 101) as f32).sin())
             .collect();
         let b: Vec<f32> = (0..lb * dim)
             .map(|i| ((i * 53 % 89) as f32).cos())
             .collect();
-        let ea = Embeddings::new("a", &a, la, dim).unwrap();
-        let eb = Embeddings::new("b", &b, lb, dim).unwrap();
-        let want = cosine_similarity_with(Isa::Baseline, &ea, &eb).unwrap();
-        for isa in Isa::supported() {
-            let got = cosine_similarity_with(isa, &ea, &eb).unwrap();
-            assert_eq!(got.len(), want.len());
-            for (i, (g, w)) in got.iter().zip(&want).enumerate() {
-                assert!((g - w).abs() < 1e-6, "{isa:?} at {i}: {g} vs {w}");
-            }
-        }
-    }
-
-    #[test]
-    fn large_matrices_written_with_streaming_stores_match_the_baseline() {
-        // 2900 x 2903 floats is past `STREAMING_BYTES`, and an odd width mixes aligned and
-        // unaligned rows.
-        let (la, lb, dim) = (2900, 2903, 8);
-        let a: Vec<f32> = (0..la * dim)
-            .map(|i| ((i * 37 % 101) as f32).sin())
-            .collect();
-        let b: Vec<f32> = (0..lb * dim)
-            .map(|i| ((i * 53 % 89) as f32).cos())
-            .collect();
-        assert!(la * lb * 4 > STREAMING_BYTES);
         let ea = Embeddings::new("a", &a, la, dim).unwrap();
         let eb = Embeddings::new("b", &b, lb, dim).unwrap();
         let want = cosine_similarity_with(Isa::Baseline, &ea, &eb).unwrap();
@@ -160,8 +137,21 @@ mod tests {
                 .zip(&want)
                 .map(|(g, w)| (g - w).abs())
                 .fold(0.0f32, f32::max);
-            assert!(worst < 1e-6, "{isa:?}: worst difference {worst}");
+            assert!(worst < 1e-6, "{isa:?} {la}x{lb}: worst difference {worst}");
         }
+    }
+
+    #[test]
+    fn every_supported_path_agrees_with_the_baseline() {
+        assert_every_path_matches_the_baseline(61, 75, 32);
+    }
+
+    #[test]
+    fn large_matrices_written_with_streaming_stores_match_the_baseline() {
+        // 2900 x 2903 floats is past `STREAMING_BYTES`, and an odd width mixes aligned and
+        // unaligned rows.
+        const { assert!(2900 * 2903 * 4 > STREAMING_BYTES) };
+        assert_every_path_matches_the_baseline(2900, 2903, 8);
     }
 
     #[test]

@@ -8,7 +8,7 @@ use numpy::{IntoPyArray, PyArray1, PyArray2};
 use pyo3::prelude::*;
 use pyo3::types::{PyDict, PyList, PyTuple};
 
-use crate::errors::{invalid_input, Error};
+use crate::errors::{check_fits_in_memory, invalid_input, Error};
 use crate::pool::in_process_pool;
 
 /// A demo data set opened for reading: any frame, a batch of frames, a demo's state arrays.
@@ -32,28 +32,6 @@ fn rows<'py, const N: usize>(
 fn index(name: &str, value: i64) -> PyResult<usize> {
     usize::try_from(value)
         .map_err(|_| invalid_input(format!("{name} must not be negative, got {value}")))
-}
-
-/// The memory this machine can still hand out (Linux `MemAvailable`), if it says.
-fn available_memory() -> Option<u64> {
-    let text = std::fs::read_to_string("/proc/meminfo").ok()?;
-    let line = text.lines().find(|l| l.starts_with("MemAvailable:"))?;
-    let kib: u64 = line.split_whitespace().nth(1)?.parse().ok()?;
-    Some(kib * 1024)
-}
-
-/// Refuses an allocation the machine cannot hold before making it (4 million frames aborted
-/// the process).
-fn check_fits_in_memory(bytes: Option<u64>, what: &str) -> PyResult<()> {
-    let available = available_memory().unwrap_or(u64::MAX);
-    match bytes {
-        Some(b) if b <= available => Ok(()),
-        _ => Err(invalid_input(format!(
-            "{what} needs {} bytes, more than the {available} this machine has available; \
-             read fewer at a time",
-            bytes.map_or("more than 2^64".to_owned(), |b| b.to_string())
-        ))),
-    }
 }
 
 #[pymethods]

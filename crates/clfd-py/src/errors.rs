@@ -142,3 +142,25 @@ impl From<Error> for PyErr {
 pub(crate) fn clfd_error(message: impl Into<String>) -> PyErr {
     Python::attach(|py| raise(py, &CLFD_ERROR, message.into()))
 }
+
+/// The memory this machine can still hand out (Linux `MemAvailable`), if it says.
+fn available_memory() -> Option<u64> {
+    let text = std::fs::read_to_string("/proc/meminfo").ok()?;
+    let line = text.lines().find(|l| l.starts_with("MemAvailable:"))?;
+    let kib: u64 = line.split_whitespace().nth(1)?.parse().ok()?;
+    Some(kib * 1024)
+}
+
+/// Refuses an allocation the machine cannot hold before making it (4 million frames in
+/// `read_batch`, or a 200k x 200k cosine matrix, aborted the process).
+pub(crate) fn check_fits_in_memory(bytes: Option<u64>, what: &str) -> PyResult<()> {
+    let available = available_memory().unwrap_or(u64::MAX);
+    match bytes {
+        Some(b) if b <= available => Ok(()),
+        _ => Err(invalid_input(format!(
+            "{what} needs {} bytes, more than the {available} this machine has available: \
+             work in smaller blocks",
+            bytes.map_or("more than 2^64".to_owned(), |b| b.to_string())
+        ))),
+    }
+}

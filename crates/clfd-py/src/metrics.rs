@@ -6,7 +6,7 @@ use numpy::{IntoPyArray, PyArray1, PyArray2, PyArrayMethods, PyReadonlyArray2, P
 use numpy::{PyUntypedArrayMethods, ToPyArray};
 use pyo3::prelude::*;
 
-use crate::errors::{invalid_input, Error};
+use crate::errors::{check_fits_in_memory, invalid_input, Error};
 use crate::pool::in_process_pool;
 
 /// Borrows a C-contiguous 2-d float32 array, or says which argument is wrong and why.
@@ -139,6 +139,9 @@ fn cosine_similarity<'py>(
     let isa = kernel_path(isa)?;
     let (aa, ba) = (borrow_matrix("a", a)?, borrow_matrix("b", b)?);
     let (ea, eb) = (embeddings("a", &aa)?, embeddings("b", &ba)?);
+    let bytes = (ea.len() as u64 * 4).checked_mul(eb.len() as u64);
+    let what = format!("a {} x {} cosine-similarity matrix", ea.len(), eb.len());
+    check_fits_in_memory(bytes, &what)?;
     // numpy allocates the result: its allocator asks for huge pages on large arrays, which
     // makes the first touch of an L x L matrix far cheaper than a fresh Rust allocation.
     // SAFETY: the array is not visible to Python until `cosine_similarity_into` below has
