@@ -58,7 +58,8 @@ PAPER_STAGE = {"seen": 100.0, "seen+unseen": 99.41, "unseen": 98.69}  # CLfD, TC
 
 @dataclass(frozen=True)
 class Profile:
-    """What ``clfd reproduce`` runs; ``quick`` and ``paper`` are in :data:`PROFILES`."""
+    """What ``clfd reproduce`` runs; ``quick``, ``standard`` and ``paper`` are in
+    :data:`PROFILES`."""
 
     name: str
     demos: int
@@ -112,6 +113,34 @@ PROFILES = {
             "64 px, 4 short epochs on every 3rd step, 2 seeds, 10 RL episodes); its numbers "
             "show the chain works and the early trend, not the paper's converged values: with "
             "2 seeds the intervals are wide (t quantile 12.7) and most verdicts are ties",
+        ),
+    ),
+    "standard": Profile(
+        name="standard",
+        demos=24,
+        splits=(16, 4, 4),
+        resolution=96,
+        image_sizes={"resnet18": 0, "tcn": 0},
+        methods=METHODS,
+        encoders=("resnet18", "tcn"),
+        seeds=(0, 1, 2),
+        epochs=12,
+        batch_size=32,
+        lr=3e-4,
+        frame_stride=4,
+        eval_every=1,
+        stage_images=4000,
+        stage_test_images=1000,
+        rl_episodes=40,
+        rl_eval_episodes=20,
+        rl_demo_episodes=8,
+        rl_demo_cloning=1.0,
+        notes=(
+            "standard profile: sized to answer the paper's questions on a 2-core CPU in about "
+            "two hours (24 demos at 96 px, 16/4/4 split, 3 seeds, 12 epochs on every 4th step "
+            "at the paper's batch 32 and lr 3e-4); RL is 40 episodes per agent with 8 "
+            "demo episodes and the behaviour-cloning loss (the paper has neither), judged on "
+            "20 held-out scenes",
         ),
     ),
     "paper": Profile(

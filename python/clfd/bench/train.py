@@ -2,11 +2,13 @@
 alignment error for CLfD against TCN.
 
     python -m clfd.bench.train                      # both parts, about 10 minutes on 2 cores
-    python -m clfd.bench.train --part speed --sizes 64,128,224 --bf16-methods clfd,tcn,cmc
+    python -m clfd.bench.train --part speed --sizes 64,96 --methods clfd,tcn
     python -m clfd.bench.train --part convergence --target 20 --epochs 12
 
 Part 1 times whole training steps (forward, loss, backward, Adam) on batches from the store,
-and the store read + preprocessing of the same batches, in this process. Part 2 trains CLfD
+and the store read + preprocessing of the same batches, in this process: the baseline (eager
+fp32, default Adam, batch 8 pairs) beside the path ``clfd train`` takes, at batch 8 and at the
+larger ``--batch``, with the share of the CPU's FP32 peak each reaches. Part 2 trains CLfD
 and TCN with the same encoder, data, batch size and learning rate and reports the wall time
 each needs to first reach ``--target`` percent validation alignment error.
 """
@@ -14,17 +16,27 @@ each needs to first reach ``--target`` percent validation alignment error.
 from __future__ import annotations
 
 import argparse
+import os
 import pathlib
 import time
 
 import numpy as np
 import torch
+from torch.utils.flop_counter import FlopCounterMode
 
-from clfd import data
+from clfd import data, metrics
+from clfd.bench.metrics import LANES, cpu_clock_ghz
 from clfd.datasets import EpochPlan, FrameIndex, Preprocess, ViewPairs
 from clfd.encoders import ProjectionHead, build_encoder
 from clfd.losses import CMCLoss
-from clfd.train import Trainable, TrainConfig, _cpu_has_fast_bf16, _loss, train
+from clfd.train import (
+    Trainable,
+    TrainConfig,
+    _cpu_has_fast_bf16,
+    _loss,
+    prepare_for_training,
+    train,
+)
 
 
 def _dataset(path: pathlib.Path, demos: int, resolution: int) -> data.DemoStore:
@@ -45,17 +57,23 @@ def training_rate(
     method: str,
     encoder_name: str,
     size: int,
-    bf16: bool,
+    trainer_path: bool,
     batch: int,
     steps: int,
-) -> tuple[float, float]:
-    """(training images/s, data images/s) for ``steps`` timed steps after one warm-up step."""
+) -> tuple[float, float, float]:
+    """(training images/s, data images/s, training GFLOP per image) for ``steps`` timed steps
+    after one warm-up step. ``trainer_path``: what ``clfd train`` does (bf16 autocast where
+    the CPU has fast bf16, channels_last with it, fused Adam); otherwise the baseline, eager
+    fp32 with the default Adam."""
     torch.manual_seed(0)
     head = ProjectionHead() if method == "clfd" else None
     model = Trainable(build_encoder(encoder_name), head)
-    if bf16:
-        model = model.to(memory_format=torch.channels_last)  # type: ignore[call-overload]
-    optimizer = torch.optim.Adam(model.parameters(), lr=3e-4)
+    cpu = torch.device("cpu")
+    bf16 = trainer_path and _cpu_has_fast_bf16()
+    if trainer_path:
+        optimizer, channels_last = prepare_for_training(model, cpu, bf16, lr=3e-4)
+    else:
+        optimizer, channels_last = torch.optim.Adam(model.parameters(), lr=3e-4), False
     frames = FrameIndex(store, "train")
     cmc = CMCLoss(len(store.cameras), len(frames), 32, seed=0)
     plan = EpochPlan.draw(frames, store.cameras, seed=0, epoch=1)
@@ -66,11 +84,10 @@ def training_rate(
     data_start = time.perf_counter()
     loaded = [pairs.__getitems__(range(i * batch, (i + 1) * batch)) for i in range(steps + 1)]
     data_rate = (steps + 1) * batch * views / (time.perf_counter() - data_start)
-    for i, b in enumerate(loaded):
-        if i == 1:
-            start = time.perf_counter()
+
+    def step(b: dict[str, torch.Tensor]) -> None:
         x = torch.cat([b[v] for v in ("anchor", "positive", "negative")[:views]])
-        if bf16:
+        if channels_last:
             x = x.contiguous(memory_format=torch.channels_last)
         with torch.autocast("cpu", dtype=torch.bfloat16, enabled=bf16):
             h, z = model(x)
@@ -78,31 +95,55 @@ def training_rate(
         optimizer.zero_grad()
         loss.backward()
         optimizer.step()
-    return steps * batch * views / (time.perf_counter() - start), data_rate
+
+    with FlopCounterMode(display=False) as flops:
+        step(loaded[0])  # the warm-up step, counted
+    start = time.perf_counter()
+    for b in loaded[1:]:
+        step(b)
+    rate = steps * batch * views / (time.perf_counter() - start)
+    return rate, data_rate, flops.get_total_flops() / (batch * views) / 1e9
 
 
 def speed(args: argparse.Namespace, store: data.DemoStore) -> None:
     sizes = [int(s) for s in args.sizes.split(",")]
-    bf16_methods = set(args.bf16_methods.split(",")) if args.bf16_methods else set()
+    methods = args.methods.split(",")
+    ghz, model = cpu_clock_ghz()
+    cores = len(os.sched_getaffinity(0))
+    lanes = LANES[metrics.instruction_sets()[0]]
+    peak = cores * lanes * 2 * 2 * ghz
     print(
-        f"\n## Training images/s (batch {args.batch} pairs, {args.steps} timed steps, "
-        f"{torch.get_num_threads()} threads; CPU has fast bf16: {_cpu_has_fast_bf16()})\n"
+        f"\n## Training images/s ({model}, {torch.get_num_threads()} threads, fast bf16: "
+        f"{_cpu_has_fast_bf16()}; {args.steps} timed steps; FP32 peak estimate {peak:.0f} "
+        f"GFLOP/s = {cores} cores x {lanes} lanes x 2 FMA x 2 units x {ghz:.2f} GHz)\n"
     )
-    print("| method | encoder | px | fp32 img/s | bf16 img/s | bf16 / fp32 | data img/s |")
-    print("|---|---|---|---|---|---|---|")
+    print(
+        "Baseline: eager fp32, default Adam, batch 8 pairs. `clfd train`: its own path "
+        "(bf16 autocast where fast, channels_last, fused Adam), at batch 8 pairs and at "
+        f"{args.batch} pairs (the standard profile's). % peak: counted training FLOPs x "
+        "images/s against the FP32 peak.\n"
+    )
+    print(
+        f"| method | encoder | px | baseline img/s | clfd train, 8 pairs | clfd train, "
+        f"{args.batch} pairs | % FP32 peak (baseline -> best) | data img/s |"
+    )
+    print("|---|---|---|---|---|---|---|---|")
     for encoder in ("resnet18", "tcn"):
         for size in sizes:
-            for method in ("clfd", "tcn", "cmc"):
-                fp32, data_rate = training_rate(
-                    store, method, encoder, size, False, args.batch, args.steps
+            for method in methods:
+                base, data_rate, gflop = training_rate(
+                    store, method, encoder, size, False, 8, args.steps
                 )
-                if method in bf16_methods:
-                    bf16, _ = training_rate(store, method, encoder, size, True, args.batch, 1)
-                    cells = f"{bf16:.1f} | {bf16 / fp32:.2f}x"
-                else:
-                    cells = "- | -"
+                small, _, _ = training_rate(store, method, encoder, size, True, 8, args.steps)
+                big, _, _ = training_rate(
+                    store, method, encoder, size, True, args.batch, args.steps
+                )
+                best = max(small, big)
                 print(
-                    f"| {method} | {encoder} | {size} | {fp32:.1f} | {cells} | {data_rate:.0f} |",
+                    f"| {method} | {encoder} | {size} | {base:.1f} | {small:.1f} "
+                    f"({small / base:.2f}x) | {big:.1f} ({big / base:.2f}x) | "
+                    f"{100 * base * gflop / peak:.0f} % -> {100 * best * gflop / peak:.0f} % "
+                    f"| {data_rate:.0f} |",
                     flush=True,
                 )
 
@@ -152,9 +193,9 @@ def main() -> None:
     parser.add_argument("--demos", type=int, default=10)
     parser.add_argument("--res", type=int, default=64, help="resolution of generated demos")
     parser.add_argument("--sizes", default="64,128,224")
-    parser.add_argument("--batch", type=int, default=8, help="pairs per speed-test step")
-    parser.add_argument("--steps", type=int, default=3)
-    parser.add_argument("--bf16-methods", default="clfd", help="methods also timed in bf16")
+    parser.add_argument("--batch", type=int, default=32, help="pairs per step, large batch")
+    parser.add_argument("--steps", type=int, default=4)
+    parser.add_argument("--methods", default="clfd,tcn,cmc", help="methods to time")
     parser.add_argument("--encoder", default="resnet18")
     parser.add_argument("--target", type=float, default=20.0)
     parser.add_argument("--epochs", type=int, default=10)
