@@ -9,7 +9,13 @@ import numpy as np
 import pytest
 from clfd import data
 from clfd.evaluate import StageSet, classify, compare, mean_interval, wilson_interval
-from clfd.reproduce import PROFILES, claims_table, reproduce
+from clfd.reproduce import (
+    PROFILES,
+    STEPS_PER_DEMO,
+    claims_table,
+    estimate_training_seconds,
+    reproduce,
+)
 
 PNG_MAGIC = b"\x89PNG\r\n\x1a\n"
 
@@ -127,3 +133,21 @@ def test_reproduce_runs_the_whole_chain_and_resumes(tiny_demos, tmp_path):
     before = {p: p.stat().st_mtime for p in out.rglob("*.pt")}
     reproduce(profile, out, data_dir=tiny_demos, progress=False)
     assert before == {p: p.stat().st_mtime for p in out.rglob("*.pt")}
+
+
+def test_training_time_estimate_follows_the_profile():
+    tiny = dataclasses.replace(
+        PROFILES["quick"], encoders=("tcn",), image_sizes={"tcn": 32}, resolution=32, batch_size=4
+    )
+    one = estimate_training_seconds(tiny, timed_steps=1)
+    assert one["device"] == "cpu" and set(one["images_per_s"]) == {"tcn"}
+    rates = one["images_per_s"]["tcn"]
+    assert rates["train"] > 0 and rates["inference"] > 0
+    # The extrapolation itself, from the measured rates: runs x epochs x images / rate.
+    pairs = -(-6 * STEPS_PER_DEMO // tiny.frame_stride)
+    val = 2 * STEPS_PER_DEMO * 3 * (tiny.epochs + 1) / rates["inference"]
+    expected = sum(
+        len(tiny.seeds) * (tiny.epochs * pairs * (3 if m == "tcn" else 2) / rates["train"] + val)
+        for m in tiny.methods
+    )
+    assert one["seconds"] == pytest.approx(expected)

@@ -30,7 +30,13 @@ def demo(out: str) -> int:
     print(f"\nrunning the quick reproduction into {out} (resumable; see its report.md)\n")
     return reproduce.run(
         argparse.Namespace(
-            profile="quick", out=out, data=None, seeds=None, epochs=None, no_progress=False
+            profile="quick",
+            out=out,
+            data=None,
+            seeds=None,
+            epochs=None,
+            no_progress=False,
+            no_estimate=False,
         )
     )
 

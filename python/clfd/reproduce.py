@@ -16,6 +16,7 @@ from __future__ import annotations
 import argparse
 import dataclasses
 import json
+import math
 import os
 import pathlib
 import platform
@@ -25,9 +26,11 @@ from dataclasses import dataclass, field
 from typing import Any
 
 import numpy as np
+import torch
 
 import clfd
 from clfd import data, metrics
+from clfd.encoders import ProjectionHead, build_encoder
 from clfd.evaluate import (
     STAGE_GROUPS,
     StageSet,
@@ -42,7 +45,17 @@ from clfd.evaluate import (
     wilson_interval,
 )
 from clfd.rl import RLConfig, plot_rewards, train_agent
-from clfd.train import METHODS, TrainConfig, embed_frames, load_checkpoint, train
+from clfd.train import (
+    METHODS,
+    Trainable,
+    TrainConfig,
+    embed_frames,
+    load_checkpoint,
+    prepare_for_training,
+    resolve_bf16,
+    resolve_device,
+    train,
+)
 
 __all__ = ["PROFILES", "Profile", "reproduce"]
 
@@ -164,6 +177,73 @@ PROFILES = {
         ),
     ),
 }
+
+
+# Steps per demo of the scripted demonstrator (168-200, mean 182, in a 20-demo set): what an
+# estimate made before the data set exists assumes.
+STEPS_PER_DEMO = 182
+
+
+def estimate_training_seconds(profile: Profile, timed_steps: int = 2) -> dict[str, Any]:
+    """The profile's training wall time, extrapolated from a few timed training steps and
+    validation forwards per encoder on the device ``clfd train`` would use: what to expect
+    before committing hours (the paper profile on a GPU, say). Evaluation and RL come on top."""
+    config = TrainConfig(data="-", batch_size=profile.batch_size)
+    device = resolve_device(config)
+    bf16 = resolve_bf16(config, device)
+    train_demos, val_demos, _ = profile.splits
+    pairs_per_epoch = math.ceil(train_demos * STEPS_PER_DEMO / profile.frame_stride)
+    val_images = val_demos * STEPS_PER_DEMO * len(profile.seen_cameras)
+    evals = math.ceil(profile.epochs / profile.eval_every) + 1
+    total, rates = 0.0, {}
+    for encoder in profile.encoders:
+        size = profile.image_sizes.get(encoder) or profile.resolution
+        rate = _timed_rates(encoder, size, profile, device, bf16, timed_steps)
+        rates[encoder] = rate
+        for method in profile.methods:
+            views = 3 if method == "tcn" else 2
+            per_run = profile.epochs * pairs_per_epoch * views / rate["train"]
+            per_run += evals * val_images / rate["inference"]
+            total += per_run * len(profile.seeds)
+    return {"seconds": total, "device": str(device), "bf16": bf16, "images_per_s": rates}
+
+
+def _timed_rates(
+    encoder: str, size: int, profile: Profile, device: torch.device, bf16: bool, steps: int
+) -> dict[str, float]:
+    """Training and inference images/s of ``encoder`` at ``size`` px, the profile's batch."""
+    torch.manual_seed(0)
+    model = Trainable(build_encoder(encoder), ProjectionHead())
+    optimizer, channels_last = prepare_for_training(model, device, bf16, profile.lr)
+    memory = torch.channels_last if channels_last else torch.contiguous_format
+    x = torch.randn(2 * profile.batch_size, 3, size, size, device=device)
+    x = x.contiguous(memory_format=memory)
+
+    def train_step() -> None:
+        with torch.autocast(device.type, dtype=torch.bfloat16, enabled=bf16):
+            _, z = model(x)
+        assert z is not None
+        loss = z.float().square().mean()
+        optimizer.zero_grad()
+        loss.backward()
+        optimizer.step()
+
+    def forward() -> None:
+        with torch.inference_mode(), torch.autocast(device.type, torch.bfloat16, bf16):
+            model.encoder(x)
+
+    rate = {}
+    for name, fn in (("train", train_step), ("inference", forward)):
+        fn()  # warm-up
+        if device.type == "cuda":
+            torch.cuda.synchronize()
+        start = time.perf_counter()
+        for _ in range(steps):
+            fn()
+        if device.type == "cuda":
+            torch.cuda.synchronize()
+        rate[name] = steps * x.shape[0] / (time.perf_counter() - start)
+    return rate
 
 
 def _run_name(method: str, encoder: str, seed: int) -> str:
@@ -835,6 +915,9 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--seeds", default=None, help="comma-separated, overrides the profile")
     parser.add_argument("--epochs", type=int, default=None, help="overrides the profile")
     parser.add_argument("--no-progress", action="store_true")
+    parser.add_argument(
+        "--no-estimate", action="store_true", help="skip the timed estimate of training time"
+    )
 
 
 def run(args: argparse.Namespace) -> int:
@@ -845,6 +928,19 @@ def run(args: argparse.Namespace) -> int:
         profile = dataclasses.replace(profile, epochs=args.epochs)
     out = args.out or f"reports/{profile.name}"
     started = time.perf_counter()
+    if not args.no_estimate:
+        estimate = estimate_training_seconds(profile)
+        rates = ", ".join(
+            f"{e} {r['train']:.0f} img/s training, {r['inference']:.0f} inference"
+            for e, r in estimate["images_per_s"].items()
+        )
+        print(
+            f"estimated training time of the {profile.name} profile on {estimate['device']}"
+            f"{' (bf16)' if estimate['bf16'] else ''}: {estimate['seconds'] / 3600:.1f} h "
+            f"({rates}; evaluation and RL come on top; runs already done are skipped)",
+            file=sys.stderr,
+            flush=True,
+        )
     path = reproduce(profile, out, data_dir=args.data, progress=not args.no_progress)
     print(f"\n{claims_table(path)}\n")
     print(f"report: {path} ({time.perf_counter() - started:.0f} s)")
