@@ -144,16 +144,16 @@ PROFILES = {
         eval_every=1,
         stage_images=4000,
         stage_test_images=1000,
-        rl_episodes=50,
-        rl_eval_episodes=20,
+        rl_episodes=20,
+        rl_eval_episodes=10,
         rl_demo_episodes=8,
         rl_demo_cloning=1.0,
         notes=(
             "standard profile: sized to answer the paper's questions on a 2-core CPU in about "
             "two hours (20 demos at 64 px, 12/4/4 split, 3 seeds, 20 epochs on every 3rd step "
-            "at the paper's batch 32 and lr 3e-4); RL is 50 episodes per agent with 8 "
+            "at the paper's batch 32 and lr 3e-4); RL is 20 episodes per agent with 8 "
             "demo episodes and the behaviour-cloning loss (the paper has neither), judged on "
-            "20 held-out scenes",
+            "10 held-out episodes",
         ),
     ),
     "paper": Profile(
