@@ -8,7 +8,7 @@ from importlib.metadata import PackageNotFoundError
 from importlib.metadata import version as _package_version
 
 from clfd import _native
-from clfd._native import ClfdError, DataError, InvalidInputError
+from clfd._native import PHASES, ClfdError, DataError, InvalidInputError
 
 try:
     __version__ = _package_version("clfd")
@@ -21,4 +21,4 @@ if _native.__version__ != __version__:
         "rebuild it with `make build` (or `maturin develop --release`)"
     )
 
-__all__ = ["ClfdError", "DataError", "InvalidInputError", "__version__"]
+__all__ = ["PHASES", "ClfdError", "DataError", "InvalidInputError", "__version__"]

@@ -5,7 +5,7 @@
 //! (`demo_00042.mcap`). Every message uses a Foxglove schema where one exists
 //! (`foxglove.RawImage` or `foxglove.CompressedImage` on `/camera/<name>/image`,
 //! `foxglove.JointStates` on `/robot/joint_states`, `foxglove.PoseInFrame` on `/box/pose`,
-//! `/goal/pose` and `/robot/tcp_pose`) and `clfd.TaskState` (stage, success, grasp, action)
+//! `/goal/pose` and `/robot/tcp_pose`) and `clfd.TaskState` (stage, phase, success, grasp, action)
 //! on `/task/state`; every message of one control step carries the same log time. A demo is
 //! written to `*.mcap.partial` and renamed when complete, so a crash loses only the demo in
 //! progress. [`DemoFile`] reads any frame through the MCAP summary and message indexes with a
@@ -19,7 +19,7 @@ mod writer;
 
 pub use dataset::{demo_file_name, Dataset, DemoInfo, Manifest, Split, FORMAT_VERSION};
 pub use error::DataError;
-pub use messages::{ImageEncoding, TaskState, Topics};
+pub use messages::{ImageEncoding, TaskState, Topics, PHASES};
 pub use reader::{DemoFile, DemoMetadata, DemoStates};
 pub use writer::{DemoWriter, RobotRecord, StepRecord};
 
@@ -62,6 +62,7 @@ pub mod writer_support {
                 success: false,
                 grasped: step >= 3,
                 picked: step >= 5,
+                phase: crate::PHASES[(step / 2).min(7)].into(),
                 gripper_command: 1.0,
                 action: if step == 0 { vec![] } else { vec![0.1; 8] },
             },

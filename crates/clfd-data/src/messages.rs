@@ -35,6 +35,12 @@ pub enum ImageEncoding {
     Png,
 }
 
+/// The scripted demonstrator's phases, in the order it runs them: the values of
+/// [`TaskState::phase`].
+pub const PHASES: [&str; 8] = [
+    "approach", "descend", "close", "lift", "carry", "lower", "open", "retreat",
+];
+
 /// Per-step task information that no Foxglove schema covers.
 #[derive(Clone, PartialEq, prost::Message)]
 pub struct TaskState {
@@ -60,6 +66,10 @@ pub struct TaskState {
     /// false, in files written before it existed).
     #[prost(bool, tag = "7")]
     pub picked: bool,
+    /// The demonstrator's phase (one of [`PHASES`]) whose command led to this step; empty in
+    /// files written before it existed.
+    #[prost(string, tag = "8")]
+    pub phase: String,
 }
 
 impl TaskState {
@@ -89,6 +99,7 @@ impl TaskState {
                     field("gripper_command", 5, Type::Double, Label::Optional),
                     field("action", 6, Type::Double, Label::Repeated),
                     field("picked", 7, Type::Bool, Label::Optional),
+                    field("phase", 8, Type::String, Label::Optional),
                 ],
                 ..Default::default()
             }],

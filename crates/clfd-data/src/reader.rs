@@ -146,6 +146,9 @@ pub struct DemoStates {
     pub grasped: Vec<bool>,
     /// Held and lifted clear of the table (the pick stage's success).
     pub picked: Vec<bool>,
+    /// The demonstrator's phase, a position in [`crate::PHASES`]; -1 where the file has none
+    /// (written before phases were recorded).
+    pub phase: Vec<i8>,
     pub gripper_command: Vec<f32>,
     /// The action that led to each step (zeros at step 0).
     pub action: Vec<[f32; 8]>,
@@ -552,6 +555,22 @@ impl DemoFile {
             s.success.push(task.success);
             s.grasped.push(task.grasped);
             s.picked.push(task.picked);
+            s.phase.push(if task.phase.is_empty() {
+                -1
+            } else {
+                let known = crate::PHASES.iter().position(|p| *p == task.phase);
+                known.ok_or_else(|| {
+                    corrupt(
+                        "task state",
+                        step,
+                        format!(
+                            "unknown phase {:?} (known: {:?})",
+                            task.phase,
+                            crate::PHASES
+                        ),
+                    )
+                })? as i8
+            });
             s.gripper_command.push(task.gripper_command as f32);
             let mut action = [0.0f32; 8];
             for (a, v) in action.iter_mut().zip(&task.action) {

@@ -34,6 +34,16 @@ fn write_demo(
     steps: usize,
     encoding: ImageEncoding,
 ) -> PathBuf {
+    write_demo_with(dir, index, steps, encoding, robot_record)
+}
+
+fn write_demo_with(
+    dir: &std::path::Path,
+    index: usize,
+    steps: usize,
+    encoding: ImageEncoding,
+    record: impl Fn(usize) -> clfd_data::RobotRecord,
+) -> PathBuf {
     let path = Dataset::demo_path(dir, index);
     let mut writer = DemoWriter::create(&path, &cameras(), W, H, encoding, true).unwrap();
     for step in 0..steps {
@@ -44,7 +54,7 @@ fn write_demo(
                 step: step as u32,
                 time_ns: step as u64 * 50_000_000,
                 images: &refs,
-                robot: Some(robot_record(step)),
+                robot: Some(record(step)),
             })
             .unwrap();
     }
@@ -90,6 +100,11 @@ fn what_is_written_is_read_bit_for_bit_raw_and_png() {
             assert_eq!(states.joint_positions[step], want.joint_positions);
             assert_eq!(states.box_position[step], want.box_pose.0);
             assert_eq!(states.stage[step], u8::from(want.task.stage == "place"));
+            assert_eq!(
+                clfd_data::PHASES[states.phase[step] as usize],
+                want.task.phase,
+                "step {step}"
+            );
         }
         demo.verify().unwrap();
     }
@@ -488,4 +503,34 @@ fn issue_19_verify_reports_foreign_demos_stray_names_leftovers_and_missing_demos
     }
     let opened = Dataset::open(&dir).err().expect("refused").to_string();
     assert!(opened.contains("demo_00002.mcap"), "{opened}");
+}
+
+#[test]
+fn files_without_phases_read_as_minus_one_and_unknown_phases_are_corrupt() {
+    let dir = temp_dir("phases");
+    // A file written before phases existed: the field is absent (empty).
+    let old = write_demo_with(&dir, 0, 6, ImageEncoding::Raw, |step| {
+        let mut r = robot_record(step);
+        r.task.phase.clear();
+        r
+    });
+    let states = DemoFile::open(&old).unwrap().states().unwrap();
+    assert_eq!(states.phase, vec![-1; 6]);
+    assert_eq!(states.stage.len(), 6, "the rest still reads");
+    let bad = write_demo_with(&dir, 1, 6, ImageEncoding::Raw, |step| {
+        let mut r = robot_record(step);
+        if step == 4 {
+            r.task.phase = "dance".into();
+        }
+        r
+    });
+    let err = DemoFile::open(&bad)
+        .unwrap()
+        .states()
+        .unwrap_err()
+        .to_string();
+    assert!(
+        err.contains("dance") && err.contains("step 4"),
+        "the error names the phase and step: {err}"
+    );
 }

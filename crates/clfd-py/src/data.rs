@@ -158,7 +158,8 @@ impl DemoStore {
     /// The state arrays of demo `demo`: joint_positions (L x 7), joint_velocities (L x 7),
     /// finger_positions (L x 2), tcp_position, box_position, goal_position (L x 3),
     /// box_rotation (L x 4), action (L x 8), gripper_command (L), stage (L, 0 pick / 1 place),
-    /// success, grasped, picked (L, bool).
+    /// success, grasped, picked (L, bool), phase (L, int8: a position in `PHASES`, -1 where the
+    /// file has none).
     fn states<'py>(&self, py: Python<'py>, demo: i64) -> PyResult<Bound<'py, PyDict>> {
         let demo = index("demo", demo)?;
         let s = py
@@ -178,6 +179,7 @@ impl DemoStore {
         d.set_item("success", PyArray1::from_vec(py, s.success))?;
         d.set_item("grasped", PyArray1::from_vec(py, s.grasped))?;
         d.set_item("picked", PyArray1::from_vec(py, s.picked))?;
+        d.set_item("phase", PyArray1::from_vec(py, s.phase))?;
         Ok(d)
     }
 

@@ -15,6 +15,10 @@ use pyo3::prelude::*;
 #[pymodule]
 fn _native(m: &Bound<'_, PyModule>) -> PyResult<()> {
     m.add("__version__", env!("CARGO_PKG_VERSION"))?;
+    m.add(
+        "PHASES",
+        pyo3::types::PyTuple::new(m.py(), clfd_data::PHASES)?,
+    )?;
     clfd_sim::ensure_runtime_dir(); // import is single-threaded; rendering comes later
     errors::register(m)?;
     metrics::register(m)?;

@@ -19,7 +19,7 @@ fn main() {
     let start = Instant::now();
     let mut control_steps = 0;
     for seed in 0..seeds {
-        control_steps += record_demo(&mut world, seed, |_, _, _| Ok(()))
+        control_steps += record_demo(&mut world, seed, |_, _, _, _| Ok(()))
             .unwrap()
             .steps;
     }

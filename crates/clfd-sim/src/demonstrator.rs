@@ -27,8 +27,14 @@ const GRIP_STEPS: u32 = 12;
 /// Give up after this many control steps.
 pub const MAX_DEMO_STEPS: u64 = 400;
 
-#[derive(Debug, Clone, Copy, PartialEq, Eq)]
-enum Phase {
+/// The demonstrator's phase: its ground truth for phase classification and progression.
+///
+/// Each recorded step carries the phase whose command produced it (the reset state is
+/// [`Phase::Approach`]). Once the retreat waypoint is reached the hand holds there while the
+/// box settles; those steps stay [`Phase::Retreat`], since the command (waypoint and gripper)
+/// is the retreat's own.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Hash)]
+pub enum Phase {
     Approach,
     Descend,
     Close,
@@ -37,12 +43,42 @@ enum Phase {
     Lower,
     Open,
     Retreat,
-    Done,
+}
+
+impl Phase {
+    /// Every phase, in the order the script runs them.
+    pub const ALL: [Phase; 8] = [
+        Phase::Approach,
+        Phase::Descend,
+        Phase::Close,
+        Phase::Lift,
+        Phase::Carry,
+        Phase::Lower,
+        Phase::Open,
+        Phase::Retreat,
+    ];
+
+    /// The lower-case name stored in `clfd.TaskState` (`approach`, ..., `retreat`).
+    pub fn name(self) -> &'static str {
+        clfd_data::PHASES[self.index()]
+    }
+
+    /// The phase of a stored name, if it is one.
+    pub fn from_name(name: &str) -> Option<Phase> {
+        Phase::ALL.into_iter().find(|p| p.name() == name)
+    }
+
+    /// Position in [`Phase::ALL`].
+    pub fn index(self) -> usize {
+        self as usize
+    }
 }
 
 /// A pick-and-place script over one episode; make a new one after each reset.
 pub struct Demonstrator {
     phase: Phase,
+    /// The retreat waypoint was reached: the script has finished.
+    done: bool,
     phase_steps: u32,
     /// Hand orientation for the whole episode: pointing down, fingers across the box.
     grasp_rotation: Rotation,
@@ -83,6 +119,7 @@ impl Demonstrator {
             Rotation::from_rotation_z(yaw) * Rotation::from_rotation_x(std::f32::consts::PI);
         Self {
             phase: Phase::Approach,
+            done: false,
             phase_steps: 0,
             grasp_rotation,
             grasp_point: Vector::from_array(state.box_position),
@@ -92,7 +129,12 @@ impl Demonstrator {
 
     /// Whether the script has finished (the box released and the hand retreated).
     pub fn done(&self) -> bool {
-        self.phase == Phase::Done
+        self.done
+    }
+
+    /// The current phase: the one whose command the last [`Demonstrator::act`] returned.
+    pub fn phase(&self) -> Phase {
+        self.phase
     }
 
     fn waypoint(&self, state: &State, world: &World) -> Vector {
@@ -106,13 +148,13 @@ impl Demonstrator {
             Phase::Lift => above(self.grasp_point, CARRY_HEIGHT),
             Phase::Carry => above(goal, CARRY_HEIGHT),
             Phase::Lower | Phase::Open => above(goal, plane_top + RELEASE_CLEARANCE + cube / 2.0),
-            Phase::Retreat | Phase::Done => above(goal, CARRY_HEIGHT),
+            Phase::Retreat => above(goal, CARRY_HEIGHT),
         }
     }
 
     fn gripper(&self) -> f32 {
         match self.phase {
-            Phase::Approach | Phase::Descend | Phase::Open | Phase::Retreat | Phase::Done => 1.0,
+            Phase::Approach | Phase::Descend | Phase::Open | Phase::Retreat => 1.0,
             Phase::Close | Phase::Lift | Phase::Carry | Phase::Lower => -1.0,
         }
     }
@@ -136,7 +178,10 @@ impl Demonstrator {
             Phase::Carry if reached => Phase::Lower,
             Phase::Lower if reached => Phase::Open,
             Phase::Open if self.phase_steps >= GRIP_STEPS => Phase::Retreat,
-            Phase::Retreat if reached => Phase::Done,
+            Phase::Retreat if reached => {
+                self.done = true;
+                Phase::Retreat
+            }
             phase => phase,
         };
         if next != self.phase {
@@ -170,14 +215,14 @@ impl Demonstrator {
 
 /// Resets `world` with `seed` and runs the demonstrator until it finishes or gives up, calling
 /// `on_step` with the world after the reset and after every control step, with the action
-/// that led there (`None` for the reset state).
+/// that led there (`None` for the reset state) and the demonstrator's [`Phase`] then.
 pub fn record_demo(
     world: &mut World,
     seed: u64,
-    mut on_step: impl FnMut(&World, &State, Option<&Action>) -> Result<(), SimError>,
+    mut on_step: impl FnMut(&World, &State, Option<&Action>, Phase) -> Result<(), SimError>,
 ) -> Result<DemoSummary, SimError> {
     let mut state = world.reset(seed);
-    on_step(world, &state, None)?;
+    on_step(world, &state, None, Phase::Approach)?;
     let mut demonstrator = Demonstrator::new(&state);
     let mut steps = 1;
     let mut stage_boundary = None;
@@ -185,7 +230,7 @@ pub fn record_demo(
     while state.step < MAX_DEMO_STEPS {
         let action = demonstrator.act(world);
         state = world.step(&action)?;
-        on_step(world, &state, Some(&action))?;
+        on_step(world, &state, Some(&action), demonstrator.phase())?;
         if stage_boundary.is_none() && state.stage == crate::Stage::Place {
             stage_boundary = Some(steps);
         }

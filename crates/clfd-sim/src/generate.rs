@@ -209,49 +209,51 @@ pub fn generate(options: &GenerateOptions) -> Result<GenerateReport, SimError> {
                                 true,
                             )
                             .map_err(data_error)?;
-                            let summary = record_demo(&mut world, seed, |world, state, action| {
-                                let images = renderer.render(world, &names, res, res)?;
-                                let refs: Vec<&[u8]> =
-                                    images.iter().map(|i| i.rgb.as_slice()).collect();
-                                let task = TaskState {
-                                    step: state.step as u32,
-                                    stage: if state.stage == Stage::Place {
-                                        "place"
-                                    } else {
-                                        "pick"
-                                    }
-                                    .into(),
-                                    success: state.success,
-                                    grasped: state.grasped,
-                                    picked: state.picked,
-                                    gripper_command: state.gripper_command as f64,
-                                    action: action.map_or(Vec::new(), |a| {
-                                        a.joint_velocities
-                                            .iter()
-                                            .chain([&a.gripper])
-                                            .map(|v| *v as f64)
-                                            .collect()
-                                    }),
-                                };
-                                let robot = RobotRecord {
-                                    joint_positions: state.joint_positions,
-                                    joint_velocities: state.joint_velocities,
-                                    finger_positions: state.finger_positions,
-                                    tcp: (state.tcp_position, state.tcp_rotation),
-                                    box_pose: (state.box_position, state.box_rotation),
-                                    goal_pose: (state.goal_position, state.goal_rotation),
-                                    task,
-                                };
-                                writer
-                                    .write_step(&StepRecord {
+                            let summary =
+                                record_demo(&mut world, seed, |world, state, action, phase| {
+                                    let images = renderer.render(world, &names, res, res)?;
+                                    let refs: Vec<&[u8]> =
+                                        images.iter().map(|i| i.rgb.as_slice()).collect();
+                                    let task = TaskState {
                                         step: state.step as u32,
-                                        time_ns: (state.step as f64 * 1e9 / control_hz as f64)
-                                            as u64,
-                                        images: &refs,
-                                        robot: Some(robot),
-                                    })
-                                    .map_err(data_error)
-                            })?;
+                                        stage: if state.stage == Stage::Place {
+                                            "place"
+                                        } else {
+                                            "pick"
+                                        }
+                                        .into(),
+                                        success: state.success,
+                                        grasped: state.grasped,
+                                        picked: state.picked,
+                                        phase: phase.name().into(),
+                                        gripper_command: state.gripper_command as f64,
+                                        action: action.map_or(Vec::new(), |a| {
+                                            a.joint_velocities
+                                                .iter()
+                                                .chain([&a.gripper])
+                                                .map(|v| *v as f64)
+                                                .collect()
+                                        }),
+                                    };
+                                    let robot = RobotRecord {
+                                        joint_positions: state.joint_positions,
+                                        joint_velocities: state.joint_velocities,
+                                        finger_positions: state.finger_positions,
+                                        tcp: (state.tcp_position, state.tcp_rotation),
+                                        box_pose: (state.box_position, state.box_rotation),
+                                        goal_pose: (state.goal_position, state.goal_rotation),
+                                        task,
+                                    };
+                                    writer
+                                        .write_step(&StepRecord {
+                                            step: state.step as u32,
+                                            time_ns: (state.step as f64 * 1e9 / control_hz as f64)
+                                                as u64,
+                                            images: &refs,
+                                            robot: Some(robot),
+                                        })
+                                        .map_err(data_error)
+                                })?;
                             if !summary.success {
                                 if let Ok(mut f) = failed.lock() {
                                     f.push(seed);

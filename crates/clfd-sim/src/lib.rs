@@ -20,7 +20,7 @@ pub use config::{
     CameraConfig, CameraMount, CubeConfig, DomainRandomization, GoalConfig, PhysicsConfig,
     PlacementConfig, RenderConfig, RobotConfig, SceneConfig, TableConfig,
 };
-pub use demonstrator::{record_demo, DemoSummary, Demonstrator};
+pub use demonstrator::{record_demo, DemoSummary, Demonstrator, Phase};
 pub use error::SimError;
 pub use generate::{generate, GenerateOptions, GenerateReport};
 pub use render::{

@@ -11,7 +11,7 @@ fn demonstrator_succeeds_on_99_of_100_seeds_without_slipping() {
     for seed in 0..100 {
         let mut carry_offset: Option<[f32; 3]> = None;
         let mut worst_slip = 0.0f32;
-        let summary = record_demo(&mut world, seed, |_, s, _| {
+        let summary = record_demo(&mut world, seed, |_, s, _, _| {
             worst_penetration = worst_penetration.max(half - s.box_position[2]);
             // The carry: placing, gripper closed, hand above the lift height.
             if s.stage == Stage::Place && s.gripper_command < 0.0 && s.tcp_position[2] > 0.1 {

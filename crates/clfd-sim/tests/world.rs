@@ -2,7 +2,7 @@
 
 use std::path::PathBuf;
 
-use clfd_sim::{record_demo, Action, SceneConfig, SimError, Stage, World};
+use clfd_sim::{record_demo, Action, Phase, SceneConfig, SimError, Stage, World};
 
 fn world() -> World {
     World::new(SceneConfig::default()).expect("the bundled Panda loads")
@@ -231,7 +231,7 @@ fn config_round_trips_through_toml_and_rejects_overlapping_placement() {
 fn a_recorded_demo_labels_pick_then_place() {
     let mut w = world();
     let mut stages = Vec::new();
-    let summary = record_demo(&mut w, 0, |_, s, _| {
+    let summary = record_demo(&mut w, 0, |_, s, _, _| {
         stages.push(s.stage);
         Ok(())
     })
@@ -241,4 +241,47 @@ fn a_recorded_demo_labels_pick_then_place() {
     assert!(stages[..boundary].iter().all(|s| *s == Stage::Pick));
     assert!(stages[boundary..].iter().all(|s| *s == Stage::Place));
     assert_eq!(stages.len(), summary.steps);
+}
+
+#[test]
+fn a_recorded_demo_runs_every_phase_once_in_order() {
+    let mut w = world();
+    let mut phases = Vec::new();
+    let mut grippers = Vec::new();
+    let summary = record_demo(&mut w, 0, |_, s, _, phase| {
+        phases.push(phase);
+        grippers.push(s.gripper_command);
+        Ok(())
+    })
+    .unwrap();
+    assert!(summary.success, "{summary:?}");
+    assert_eq!(phases.len(), summary.steps);
+    assert_eq!(phases[0], Phase::Approach, "the reset state");
+    // Runs of equal phases, in order: each phase exactly once, in the script's order.
+    let mut runs: Vec<Phase> = phases.clone();
+    runs.dedup();
+    assert_eq!(runs, Phase::ALL.to_vec(), "phase sequence {runs:?}");
+    // The gripper commands follow the phases: closed from close to lower, open otherwise.
+    for (step, (phase, g)) in phases.iter().zip(&grippers).enumerate().skip(1) {
+        let closed = matches!(
+            phase,
+            Phase::Close | Phase::Lift | Phase::Carry | Phase::Lower
+        );
+        assert_eq!(
+            *g < 0.0,
+            closed,
+            "step {step}: phase {phase:?}, gripper {g}"
+        );
+    }
+    // The stage switch (the box 2 cm up) happens during the lift.
+    let boundary = summary.stage_boundary.unwrap();
+    assert_eq!(
+        phases[boundary],
+        Phase::Lift,
+        "stage boundary at step {boundary}"
+    );
+    for phase in Phase::ALL {
+        assert_eq!(Phase::from_name(phase.name()), Some(phase));
+    }
+    assert_eq!(Phase::from_name(""), None);
 }
