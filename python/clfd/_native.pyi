@@ -23,12 +23,19 @@ __all__ = [
     "alignment_error",
     "alignment_error_set",
     "cosine_similarity",
+    "k_nearest_neighbours",
+    "kendall_tau",
+    "kendall_tau_pairs",
     "metrics_instruction_set",
     "metrics_instruction_sets",
     "nearest_neighbours",
+    "PHASES",
 ]
 
 __version__: Final[str]
+PHASES: Final[tuple[str, ...]]
+"""The scripted demonstrator's phases in order (``approach`` ... ``retreat``): the values of
+``states()["phase"]`` index it."""
 
 class ClfdError(Exception):
     """Root of every error raised by clfd."""
@@ -57,6 +64,37 @@ def nearest_neighbours(
     Raises:
         InvalidInputError: not a 2-d C-contiguous float32 array, empty, NaN/inf, the two
             embedding dimensions differ, or ``isa`` / ``CLFD_ISA`` names a path this CPU lacks.
+    """
+
+def k_nearest_neighbours(
+    query: F32Matrix, reference: F32Matrix, k: int, *, isa: str | None = None
+) -> tuple[npt.NDArray[np.int64], npt.NDArray[np.float32]]:
+    """The ``k`` nearest rows of ``reference`` for every row of ``query``, nearest first, as
+    ``nearest_neighbours`` ranks them.
+
+    Returns:
+        ``(index, distance)``, both ``len(query) x min(k, len(reference))``.
+
+    Raises:
+        InvalidInputError: ``k < 1``, or as ``nearest_neighbours``.
+    """
+
+def kendall_tau(query: F32Matrix, reference: F32Matrix) -> float:
+    """Kendall's tau-b of the frame order of ``query`` against the order of its nearest
+    neighbours in ``reference`` (TCC's definition); NaN where undefined.
+
+    Raises:
+        InvalidInputError: as ``nearest_neighbours``.
+    """
+
+def kendall_tau_pairs(
+    sequences: list[F32Matrix], pairs: list[tuple[int, int]]
+) -> npt.NDArray[np.float64]:
+    """``kendall_tau(sequences[q], sequences[r])`` for every ``(q, r)`` of ``pairs``.
+
+    Raises:
+        InvalidInputError: a negative or out-of-range index, differing embedding dimensions, or
+            any array as in ``nearest_neighbours``.
     """
 
 def alignment_error(a: F32Matrix, b: F32Matrix) -> float:
@@ -132,7 +170,8 @@ class DemoStore:
         """Per-step arrays: joint_positions (L x 7), joint_velocities, finger_positions,
         tcp_position, box_position, box_rotation, goal_position, action (L x 8),
         gripper_command, stage (0 pick / 1 place), success, grasped, picked (the box held 2 cm
-        clear of the table: the pick stage's success).
+        clear of the table: the pick stage's success), phase (int8: the demonstrator's phase, a
+        position in ``PHASES``; -1 in files written before phases were recorded).
 
         Raises:
             InvalidInputError: the demo has images only.

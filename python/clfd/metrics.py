@@ -1,4 +1,5 @@
-"""Alignment error, nearest neighbours and cosine similarity on numpy arrays.
+"""Alignment error, nearest neighbours, retrieval neighbours, Kendall's tau and cosine
+similarity on numpy arrays.
 
 Thin wrappers over the Rust kernels in ``clfd._native``. Inputs are ``L x D`` arrays of
 embeddings (one row per frame). C-contiguous float32 arrays are passed through without a copy;
@@ -13,6 +14,11 @@ The kernels run with the best instruction set the CPU has (``instruction_set()``
 environment variable ``CLFD_ISA=avx512|avx2|baseline`` forces one for the whole process, and
 ``nearest_neighbours`` / ``cosine_similarity`` take ``isa=`` for one call. A path the CPU lacks
 is refused with ``InvalidInputError``, never silently replaced.
+
+Kendall's tau is Temporal Cycle-Consistency's (Dwibedi et al. 2019): match every frame of
+``u`` to its nearest frame of ``v``, then Kendall's tau-b of the frame order against the matched
+order (``scipy.stats.kendalltau(arange(n), matches)``, which TCC's evaluation calls): 1 when the
+matches keep the order, -1 when they reverse it, NaN when every frame matches one frame.
 """
 
 from __future__ import annotations
@@ -31,6 +37,9 @@ __all__ = [
     "cosine_similarity",
     "instruction_set",
     "instruction_sets",
+    "k_nearest_neighbours",
+    "kendall_tau",
+    "kendall_tau_pairs",
     "nearest_neighbours",
 ]
 
@@ -69,6 +78,55 @@ def nearest_neighbours(
     return _native.nearest_neighbours(
         _as_f32_matrix(query, "query"), _as_f32_matrix(reference, "reference"), isa=isa
     )
+
+
+def k_nearest_neighbours(
+    query: npt.ArrayLike, reference: npt.ArrayLike, k: int, *, isa: str | None = None
+) -> tuple[npt.NDArray[np.int64], npt.NDArray[np.float32]]:
+    """For each row of ``query`` its ``k`` nearest rows of ``reference``, nearest first:
+    ``(index, distance)``, both ``len(query) x min(k, len(reference))``. Ranked as
+    :func:`nearest_neighbours` ranks (``k=1`` gives its answer); ties go to the lower index.
+
+    Raises:
+        InvalidInputError: ``k < 1``, or as ``nearest_neighbours``.
+    """
+    return _native.k_nearest_neighbours(
+        _as_f32_matrix(query, "query"), _as_f32_matrix(reference, "reference"), int(k), isa=isa
+    )
+
+
+def kendall_tau(query: npt.ArrayLike, reference: npt.ArrayLike) -> float:
+    """Kendall's tau of the nearest-neighbour alignment of ``query`` to ``reference`` (TCC's
+    definition, see the module); the two may differ in length. NaN where undefined.
+
+    Raises:
+        InvalidInputError: as ``nearest_neighbours``.
+    """
+    return _native.kendall_tau(
+        _as_f32_matrix(query, "query"), _as_f32_matrix(reference, "reference")
+    )
+
+
+def kendall_tau_pairs(
+    sequences: Sequence[npt.ArrayLike], pairs: npt.ArrayLike
+) -> npt.NDArray[np.float64]:
+    """:func:`kendall_tau` of every ``(query, reference)`` row of ``pairs`` (``P x 2``
+    indices into ``sequences``), in parallel, each reference packed once; NaN where undefined.
+
+    Raises:
+        InvalidInputError: ``pairs`` not ``P x 2`` integers or out of range, or any array as
+            in ``nearest_neighbours``.
+    """
+    table = np.asarray(pairs)
+    if table.size == 0:
+        return np.zeros(0)
+    if table.ndim != 2 or table.shape[1] != 2 or table.dtype.kind not in "iu":
+        raise InvalidInputError(
+            f"pairs: expected a P x 2 array of integer indices, got shape {table.shape} of "
+            f"{table.dtype}"
+        )
+    converted = [_as_f32_matrix(s, f"sequences[{i}]") for i, s in enumerate(sequences)]
+    return _native.kendall_tau_pairs(converted, [(int(q), int(r)) for q, r in table])
 
 
 def alignment_error(a: npt.ArrayLike, b: npt.ArrayLike) -> float:

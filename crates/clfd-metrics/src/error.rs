@@ -42,6 +42,14 @@ pub enum MetricsError {
     TooFewViews { demo: usize, views: usize },
     #[error("no demos given")]
     NoDemos,
+    #[error("k: must be at least 1 neighbour")]
+    ZeroNeighbours,
+    #[error("pairs[{pair}] names sequence {sequence}, but there are {sequences}")]
+    PairOutOfRange {
+        pair: usize,
+        sequence: usize,
+        sequences: usize,
+    },
     #[error("out: holds {values} values, which is not {rows} x {cols}")]
     OutputSize {
         values: usize,

@@ -205,6 +205,12 @@ impl PackedReference {
         PackedQueries::new(rows, self.dim, height, self.mean.as_deref())
     }
 
+    /// Half the squared norm of each real column (centred as the panels are): the score of
+    /// column `j` for a query is `half_sq_norms()[j] - dot(query, column j)`.
+    pub(crate) fn half_sq_norms(&self) -> &[f32] {
+        &self.half_sq_norms[..self.cols]
+    }
+
     fn padded_cols(&self) -> usize {
         self.half_sq_norms.len()
     }

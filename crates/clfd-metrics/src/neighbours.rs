@@ -75,6 +75,97 @@ pub(crate) fn nearest_with_packed(
     Neighbours { index, distance }
 }
 
+/// For each frame of a query set, its `k` nearest frames in a reference set, nearest first.
+#[derive(Debug, Clone, PartialEq)]
+pub struct KNeighbours {
+    /// Neighbours per query frame (the `k` asked for, at most the reference length).
+    pub k: usize,
+    /// `index[i * k + r]`: the `r`-th nearest reference frame of query frame `i`.
+    pub index: Vec<u32>,
+    /// `distance[i * k + r]`: its Euclidean distance, computed directly.
+    pub distance: Vec<f32>,
+}
+
+/// The `k` nearest neighbours (Euclidean) in `reference` of every frame of `query`, nearest
+/// first: the retrieval kernel. Ranked as [`nearest_neighbours`] ranks (the same centred
+/// score, ties toward the lower index), so `k = 1` gives its indices. `k` larger than the
+/// reference is cut to its length; `k = 0` is an error. Runs with [`Isa::selected`].
+pub fn k_nearest_neighbours(
+    query: &Embeddings<'_>,
+    reference: &Embeddings<'_>,
+    k: usize,
+) -> Result<KNeighbours, MetricsError> {
+    k_nearest_neighbours_with(Isa::selected()?, query, reference, k)
+}
+
+/// [`k_nearest_neighbours`] with a given kernel path, which is an error if this CPU lacks it.
+pub fn k_nearest_neighbours_with(
+    isa: Isa,
+    query: &Embeddings<'_>,
+    reference: &Embeddings<'_>,
+    k: usize,
+) -> Result<KNeighbours, MetricsError> {
+    let isa = isa.require("isa")?;
+    query.check_same_dim(reference)?;
+    if k == 0 {
+        return Err(MetricsError::ZeroNeighbours);
+    }
+    let k = k.min(reference.len());
+    let packed = PackedReference::new(
+        reference.data(),
+        reference.len(),
+        reference.dim(),
+        Centre::OnReferenceMean,
+    );
+    let (dim, cols) = (query.dim(), reference.len());
+    let norms = packed.half_sq_norms();
+    let mut index = vec![0u32; query.len() * k];
+    let mut distance = vec![0.0f32; query.len() * k];
+    index
+        .par_chunks_mut(CHUNK_ROWS * k)
+        .zip(distance.par_chunks_mut(CHUNK_ROWS * k))
+        .zip(query.data().par_chunks(CHUNK_ROWS * dim))
+        .for_each_init(Vec::new, |dots, ((index, distance), rows)| {
+            let height = rows.len() / dim;
+            dots.clear();
+            dots.reserve(height * cols);
+            packed.dot_chunk(
+                isa,
+                rows,
+                &mut dots.spare_capacity_mut()[..height * cols],
+                false,
+            );
+            // SAFETY: `dot_chunk` wrote all `height * cols` values.
+            unsafe { dots.set_len(height * cols) };
+            let mut best: Vec<(f32, u32)> = Vec::with_capacity(k + 1);
+            for (r, q) in rows.chunks_exact(dim).enumerate() {
+                best.clear();
+                for (j, (&dot, &norm)) in
+                    dots[r * cols..(r + 1) * cols].iter().zip(norms).enumerate()
+                {
+                    let score = norm - dot;
+                    // Ascending j with a strict comparison: of equal scores the lower index stays.
+                    if best.len() == k && score >= best[k - 1].0 {
+                        continue;
+                    }
+                    let at = best.partition_point(|&(s, _)| s <= score);
+                    best.insert(at, (score, j as u32));
+                    best.truncate(k);
+                }
+                for (slot, &(_, j)) in best.iter().enumerate() {
+                    index[r * k + slot] = j;
+                    let sq: f32 = q
+                        .iter()
+                        .zip(reference.row(j as usize))
+                        .map(|(a, b)| (a - b) * (a - b))
+                        .sum();
+                    distance[r * k + slot] = sq.sqrt();
+                }
+            }
+        });
+    Ok(KNeighbours { k, index, distance })
+}
+
 #[cfg(test)]
 mod tests {
     use super::*;
@@ -168,6 +259,65 @@ mod tests {
         let got = nearest_neighbours(&qa, &qb).unwrap();
         assert_eq!(got.index, vec![0, 0]);
         assert_eq!(got.distance, vec![5.0, 0.0]);
+    }
+
+    fn brute_force_k(a: &[f32], b: &[f32], dim: usize, k: usize) -> Vec<u32> {
+        a.chunks(dim)
+            .flat_map(|q| {
+                let mut d: Vec<(f64, u32)> = b
+                    .chunks(dim)
+                    .enumerate()
+                    .map(|(j, r)| {
+                        let d = q.iter().zip(r).map(|(x, y)| ((x - y) as f64).powi(2)).sum();
+                        (d, j as u32)
+                    })
+                    .collect();
+                d.sort_by(|x, y| x.partial_cmp(y).unwrap());
+                d.into_iter().take(k).map(|(_, j)| j)
+            })
+            .collect()
+    }
+
+    #[test]
+    fn k_nearest_matches_brute_force_and_k_1_matches_nearest() {
+        for &(la, lb, dim, k) in &[
+            (1, 1, 1, 1),
+            (7, 5, 3, 5),
+            (50, 133, 32, 10),
+            (97, 31, 17, 4),
+        ] {
+            let a = pseudo_random(la * dim, 11);
+            let b = pseudo_random(lb * dim, 12);
+            let qa = Embeddings::new("a", &a, la, dim).unwrap();
+            let qb = Embeddings::new("b", &b, lb, dim).unwrap();
+            for isa in Isa::supported() {
+                let got = k_nearest_neighbours_with(isa, &qa, &qb, k).unwrap();
+                assert_eq!(
+                    got.index,
+                    brute_force_k(&a, &b, dim, k),
+                    "{isa:?} la={la} k={k}"
+                );
+                let one = k_nearest_neighbours_with(isa, &qa, &qb, 1).unwrap();
+                let nearest = nearest_neighbours_with(isa, &qa, &qb).unwrap();
+                assert_eq!(one.index, nearest.index, "{isa:?} la={la}");
+                assert_eq!(one.distance, nearest.distance, "{isa:?} la={la}");
+            }
+        }
+    }
+
+    #[test]
+    fn k_nearest_is_cut_to_the_reference_and_ties_go_low() {
+        let b = [1.0f32, 1.0, 0.0, 1.0];
+        let qa = Embeddings::new("a", &[0.0f32], 1, 1).unwrap();
+        let qb = Embeddings::new("b", &b, 4, 1).unwrap();
+        let got = k_nearest_neighbours(&qa, &qb, 10).unwrap();
+        assert_eq!(got.k, 4);
+        assert_eq!(got.index, vec![2, 0, 1, 3]);
+        assert_eq!(got.distance, vec![0.0, 1.0, 1.0, 1.0]);
+        assert_eq!(
+            k_nearest_neighbours(&qa, &qb, 0).unwrap_err(),
+            MetricsError::ZeroNeighbours
+        );
     }
 
     #[test]

@@ -77,6 +77,95 @@ fn nearest_neighbours<'py>(
     Ok((index.into_pyarray(py), found.distance.into_pyarray(py)))
 }
 
+type KNeighboursArrays<'py> = (Bound<'py, PyArray2<i64>>, Bound<'py, PyArray2<f32>>);
+
+/// The `k` nearest rows of `reference` for every row of `query`, nearest first:
+/// (indices int64, distances float32), both `len(query) x min(k, len(reference))`.
+#[pyfunction]
+#[pyo3(signature = (query, reference, k, *, isa=None))]
+fn k_nearest_neighbours<'py>(
+    py: Python<'py>,
+    query: &Bound<'py, PyAny>,
+    reference: &Bound<'py, PyAny>,
+    k: i64,
+    isa: Option<&str>,
+) -> PyResult<KNeighboursArrays<'py>> {
+    let isa = kernel_path(isa)?;
+    if k < 1 {
+        return Err(invalid_input(format!("k: must be at least 1, got {k}")));
+    }
+    let (qa, ra) = (
+        borrow_matrix("query", query)?,
+        borrow_matrix("reference", reference)?,
+    );
+    let (q, r) = (embeddings("query", &qa)?, embeddings("reference", &ra)?);
+    let found = py
+        .detach(|| {
+            in_process_pool(|| clfd_metrics::k_nearest_neighbours_with(isa, &q, &r, k as usize))
+        })
+        .map_err(Error::from)?;
+    let rows = q.len();
+    let index: Vec<i64> = found.index.iter().map(|&j| j as i64).collect();
+    let index =
+        Array2::from_shape_vec((rows, found.k), index).map_err(|e| invalid_input(e.to_string()))?;
+    let distance = Array2::from_shape_vec((rows, found.k), found.distance)
+        .map_err(|e| invalid_input(e.to_string()))?;
+    Ok((index.into_pyarray(py), distance.into_pyarray(py)))
+}
+
+/// Kendall's tau (TCC's definition) of the nearest-neighbour alignment of `query` to
+/// `reference`; NaN where it is undefined (every frame matched to one frame).
+#[pyfunction]
+fn kendall_tau(
+    py: Python<'_>,
+    query: &Bound<'_, PyAny>,
+    reference: &Bound<'_, PyAny>,
+) -> PyResult<f64> {
+    let (qa, ra) = (
+        borrow_matrix("query", query)?,
+        borrow_matrix("reference", reference)?,
+    );
+    let (q, r) = (embeddings("query", &qa)?, embeddings("reference", &ra)?);
+    let tau = py
+        .detach(|| in_process_pool(|| clfd_metrics::alignment_kendall_tau(&q, &r)))
+        .map_err(Error::from)?;
+    Ok(tau.unwrap_or(f64::NAN))
+}
+
+/// [`kendall_tau`] of every `(query, reference)` pair of indices into `sequences`, float64
+/// with NaN where undefined.
+#[pyfunction]
+fn kendall_tau_pairs<'py>(
+    py: Python<'py>,
+    sequences: &Bound<'py, PyAny>,
+    pairs: Vec<(i64, i64)>,
+) -> PyResult<Bound<'py, PyArray1<f64>>> {
+    let mut arrays: Vec<(String, PyReadonlyArray2<'py, f32>)> = Vec::new();
+    for (i, s) in sequences.try_iter()?.enumerate() {
+        let name = format!("sequences[{i}]");
+        let array = borrow_matrix(&name, &s?)?;
+        arrays.push((name, array));
+    }
+    let views: Vec<Embeddings<'_>> = arrays
+        .iter()
+        .map(|(n, a)| embeddings(n, a))
+        .collect::<PyResult<_>>()?;
+    let mut checked = Vec::with_capacity(pairs.len());
+    for (p, &(q, r)) in pairs.iter().enumerate() {
+        if q < 0 || r < 0 {
+            return Err(invalid_input(format!(
+                "pairs[{p}] = ({q}, {r}): indices must not be negative"
+            )));
+        }
+        checked.push((q as usize, r as usize));
+    }
+    let taus = py
+        .detach(|| in_process_pool(|| clfd_metrics::alignment_kendall_tau_pairs(&views, &checked)))
+        .map_err(Error::from)?;
+    let values: Vec<f64> = taus.into_iter().map(|t| t.unwrap_or(f64::NAN)).collect();
+    Ok(values.into_pyarray(py))
+}
+
 /// Alignment error of view `a` against view `b` of one demo, in percent.
 #[pyfunction]
 fn alignment_error(py: Python<'_>, a: &Bound<'_, PyAny>, b: &Bound<'_, PyAny>) -> PyResult<f64> {
@@ -173,6 +262,9 @@ fn metrics_instruction_sets() -> Vec<&'static str> {
 pub(crate) fn register(m: &Bound<'_, PyModule>) -> PyResult<()> {
     m.add_function(wrap_pyfunction!(nearest_neighbours, m)?)?;
     m.add_function(wrap_pyfunction!(alignment_error, m)?)?;
+    m.add_function(wrap_pyfunction!(k_nearest_neighbours, m)?)?;
+    m.add_function(wrap_pyfunction!(kendall_tau, m)?)?;
+    m.add_function(wrap_pyfunction!(kendall_tau_pairs, m)?)?;
     m.add_function(wrap_pyfunction!(alignment_error_set, m)?)?;
     m.add_function(wrap_pyfunction!(cosine_similarity, m)?)?;
     m.add_function(wrap_pyfunction!(metrics_instruction_set, m)?)?;
