@@ -1,4 +1,5 @@
-"""torch data sets over the demo store: CLfD pairs, TCN triplets and CMC's indexed pairs.
+"""torch data sets over the demo store: CLfD pairs, TCN triplets, CMC's indexed pairs and TCC's
+sequences.
 
 Every sample is decided up front by an :class:`EpochPlan`: for each synchronized step of the
 training split, which two cameras form the anchor-positive pair and, for TCN, which step of the
@@ -32,6 +33,8 @@ __all__ = [
     "EpochPlan",
     "FrameIndex",
     "Preprocess",
+    "SequenceBatches",
+    "SequencePlan",
     "ViewPairs",
     "batches",
     "identity_collate",
@@ -274,6 +277,106 @@ class ViewPairs(torch.utils.data.Dataset):
         batch["camera_a"] = torch.from_numpy(p.anchor[idx])
         batch["camera_b"] = torch.from_numpy(p.positive[idx])
         return batch
+
+
+@dataclass(frozen=True)
+class SequencePlan:
+    """TCC's samples of one epoch: ``batch x sequence`` arrays. Each sequence is ``frames``
+    steps of one demo from one camera, in time order: the demo cut into ``frames`` equal
+    segments and one step drawn uniformly in each (so a sequence spans its whole demo). The
+    sequences of a batch come from distinct demos where the split has enough. A pure function
+    of ``(seed, epoch)``, as :class:`EpochPlan` is.
+    """
+
+    cameras: tuple[str, ...]
+    demo: np.ndarray  # B x S demo positions in store.demos()
+    camera: np.ndarray  # B x S indices into cameras
+    step: np.ndarray  # B x S x T steps, non-decreasing along T
+    length: np.ndarray  # B x S demo lengths (TCC normalises times by them)
+
+    @staticmethod
+    def draw(
+        frames: FrameIndex,
+        cameras: Sequence[str],
+        *,
+        seed: int,
+        epoch: int,
+        batches: int,
+        sequences: int,
+        frames_per_sequence: int,
+    ) -> SequencePlan:
+        if sequences < 2 or frames_per_sequence < 2 or batches < 1:
+            raise ValueError(
+                "TCC needs at least 2 sequences of at least 2 frames per batch and 1 batch, got "
+                f"{sequences} sequences of {frames_per_sequence} frames, {batches} batches"
+            )
+        rng = np.random.default_rng([seed, epoch, 20])
+        n = len(frames.demos)
+        picks = np.stack(
+            [rng.choice(n, sequences, replace=sequences > n) for _ in range(batches)]
+        )  # B x S positions in frames.demos
+        length = frames.lengths[picks]
+        segment = (
+            np.arange(frames_per_sequence) + rng.random((batches, sequences, frames_per_sequence))
+        ) / frames_per_sequence
+        step = np.minimum((segment * length[..., None]).astype(np.int64), length[..., None] - 1)
+        return SequencePlan(
+            cameras=tuple(cameras),
+            demo=np.asarray(frames.demos, dtype=np.int64)[picks],
+            camera=rng.integers(len(cameras), size=(batches, sequences)),
+            step=np.sort(step, axis=-1),
+            length=length,
+        )
+
+    def __len__(self) -> int:
+        return len(self.demo)
+
+    def shard(self, rank: int, world_size: int) -> SequencePlan:
+        """This rank's sequences of every batch: batch ``b`` holds ``world_size`` equal slices
+        of global batch ``b``'s sequences (the TCC loss gathers them back)."""
+        if world_size == 1:
+            return self
+        per_rank = self.demo.shape[1] // world_size
+        part = slice(rank * per_rank, (rank + 1) * per_rank)
+        return SequencePlan(
+            self.cameras, self.demo[:, part], self.camera[:, part], self.step[:, part],
+            self.length[:, part],
+        )  # fmt: skip
+
+
+class SequenceBatches(torch.utils.data.Dataset):
+    """The batches of a :class:`SequencePlan`; item ``b`` is a whole batch: ``images``
+    (``S*T`` frames, sequence-major) and ``times`` (``S x T``, steps over demo lengths)."""
+
+    def __init__(
+        self, store: DemoStore, plan: SequencePlan, preprocess: Preprocess, *, seed: int = 0
+    ) -> None:
+        self.store = store
+        self.plan = plan
+        self.preprocess = preprocess
+        self.seed = seed
+
+    def __len__(self) -> int:
+        return len(self.plan)
+
+    def __getitem__(self, b: int) -> dict[str, torch.Tensor]:
+        return self.__getitems__([b])
+
+    def __getitems__(self, indices: Sequence[int]) -> dict[str, torch.Tensor]:
+        if len(indices) != 1:
+            raise ValueError(f"SequenceBatches reads one batch at a time, got {len(indices)}")
+        b = int(indices[0])
+        p = self.plan
+        s, t = p.step.shape[1:]
+        cams = np.array(p.cameras)
+        frames = self.store.read_batch(
+            np.repeat(p.demo[b], t).tolist(),
+            p.step[b].reshape(-1).tolist(),
+            np.repeat(cams[p.camera[b]], t).tolist(),
+        )
+        images = self.preprocess(frames, seed=self.seed * 1_000_003 + b)
+        times = torch.from_numpy(p.step[b] / p.length[b][:, None]).float()
+        return {"images": images, "times": times}
 
 
 def batches(dataset: ViewPairs, batch_size: int, *, drop_last: bool = True) -> list[list[int]]:

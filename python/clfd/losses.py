@@ -1,8 +1,10 @@
-"""The three training objectives: CLfD's NT-Xent, TCN's triplet loss and CMC's memory-bank NCE.
+"""The four training objectives: CLfD's NT-Xent, TCN's triplet loss, CMC's memory-bank NCE and
+TCC's cycle-back regression.
 
-All three work unchanged under DistributedDataParallel: NT-Xent gathers the projections of
+All four work unchanged under DistributedDataParallel: NT-Xent gathers the projections of
 every rank (with gradients) so its negatives are the global batch, the triplet loss is a
-per-sample mean, and CMC gathers features to update its memory banks identically on all ranks.
+per-sample mean, CMC gathers features to update its memory banks identically on all ranks, and
+TCC gathers every rank's sequences (with gradients) so it cycles between all of them.
 """
 
 from __future__ import annotations
@@ -16,7 +18,7 @@ import torch.distributed as dist
 import torch.nn.functional as F
 from torch import nn
 
-__all__ = ["CMCLoss", "nt_xent", "triplet_loss"]
+__all__ = ["CMCLoss", "nt_xent", "tcc_loss", "triplet_loss"]
 
 
 def _distributed() -> bool:
@@ -71,6 +73,53 @@ def triplet_loss(
     if normalize:
         a, p, n = (F.normalize(x, dim=1) for x in (a, p, n))
     return F.relu((a - p).pow(2).sum(1) - (a - n).pow(2).sum(1) + margin).mean()
+
+
+def tcc_loss(
+    embeddings: torch.Tensor,
+    times: torch.Tensor,
+    *,
+    temperature: float = 0.1,
+    variance_lambda: float = 0.001,
+) -> torch.Tensor:
+    """Temporal Cycle-Consistency (Dwibedi et al. 2019), the cycle-back regression variant with
+    the variance term that its authors recommend (``regression_mse_var`` in their code).
+
+    ``embeddings`` is ``S x T x D``: ``T`` frames of each of ``S >= 2`` sequences, in time
+    order; ``times`` (``S x T``) is each frame's time, normalised by its sequence's length as
+    TCC's ``normalize_indices`` does. For every ordered pair of distinct sequences ``(u, v)``
+    and every frame ``u_i``: the soft nearest neighbour ``v~ = sum_j alpha_j v_j`` with
+    ``alpha = softmax_j(-|u_i - v_j|^2 / (D * temperature))``, then ``beta =
+    softmax_k(-|v~ - u_k|^2 / (D * temperature))`` back over ``u``, whose mean time ``mu`` and
+    variance ``sigma^2`` give ``(t_i - mu)^2 / sigma^2 + variance_lambda * log sigma^2``; the
+    loss is the mean over frames and pairs. The defaults are TCC's (temperature 0.1, lambda
+    0.001, squared Euclidean similarity divided by the embedding size, no normalisation). One
+    addition: ``sigma^2`` is floored at 1e-12 before the log (TCC takes the log as is).
+    """
+    if embeddings.ndim != 3 or times.shape != embeddings.shape[:2]:
+        raise ValueError(
+            f"tcc_loss wants S x T x D embeddings and S x T times, got "
+            f"{tuple(embeddings.shape)} and {tuple(times.shape)}"
+        )
+    x = _gather_with_grad(embeddings.float())
+    t = _gather(times.float().to(x.device))
+    s, _, d = x.shape
+    if s < 2:
+        raise ValueError(f"tcc_loss needs at least 2 sequences to cycle between, got {s}")
+    q, r = (i.to(x.device) for i in torch.where(~torch.eye(s, dtype=torch.bool)))
+    u, v, tu = x[q], x[r], t[q]  # P x T x D, P x T x D, P x T
+
+    def logits(a: torch.Tensor, b: torch.Tensor) -> torch.Tensor:
+        # -|a_i - b_j|^2 / (D * temperature), by differences (no cancellation, no sqrt at 0).
+        return -(a[:, :, None, :] - b[:, None, :, :]).pow(2).sum(-1) / (d * temperature)
+
+    alpha = torch.softmax(logits(u, v), dim=-1)  # P x T x T: u_i -> v
+    v_tilde = alpha @ v  # P x T x D
+    beta = torch.softmax(logits(v_tilde, u), dim=-1)  # P x T x T: v~_i -> u
+    mu = (beta * tu[:, None, :]).sum(-1)  # P x T
+    variance = (beta * (tu[:, None, :] - mu[..., None]).pow(2)).sum(-1)
+    log_var = torch.log(variance.clamp_min(1e-12))
+    return (torch.exp(-log_var) * (tu - mu).pow(2) + variance_lambda * log_var).mean()
 
 
 class CMCLoss(nn.Module):

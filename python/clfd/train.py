@@ -1,4 +1,4 @@
-"""One trainer for CLfD, TCN and CMC: ``clfd train`` or ``python -m clfd.train``.
+"""One trainer for CLfD, TCN, CMC and TCC: ``clfd train`` or ``python -m clfd.train``.
 
 Read it top to bottom: the config, the run directory, then :func:`train`, which builds the
 encoder, its loss and the optimiser, resumes from ``last.pt`` when there is one, and loops over
@@ -47,20 +47,29 @@ from tqdm import tqdm
 import clfd
 from clfd import metrics
 from clfd.data import DemoStore
-from clfd.datasets import EpochPlan, FrameIndex, Preprocess, ViewPairs, batches, identity_collate
+from clfd.datasets import (
+    EpochPlan,
+    FrameIndex,
+    Preprocess,
+    SequenceBatches,
+    SequencePlan,
+    ViewPairs,
+    batches,
+    identity_collate,
+)
 from clfd.encoders import ENCODERS, ProjectionHead, build_encoder
-from clfd.losses import CMCLoss, nt_xent, triplet_loss
+from clfd.losses import CMCLoss, nt_xent, tcc_loss, triplet_loss
 
 __all__ = ["METHODS", "TrainConfig", "embed_frames", "load_checkpoint", "load_config", "train"]
 
-METHODS = ("clfd", "tcn", "cmc")
+METHODS = ("clfd", "tcn", "cmc", "tcc")
 
 
 @dataclass
 class TrainConfig:
     """Every setting of a training run; each is also a command-line flag (``--batch-size``)."""
 
-    method: str = "clfd"  # clfd | tcn | cmc
+    method: str = "clfd"  # clfd | tcn | cmc | tcc
     encoder: str = "resnet18"  # resnet18 | tcn
     data: str = ""  # demo store directory
     out: str = ""  # run directory (default runs/<method>-<encoder>-s<seed>)
@@ -85,6 +94,9 @@ class TrainConfig:
     cmc_negatives: int = 1024
     cmc_temperature: float = 0.07
     cmc_momentum: float = 0.5
+    tcc_frames: int = 16  # TCC: frames per sequence (a batch holds 2*batch_size/tcc_frames)
+    tcc_temperature: float = 0.1  # TCC softmax temperature (its authors' value)
+    tcc_variance_lambda: float = 0.001  # TCC: weight of log variance (its authors' value)
     eval_every: int = 1  # epochs between validation, checkpoints and log rows
     precision: str = "auto"  # auto | fp32 | bf16 (auto: bf16 on GPUs and AMX/AVX512-BF16 CPUs)
     device: str = "auto"  # auto | cpu | cuda
@@ -109,10 +121,15 @@ class TrainConfig:
         for name in ("batch_size", "epochs", "eval_every", "embedding_dim", "frame_stride"):
             if getattr(self, name) < 1:
                 raise ValueError(f"{name} must be at least 1, got {getattr(self, name)}")
-        for name in ("lr", "temperature", "cmc_temperature"):
+        for name in ("lr", "temperature", "cmc_temperature", "tcc_temperature"):
             value = getattr(self, name)
             if not (value > 0 and math.isfinite(value)):  # temperature 0 gave a NaN loss
                 raise ValueError(f"{name} must be a positive number, got {value}")
+        if self.tcc_frames < 2 or not (self.tcc_variance_lambda >= 0):
+            raise ValueError(
+                "tcc_frames must be at least 2 and tcc_variance_lambda not negative; got "
+                f"{self.tcc_frames}, {self.tcc_variance_lambda}"
+            )
         if not 0 <= self.cmc_momentum < 1:
             raise ValueError(f"cmc_momentum must be in [0, 1), got {self.cmc_momentum}")
         if self.cmc_negatives < 1 or self.margin < 0 or self.image_size < 0:
@@ -403,10 +420,13 @@ def _check_resumable(run_dir: pathlib.Path, config: TrainConfig) -> None:
         return
     saved = json.loads(saved_path.read_text())
     mine = dataclasses.asdict(config)
+    # A setting added after the run was made is absent from its config.json: it ran with the
+    # default (so a run from before TCC's settings existed still resumes).
+    defaults = dataclasses.asdict(TrainConfig())
     changed = {
-        k: (saved.get(k), v)
+        k: (saved.get(k, defaults[k]), v)
         for k, v in mine.items()
-        if k not in RESUMABLE_CHANGES and saved.get(k) != v
+        if k not in RESUMABLE_CHANGES and saved.get(k, defaults[k]) != v
     }
     if changed:
         detail = ", ".join(f"{k}: {a!r} -> {b!r}" for k, (a, b) in changed.items())
@@ -563,13 +583,25 @@ def train(config: TrainConfig) -> TrainResult:
     if world > 1:
         dist.barrier()
 
-    views_per_sample = 3 if config.method == "tcn" else 2
     for epoch in range(start_epoch + 1, config.epochs + 1):
         plan = _epoch_plan(config, frames, cameras, epoch).shard(rank, world, config.batch_size)
-        dataset = ViewPairs(
-            store, plan, preprocess, with_negative=config.method == "tcn", seed=config.seed + epoch
-        )
-        batch_list = batches(dataset, config.batch_size)
+        dataset: ViewPairs | SequenceBatches
+        if config.method == "tcc":
+            # One budget: as many batches as the pair methods run, of about as many images.
+            tcc_plan = _sequence_plan(config, frames, cameras, epoch, len(plan), world)
+            dataset = SequenceBatches(
+                store, tcc_plan.shard(rank, world), preprocess, seed=config.seed + epoch
+            )
+            batch_list = [[b] for b in range(len(dataset))]
+        else:
+            dataset = ViewPairs(
+                store,
+                plan,
+                preprocess,
+                with_negative=config.method == "tcn",
+                seed=config.seed + epoch,
+            )
+            batch_list = batches(dataset, config.batch_size)
         if not batch_list:
             raise ValueError(
                 f"the training split has {len(plan)} samples per epoch, fewer than one batch "
@@ -591,11 +623,15 @@ def train(config: TrainConfig) -> TrainResult:
             leave=False,
         )
         for batch in bar:
-            views = ["anchor", "positive"] + (["negative"] if config.method == "tcn" else [])
-            x = torch.cat([batch[v] for v in views]).to(device, non_blocking=True)
+            if config.method == "tcc":
+                x = batch["images"].to(device, non_blocking=True)
+                n = 0
+            else:
+                views = ["anchor", "positive"] + (["negative"] if config.method == "tcn" else [])
+                x = torch.cat([batch[v] for v in views]).to(device, non_blocking=True)
+                n = batch["anchor"].shape[0]
             if channels_last:
                 x = x.contiguous(memory_format=torch.channels_last)
-            n = batch["anchor"].shape[0]
             with torch.autocast(device.type, dtype=torch.bfloat16, enabled=bf16):
                 h, z = model(x)
             loss = _loss(config, cmc, h.float(), None if z is None else z.float(), n, batch)
@@ -608,7 +644,7 @@ def train(config: TrainConfig) -> TrainResult:
             loss.backward()
             optimizer.step()
             losses.append(loss.item())
-            images += n * views_per_sample * world
+            images += x.shape[0] * world
             rate = images / (time.perf_counter() - epoch_start)
             bar.set_postfix(loss=f"{losses[-1]:.4f}", img_s=f"{rate:.0f}")
         epoch_seconds = time.perf_counter() - epoch_start
@@ -636,6 +672,31 @@ def train(config: TrainConfig) -> TrainResult:
             if world > 1:
                 dist.barrier()
     return TrainResult(run_dir, best_error, best_epoch, config.epochs, history)
+
+
+def tcc_sequences(config: TrainConfig) -> int:
+    """Sequences per TCC batch and process: about as many images as a CLfD batch of
+    ``batch_size`` pairs (``2 * batch_size``), at least 2."""
+    return max(2, 2 * config.batch_size // config.tcc_frames)
+
+
+def _sequence_plan(
+    config: TrainConfig,
+    frames: FrameIndex,
+    cameras: Sequence[str],
+    epoch: int,
+    samples: int,
+    world: int,
+) -> SequencePlan:
+    return SequencePlan.draw(
+        frames,
+        cameras,
+        seed=config.seed,
+        epoch=epoch,
+        batches=max(1, samples // config.batch_size),
+        sequences=tcc_sequences(config) * world,
+        frames_per_sequence=config.tcc_frames,
+    )
 
 
 def _epoch_plan(
@@ -675,7 +736,15 @@ def _loss(
     batch: dict[str, torch.Tensor],
 ) -> torch.Tensor:
     """The method's loss on one batch; rows ``[0, n)`` are anchors, ``[n, 2n)`` positives and,
-    for TCN, ``[2n, 3n)`` negatives."""
+    for TCN, ``[2n, 3n)`` negatives; for TCC the rows are ``S`` sequences of ``T`` frames."""
+    if config.method == "tcc":
+        times = batch["times"].to(h.device)
+        return tcc_loss(
+            h.view(*times.shape, -1),
+            times,
+            temperature=config.tcc_temperature,
+            variance_lambda=config.tcc_variance_lambda,
+        )
     h_anchor, h_positive = h[:n], h[n : 2 * n]
     if config.method == "clfd":
         assert z is not None
