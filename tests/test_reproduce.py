@@ -107,17 +107,18 @@ def test_reproduce_runs_the_whole_chain_and_resumes(tiny_demos, tmp_path):
     cell = re.compile(r"^-?\d+\.\d+( %)? \[-?\d+\.\d+, -?\d+\.\d+\]$")
     alignment = _table_rows(report, "| data set | encoder | method | untrained")
     assert [(r[1], r[2]) for r in alignment] == [
-        (e, m) for e in ("resnet18", "tcn") for m in ("CLFD", "TCN", "CMC")
+        (e, m) for e in ("resnet18", "tcn") for m in ("CLFD", "TCN", "CMC", "TCC")
     ]
     assert all(cell.match(c) for r in alignment for c in r[3:]), alignment
     stage = _table_rows(report, "| encoder | method | seen | seen+unseen | unseen | seen->unseen")
-    assert len(stage) == 6 and all(cell.match(c) for r in stage for c in r[2:]), stage
+    assert len(stage) == 8 and all(cell.match(c) for r in stage for c in r[2:]), stage
     assert "Seen: front, top; unseen: wrist" in report
     rl = _table_rows(report, "| agent | seeds")
-    assert [r[0] for r in rl] == ["clfd", "tcn", "cmc", "oracle"]
+    assert [r[0] for r in rl] == ["clfd", "tcn", "cmc", "tcc", "oracle"]
     assert all(r[1] == "2" and cell.match(r[2]) for r in rl), rl
     claims = _table_rows(report, "| claim")
-    assert len(claims) == 2 * 2 + 2 + 1, claims  # 2 encoders x 2 baselines, 2 stage rows, RL
+    # 2 encoders x the 2 baselines with paper figures (TCC has none), 2 stage rows, RL.
+    assert len(claims) == 2 * 2 + 2 + 1, claims
     verdicts = ("beats", "loses", "tie within noise", "holds", "does not hold", "undecided")
     assert all(r[-1].startswith(verdicts) for r in claims), claims
     assert claims_table(path).count("\n") == len(claims) + 1
@@ -128,11 +129,21 @@ def test_reproduce_runs_the_whole_chain_and_resumes(tiny_demos, tmp_path):
         assert (out / name).read_bytes()[:8] == PNG_MAGIC, name
     assert "rendering adapter:" in report and "torch:" in report
     assert (out / "runs/clfd-resnet18-s0/best.pt").exists()
+    # The temporal suite's section (#20), before the pictures, a row per method and encoder.
+    assert report.index("## Temporal evaluation suite") < report.index("## Pictures")
+    labels = [f"{m}/{e}" for e in ("resnet18", "tcn") for m in ("clfd", "tcn", "cmc", "tcc")]
+    for header in ("| method | seen 10 %", "| method | seen within", "| method | tau across"):
+        rows = _table_rows(report, header)
+        assert [r[0] for r in rows] == labels, (header, rows)
+        assert all(cell.match(c) for r in rows for c in r[1:] if c != "-"), rows
+    cached = sorted(p.name for p in (out / "eval").glob("suite-*.json"))
+    assert len(cached) == 16, cached  # 8 runs x 2 seeds
 
     # A rerun finds everything done: no training or evaluation is repeated.
-    before = {p: p.stat().st_mtime for p in out.rglob("*.pt")}
+    before = {p: p.stat().st_mtime for p in [*out.rglob("*.pt"), *out.glob("eval/suite-*")]}
     reproduce(profile, out, data_dir=tiny_demos, progress=False)
-    assert before == {p: p.stat().st_mtime for p in out.rglob("*.pt")}
+    assert before == {p: p.stat().st_mtime for p in [*out.rglob("*.pt"), *out.glob("eval/suite-*")]}
+    assert path.read_text().count("## Temporal evaluation suite") == 1
 
 
 def test_training_time_estimate_follows_the_profile():

@@ -178,7 +178,13 @@ def _config(tiny_demos, out, **changes) -> TrainConfig:
 
 
 # Measured (5 epochs, Sapphire Rapids): untrained 33.3 %, best CLfD 10.5, TCN 12.9, CMC 18.9 %.
-@pytest.mark.parametrize(("method", "fraction"), [("clfd", 0.6), ("tcn", 0.8), ("cmc", 0.8)])
+# TCC (#20, 2 sequences of 16 frames per batch; a loaded 2-core machine): 35.3, 34.4, 31.2,
+# 33.6, 29.2 % (raw 25.2), loss 1.03 -> 0.76: it learns its objective, the frame-level
+# cross-view error only a little at this budget (with 8 sequences of 4 frames the loss fell
+# to 0.46 and the error rose to 44 %).
+@pytest.mark.parametrize(
+    ("method", "fraction"), [("clfd", 0.6), ("tcn", 0.8), ("cmc", 0.8), ("tcc", 0.95)]
+)
 def test_every_method_lowers_validation_alignment_error_below_the_untrained_encoder(
     small_demos, tmp_path, method, fraction
 ):
@@ -194,7 +200,11 @@ def test_every_method_lowers_validation_alignment_error_below_the_untrained_enco
     assert [r["epoch"] for r in rows] == [0, 1, 2, 3, 4, 5]
     assert result.best_alignment_error < fraction * untrained, rows
     assert result.best_epoch >= 1  # the untrained encoder never wins best.pt
-    assert all(r["images_per_s"] > 0 and r["loss"] > 0 for r in rows[1:])
+    assert all(r["images_per_s"] > 0 for r in rows[1:])
+    if method == "tcc":  # its loss has a log-variance term, so it can go below 0
+        assert rows[-1]["loss"] < rows[1]["loss"], rows
+    else:
+        assert all(r["loss"] > 0 for r in rows[1:])
     assert all(r["val_alignment_error_raw"] > 0 for r in rows)
     encoder, config = load_checkpoint(tmp_path / "run/best.pt")
     assert config.method == method and not encoder.training

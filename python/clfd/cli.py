@@ -95,6 +95,54 @@ def embed(args: argparse.Namespace) -> int:
     return 0
 
 
+def evaluate(args: argparse.Namespace) -> int:
+    """Test-split alignment error of trained encoders; with --suite also TCC's suite (phase
+    classification at 10/50/100 % labels, progression R^2, Kendall's tau, retrieval)."""
+    import json
+    import pathlib
+
+    from clfd import suite
+    from clfd.data import DemoStore
+    from clfd.evaluate import mean_interval, split_alignment_error
+    from clfd.train import load_checkpoint
+
+    store = DemoStore(args.data)
+    seen = args.seen.split(",") if args.seen else list(store.cameras[:3])
+    try:
+        seeds = [int(x) for x in args.seeds.split(",") if x.strip()]
+    except ValueError:
+        raise clfd.InvalidInputError(
+            f"--seeds must be comma-separated integers, e.g. 0,1,2; got {args.seeds!r}"
+        ) from None
+    runs, errors = [], []
+    for checkpoint in args.checkpoint:
+        encoder, config = load_checkpoint(checkpoint)
+        error = split_alignment_error(encoder, config, store, seen)["normalised"]
+        errors.append(error)
+        print(
+            f"{checkpoint}: test alignment error {error:.2f} % ({config.method}/{config.encoder})"
+        )
+        if args.suite:
+            result = suite.run_suite(encoder, config, store, seen=seen, seeds=seeds, progress=True)
+            result["checkpoint"] = checkpoint
+            result["method"] = config.method
+            runs.append(result)
+            if not result["phases"]:
+                for note in result["skipped"]:
+                    print(f"  skipped: {note}")
+    summary = {"test_alignment_error": mean_interval(errors)}
+    if args.suite:
+        label = runs[0]["method"] if len({r["method"] for r in runs}) == 1 else "runs"
+        print("\n".join(suite.report_section({label: runs})))
+        summary["suite"] = {"runs": runs, "summary": suite.summarise(runs)}
+    if args.out:
+        path = pathlib.Path(args.out)
+        path.parent.mkdir(parents=True, exist_ok=True)
+        path.write_text(suite.dumps(summary) if args.suite else json.dumps(summary, indent=2))
+        print(f"wrote {path}")
+    return 0
+
+
 def main(argv: list[str] | None = None) -> int:
     from clfd import reproduce, video  # torch loads here, not on `import clfd.cli`
 
@@ -115,13 +163,20 @@ def main(argv: list[str] | None = None) -> int:
     gen.add_argument("--splits", default="100/25/25", help="train/val/test proportions")
     gen.add_argument("--config", default=None, help="scene config (TOML)")
     gen.add_argument("--check", action="store_true", help="verify the data set at --out")
-    commands.add_parser("train", help="train an encoder (CLfD, TCN or CMC); see clfd train -h")
+    commands.add_parser("train", help="train an encoder (CLfD, TCN, CMC or TCC); see clfd train -h")
     emb = commands.add_parser("embed", help=embed.__doc__)
     emb.add_argument("--checkpoint", required=True, help="best.pt or last.pt of a run")
     emb.add_argument("--data", required=True, help="data set directory")
     emb.add_argument("--split", default="test", help="train, val, test or all")
     emb.add_argument("--cameras", default=None, help="comma-separated (default: all)")
     emb.add_argument("--out", default=None, help="output .npz (default: beside the checkpoint)")
+    ev = commands.add_parser("evaluate", help=evaluate.__doc__)
+    ev.add_argument("--checkpoint", required=True, nargs="+", help="best.pt of one or more runs")
+    ev.add_argument("--data", required=True, help="data set directory")
+    ev.add_argument("--suite", action="store_true", help="also run the temporal suite")
+    ev.add_argument("--seen", default=None, help="seen cameras (default: the first 3)")
+    ev.add_argument("--seeds", default="0,1,2", help="label-draw seeds for the suite")
+    ev.add_argument("--out", default=None, help="write the results here (.json)")
     rep = commands.add_parser(
         "reproduce", help="the whole chain: data, training, evaluation, report"
     )
@@ -161,6 +216,8 @@ def _dispatch(args: argparse.Namespace) -> int:
         return gen_demos(args)
     if args.command == "embed":
         return embed(args)
+    if args.command == "evaluate":
+        return evaluate(args)
     if args.command == "demo":
         return demo(args.out)
     info()

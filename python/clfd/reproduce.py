@@ -29,7 +29,7 @@ import numpy as np
 import torch
 
 import clfd
-from clfd import data, metrics
+from clfd import data, metrics, suite
 from clfd.encoders import ProjectionHead, build_encoder
 from clfd.evaluate import (
     STAGE_GROUPS,
@@ -99,6 +99,7 @@ class Profile:
     rl_actions: str = "end_effector"  # or "joint", the paper's joint velocities
     rl_demo_episodes: int = 0  # goal-demo episodes seeding the replay buffer (0: the paper's)
     rl_demo_cloning: float = 0.0
+    suite: bool = True  # the temporal evaluation suite (clfd.suite) on every run
     notes: tuple[str, ...] = field(default_factory=tuple)
 
 
@@ -462,6 +463,10 @@ def reproduce(
         label: [{k: v for k, v in r.items() if k != "rewards"} for r in agent_runs]
         for label, agent_runs in rl_results.items()
     }
+    if profile.suite:  # the temporal suite, as its own section (clfd.suite)
+        say("[5/5] temporal evaluation suite")
+        suites = suite.evaluate_runs(out, store, runs, seen=seen, seeds=profile.seeds, say=say)
+        suite.add_to_report(path, suite.report_section(suites))
     (out / "results.json").write_text(json.dumps({"runs": results, "rl": rl_rows}, indent=2))
     return path
 
@@ -604,10 +609,10 @@ def _claims(
     if "clfd" in profile.methods:
         for encoder in profile.encoders:
             ours = _alignment_summaries(profile, results, encoder, "clfd")["test_alignment_error"]
-            for other in (m for m in profile.methods if m != "clfd"):
+            paper = PAPER_ALIGNMENT[("PickPlace", encoder)]
+            for other in (m for m in profile.methods if m != "clfd" and m in paper):
                 theirs = _alignment_summaries(profile, results, encoder, other)
                 theirs = theirs["test_alignment_error"]
-                paper = PAPER_ALIGNMENT[("PickPlace", encoder)]
                 lines.append(
                     f"| alignment, {encoder} encoder: CLfD below {other.upper()} "
                     f"({paper['clfd']:.2f} vs {paper[other]:.2f} %) | "
