@@ -279,7 +279,9 @@ def _flat(per_demo: list[list[np.ndarray]], cameras: Sequence[int]) -> np.ndarra
 
 def _per_frame(
     values: Sequence[np.ndarray], per_demo: list[list[np.ndarray]], cameras: Sequence[int]
-):
+) -> np.ndarray:
+    """``values[d]`` (one entry per step of demo ``d``) repeated per camera, in ``_flat``'s
+    row order."""
     return np.concatenate([values[d] for d in range(len(per_demo)) for _ in cameras])
 
 
