@@ -135,7 +135,10 @@ PROFILES = {
         splits=(12, 4, 4),
         resolution=64,
         image_sizes={"resnet18": 0, "tcn": 0},
-        methods=METHODS,
+        # The committed result (docs/results/standard) was made before TCC and the temporal
+        # suite came: the profile keeps to it, so that its command reproduces that result.
+        methods=("clfd", "tcn", "cmc"),
+        suite=False,
         encoders=("resnet18", "tcn"),
         seeds=(0, 1, 2),
         epochs=20,
