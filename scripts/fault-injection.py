@@ -37,6 +37,8 @@ import torch
 from clfd import data
 
 CLI = [sys.executable, "-m", "clfd.cli"]
+# One log time origin for every data set made here, so independent runs compare byte for byte.
+os.environ.setdefault("SOURCE_DATE_EPOCH", "1797292800")
 GEN = ["--demos", "4", "--res", "24", "--cameras", "front,top", "--jobs", "2", "--splits", "2/1/1"]
 
 

@@ -17,6 +17,10 @@ def test_info_check_and_help(tiny_demos):
     assert info.returncode == 0 and "metric kernels:" in info.stdout
     check = _clfd("gen-demos", "--out", tiny_demos, "--check")
     assert check.returncode == 0 and "0 problem(s)" in check.stdout
+    # clfd-gen-demos's form too, with its output (#18: one --check syntax for both).
+    same = _clfd("gen-demos", "--check", tiny_demos)
+    assert same.returncode == 0, same.stderr
+    assert same.stdout == check.stdout == f"{tiny_demos}: 3 demo files, 0 problem(s)\n"
     help_text = _clfd("reproduce", "--help").stdout
     assert "quick" in help_text and "paper" in help_text and "--data" in help_text
 

@@ -51,6 +51,7 @@ def test_states_have_one_row_per_step_and_label_pick_then_place(tiny_demos):
 
 def test_every_message_decodes_with_the_official_mcap_reader(tiny_demos):
     store = data.DemoStore(tiny_demos)
+    origin = data.manifest(store)["time_origin_ns"]
     path = pathlib.Path(tiny_demos) / "demo_00000.mcap"
     counts: dict[str, int] = {}
     schemas: dict[str, str] = {}
@@ -59,11 +60,11 @@ def test_every_message_decodes_with_the_official_mcap_reader(tiny_demos):
         for schema, channel, message, decoded in reader.iter_decoded_messages():
             counts[channel.topic] = counts.get(channel.topic, 0) + 1
             schemas[channel.topic] = schema.name
-            if channel.topic == "/camera/front/image" and message.log_time == 0:
+            if channel.topic == "/camera/front/image" and message.log_time == origin:
                 assert decoded.encoding == "rgb8" and (decoded.width, decoded.height) == (32, 32)
                 ours = store.read_frame(0, 0, "front")
                 assert bytes(decoded.data) == ours.tobytes()
-            if channel.topic == "/robot/joint_states" and message.log_time == 0:
+            if channel.topic == "/robot/joint_states" and message.log_time == origin:
                 assert [j.name for j in decoded.joints][:2] == ["panda_joint1", "panda_joint2"]
         metadata = {m.name: m.metadata for m in reader.iter_metadata()}
     steps = store.demos()[0]["steps"]
@@ -72,7 +73,57 @@ def test_every_message_decodes_with_the_official_mcap_reader(tiny_demos):
     assert schemas["/box/pose"] == "foxglove.PoseInFrame"
     assert schemas["/task/state"] == "clfd.TaskState"
     assert all(n == steps for n in counts.values()), counts
+    assert schemas["/camera/front/calibration"] == "foxglove.CameraCalibration"
+    assert schemas["/tf"] == "foxglove.FrameTransforms"
     assert metadata["clfd.demo"]["split"] == "train"
+    assert int(metadata["clfd.demo"]["time_origin_ns"]) == origin
+
+
+def test_foxglove_can_place_the_cameras_and_the_box_and_shows_a_real_date(tiny_demos):
+    # Regression test for #18: no calibrations, no transforms, log times from 1970.
+    store = data.DemoStore(tiny_demos)
+    manifest = data.manifest(store)
+    origin = manifest["time_origin_ns"]
+    assert origin > 1_700_000_000 * 10**9, "the time origin is the generation's wall clock"
+    hz = manifest["control_hz"]
+    first: dict[str, object] = {}
+    times: dict[str, list[int]] = {}
+    with open(pathlib.Path(tiny_demos) / "demo_00000.mcap", "rb") as f:
+        reader = make_reader(f, decoder_factories=[DecoderFactory()])
+        for _, channel, message, decoded in reader.iter_decoded_messages():
+            times.setdefault(channel.topic, []).append(message.log_time)
+            first.setdefault(channel.topic, decoded)
+    steps = store.demos()[0]["steps"]
+    # Simulated time stays: log time minus the origin is step / control rate.
+    expected = [origin + round(s * 1e9 / hz) for s in range(steps)]
+    assert max(abs(a - b) for a, b in zip(times["/tf"], expected, strict=True)) <= 1
+    tf = {t.child_frame_id: t for t in first["/tf"].transforms}
+    assert {"box", "goal", "panda_hand", "panda_link0", *TINY["cameras"]} <= set(tf)
+    assert {t.parent_frame_id for t in tf.values()} == {"world"}
+    box = tf["box"].translation
+    np.testing.assert_allclose([box.x, box.y, box.z], store.states(0)["box_position"][0], atol=1e-6)
+    # The box's centre through the front camera's transform and calibration lands on red.
+    calibration = first["/camera/front/calibration"]
+    assert calibration.frame_id == "front" and (calibration.width, calibration.height) == (32, 32)
+    camera = tf["front"]
+    q = camera.rotation
+    x, y, z, w = q.x, q.y, q.z, q.w
+    rotation = np.array(  # camera-to-world
+        [
+            [1 - 2 * (y * y + z * z), 2 * (x * y - z * w), 2 * (x * z + y * w)],
+            [2 * (x * y + z * w), 1 - 2 * (x * x + z * z), 2 * (y * z - x * w)],
+            [2 * (x * z - y * w), 2 * (y * z + x * w), 1 - 2 * (x * x + y * y)],
+        ]
+    )
+    eye = np.array([camera.translation.x, camera.translation.y, camera.translation.z])
+    p = rotation.T @ (np.array([box.x, box.y, box.z]) - eye)
+    k = np.array(calibration.K).reshape(3, 3)
+    u, v, _ = k @ (p / p[2])
+    image = store.read_frame(0, 0, "front").astype(int)
+    col, row = round(u), round(v)
+    patch = image[max(row - 1, 0) : row + 2, max(col - 1, 0) : col + 2].reshape(-1, 3)
+    red = (patch[:, 0] > 60) & (patch[:, 0] > 2 * patch[:, 1]) & (patch[:, 0] > 2 * patch[:, 2])
+    assert red.any(), f"no red around ({u:.1f}, {v:.1f}): {patch.tolist()}"
 
 
 def test_frames_are_read_the_same_from_dataloader_workers(tiny_demos):
@@ -135,9 +186,12 @@ def test_a_corrupt_file_is_a_data_error_naming_it_and_verify_reports_it(tiny_dem
     assert data.verify(tiny_demos) == []
 
 
-def test_a_killed_generation_resumes_and_matches_an_uninterrupted_one(tmp_path):
+def test_a_killed_generation_resumes_and_matches_an_uninterrupted_one(tmp_path, monkeypatch):
     args = ["--demos", "3", "--res", "24", "--cameras", "front,top", "--jobs", "1"]
     cli = [sys.executable, "-m", "clfd.cli", "gen-demos"]
+    # Log times start at the data set's creation; the two data sets get one origin so their
+    # files can be compared byte for byte (a resume keeps its manifest's origin anyway).
+    monkeypatch.setenv("SOURCE_DATE_EPOCH", "1797292800")
     whole = tmp_path / "whole"
     subprocess.run([*cli, "--out", str(whole), *args], check=True, capture_output=True)
 
@@ -170,6 +224,24 @@ def test_the_default_robot_is_example_robot_data_s_panda_when_installed(monkeypa
     assert pathlib.Path(path).is_file()
     monkeypatch.setenv("CLFD_PANDA_URDF", "/somewhere/else.urdf")
     assert data.panda_urdf() == "/somewhere/else.urdf"
+
+
+def test_the_manifest_records_the_robot_and_the_scene(tiny_demos, small_demos, monkeypatch):
+    # #18: one robot per data set, said in its manifest.
+    import hashlib
+
+    monkeypatch.delenv("CLFD_PANDA_URDF", raising=False)
+    real = data.manifest(data.DemoStore(tiny_demos))  # made with robot_urdf="auto"
+    robot = real["robot"]
+    assert robot["urdf"] == os.path.realpath(data.panda_urdf())
+    assert robot["name"] == "panda"
+    with open(robot["urdf"], "rb") as f:
+        assert robot["urdf_sha256"] == hashlib.sha256(f.read()).hexdigest()
+    assert real["scene"]["robot"]["urdf"] == robot["urdf"]
+    assert real["scene"]["physics"]["control_hz"] == real["control_hz"]
+    bundled = data.manifest(data.DemoStore(small_demos))["robot"]  # robot_urdf=None
+    assert bundled["urdf"] is None and bundled["name"] == "panda_lowpoly"
+    assert bundled == clfd._native.robot_info(None)
 
 
 def test_an_unreadable_urdf_is_a_data_error_naming_it(tmp_path):

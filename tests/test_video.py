@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import pathlib
+import warnings
 
 import av
 import matplotlib.image
@@ -132,16 +133,20 @@ def test_import_resumed_with_another_seed_mixed_splits_now_refused(tmp_path):
     assert len(data.DemoStore(str(out))) == first["demos"]
 
 
-def test_views_of_different_length_are_trimmed_or_refused(tmp_path):
+def test_views_of_different_length_are_trimmed_or_refused(tmp_path, caplog):
     src = tmp_path / "src"
     for s in range(3):
         for view, n in ((0, FRAMES), (1, FRAMES - 1 if s == 0 else FRAMES)):
             folder = src / f"seq{s}"
             folder.mkdir(parents=True, exist_ok=True)
             _write_video(folder / f"cam{view}.mp4", [_scene(t, view) for t in range(n)])
-    with pytest.warns(UserWarning, match="trimmed to 23"):
+    with warnings.catch_warnings():
+        warnings.simplefilter("error")  # a log line now, not a UserWarning with a source line
         report = import_videos(src, tmp_path / "a", layout="videos", resolution=16, progress=False)
     assert report["trimmed"] == ["seq0"]
+    lines = [r for r in caplog.records if r.name == "clfd.video"]
+    assert [r.levelname for r in lines] == ["WARNING"]
+    assert lines[0].getMessage() == "sequence seq0: views have [24, 23] frames; trimmed to 23"
     with pytest.raises(DataError, match="seq0: its views have"):
         import_videos(
             src, tmp_path / "b", layout="videos", resolution=16, tolerance=0.01, progress=False

@@ -3,6 +3,8 @@
 from __future__ import annotations
 
 import argparse
+import logging
+import pathlib
 import platform
 import sys
 
@@ -45,12 +47,23 @@ def gen_demos(args: argparse.Namespace) -> int:
     """Generates (or resumes) a demo data set, or checks one with --check."""
     from clfd import data
 
-    if args.check:
-        problems = data.verify(args.out)
+    if args.check is not None:  # `--check DIR` or `--out DIR --check`, as clfd-gen-demos
+        target = args.out if args.check is True else args.check
+        if not target:
+            raise clfd.InvalidInputError("--check needs a directory (--check DIR)")
+        problems = data.verify(target)
         for _, problem in problems:
             print(f"BAD {problem}")  # every problem names its file
-        print(f"{args.out}: {len(problems)} problem(s)")
+        demos = len(list(pathlib.Path(target).glob("demo_?????.mcap")))
+        print(f"{target}: {demos} demo files, {len(problems)} problem(s)")
         return 1 if problems else 0
+    if not args.out:
+        raise clfd.InvalidInputError("--out is required (or --check DIR)")
+    robot = data.resolve_robot(
+        None if args.robot_urdf == "bundled" else args.robot_urdf, args.config
+    )
+    info_ = clfd._native.robot_info(robot)
+    print(f"robot: {info_['name']} ({info_['urdf'] or 'bundled low-poly Panda'})")
     cameras = None if args.cameras == "all" else args.cameras.split(",")
     shard = _ints("--shard", args.shard, 2, "i/n, e.g. 0/2")
     splits = _ints("--splits", args.splits, 3, "train/val/test, e.g. 100/25/25")
@@ -65,6 +78,7 @@ def gen_demos(args: argparse.Namespace) -> int:
         png=args.png,
         splits=splits,  # type: ignore[arg-type]
         config=args.config,
+        robot_urdf=robot,
     )
     print(
         f"{args.out}: wrote {report['written']} demos ({report['skipped']} already there), "
@@ -95,8 +109,23 @@ def embed(args: argparse.Namespace) -> int:
     return 0
 
 
+def _log_to_stderr() -> None:
+    """Conditions worth telling (views trimmed on import, TensorBoard off) as one line each,
+    ``clfd.video: sequence 3: views have [24, 23] frames; trimmed to 23``, not as warnings with
+    a source line."""
+    logger = logging.getLogger("clfd")
+    if not logger.handlers:
+        handler = logging.StreamHandler(sys.stderr)
+        handler.setFormatter(logging.Formatter("%(name)s: %(message)s"))
+        logger.addHandler(handler)
+        logger.setLevel(logging.INFO)
+        logger.propagate = False
+
+
 def main(argv: list[str] | None = None) -> int:
     from clfd import reproduce, video  # torch loads here, not on `import clfd.cli`
+
+    _log_to_stderr()
 
     parser = argparse.ArgumentParser(prog="clfd", description=__doc__)
     commands = parser.add_subparsers(dest="command", required=True)
@@ -104,7 +133,7 @@ def main(argv: list[str] | None = None) -> int:
     demo_parser = commands.add_parser("demo", help=demo.__doc__)
     demo_parser.add_argument("--out", default="reports/quick", help="report directory")
     gen = commands.add_parser("gen-demos", help=gen_demos.__doc__)
-    gen.add_argument("--out", required=True, help="data set directory")
+    gen.add_argument("--out", default=None, help="data set directory")
     gen.add_argument("--demos", type=int, default=150)
     gen.add_argument("--res", type=int, default=128, help="image side in pixels")
     gen.add_argument("--cameras", default="all", help="all, or a comma-separated list")
@@ -114,7 +143,20 @@ def main(argv: list[str] | None = None) -> int:
     gen.add_argument("--png", action="store_true", help="store PNG instead of raw RGB")
     gen.add_argument("--splits", default="100/25/25", help="train/val/test proportions")
     gen.add_argument("--config", default=None, help="scene config (TOML)")
-    gen.add_argument("--check", action="store_true", help="verify the data set at --out")
+    gen.add_argument(
+        "--robot-urdf",
+        default="auto",
+        help="auto (the config's, CLFD_PANDA_URDF, example-robot-data's Panda, else the "
+        "bundled one), bundled, or a URDF path; recorded in the manifest",
+    )
+    gen.add_argument(
+        "--check",
+        nargs="?",
+        const=True,
+        default=None,
+        metavar="DIR",
+        help="verify the data set DIR (or --out), as clfd-gen-demos --check DIR",
+    )
     commands.add_parser("train", help="train an encoder (CLfD, TCN or CMC); see clfd train -h")
     emb = commands.add_parser("embed", help=embed.__doc__)
     emb.add_argument("--checkpoint", required=True, help="best.pt or last.pt of a run")

@@ -18,29 +18,42 @@ import sys
 from collections.abc import Sequence
 from typing import Any
 
-from clfd._native import DemoStore, InvalidInputError, generate_demos, verify_demos
-
-__all__ = ["DemoStore", "generate", "manifest", "panda_urdf", "verify"]
-
-_EXAMPLE_ROBOT_DATA_PANDA = (
-    "cmeel.prefix/share/example-robot-data/robots/panda_description/urdf/panda.urdf"
+from clfd._native import (
+    DemoStore,
+    InvalidInputError,
+    generate_demos,
+    resolve_robot_urdf,
+    verify_demos,
 )
+
+__all__ = ["DemoStore", "generate", "manifest", "panda_urdf", "resolve_robot", "verify"]
+
+
+def resolve_robot(
+    robot_urdf: str | os.PathLike[str] | None = "auto",
+    config: str | os.PathLike[str] | None = None,
+) -> str | None:
+    """The robot URDF to make a data set with, resolved as ``clfd-gen-demos`` resolves it.
+
+    ``robot_urdf`` is ``"auto"`` (the default), ``None`` or ``"bundled"`` (the low-poly Panda
+    bundled in the Rust crate), or a URDF path. ``"auto"`` takes, in order: the ``[robot]
+    urdf`` of ``config``, ``CLFD_PANDA_URDF``, the real Panda of the installed PyPI package
+    ``example-robot-data`` (STL collision meshes, DAE visuals), else the bundled Panda.
+    Returns the path, or ``None`` for the bundled Panda.
+    """
+    requested = "bundled" if robot_urdf is None else os.fspath(robot_urdf)
+    found = resolve_robot_urdf(
+        requested,
+        config=os.fspath(config) if config else None,
+        search=[p for p in sys.path if p and pathlib.Path(p).is_dir()],
+    )
+    return os.fspath(found) if found is not None else None
 
 
 def panda_urdf() -> str | None:
-    """The Panda the simulator loads by default from Python.
-
-    ``CLFD_PANDA_URDF`` if set, else the real Panda of the installed PyPI package
-    ``example-robot-data`` (STL collision meshes, DAE visuals), else ``None``: the low-poly
-    Panda bundled in the Rust crate (what ``cargo test`` and the Rust binaries use).
-    """
-    if os.environ.get("CLFD_PANDA_URDF"):
-        return os.environ["CLFD_PANDA_URDF"]
-    for entry in sys.path:
-        candidate = pathlib.Path(entry) / _EXAMPLE_ROBOT_DATA_PANDA
-        if candidate.is_file():
-            return str(candidate)
-    return None
+    """The Panda the simulator loads by default from Python: :func:`resolve_robot` of
+    ``"auto"`` without a config (``None``: the bundled low-poly Panda)."""
+    return resolve_robot("auto")
 
 
 def generate(
@@ -60,9 +73,10 @@ def generate(
 ) -> dict[str, Any]:
     """Generates (or resumes) a data set of scripted demos; see ``clfd-gen-demos --help``.
 
-    ``robot_urdf="auto"`` takes :func:`panda_urdf` (the real Panda when example-robot-data
-    is installed); ``None`` the bundled low-poly Panda; a path, any Panda-like URDF. A robot
-    set in ``config`` is overridden unless ``robot_urdf`` is ``None``.
+    The robot is :func:`resolve_robot` of ``robot_urdf`` and ``config`` (``"auto"``: the
+    config's, ``CLFD_PANDA_URDF``, the real Panda when example-robot-data is installed, else
+    the bundled low-poly Panda; ``None``: the bundled one; a path: any Panda-like URDF) and
+    is recorded in the manifest (name, path, SHA-256) with the scene config.
 
     Returns the run's report: written, skipped (already there), failed_seeds, given_up,
     frames, seconds.
@@ -94,7 +108,7 @@ def generate(
         png=png,
         splits=splits,
         config=os.fspath(config) if config else None,
-        robot_urdf=panda_urdf() if robot_urdf == "auto" else robot_urdf and os.fspath(robot_urdf),
+        robot_urdf=resolve_robot(robot_urdf, config) or "bundled",
         progress=progress,
     )
 

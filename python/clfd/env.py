@@ -43,8 +43,10 @@ buffer).
 from __future__ import annotations
 
 import dataclasses
+import json
 import math
 import os
+import pathlib
 import warnings
 from collections.abc import Sequence
 from typing import Any
@@ -54,8 +56,8 @@ import numpy as np
 import torch
 from gymnasium import spaces
 
-from clfd import _native
-from clfd.data import DemoStore, panda_urdf
+from clfd import _native, data
+from clfd.data import DemoStore
 from clfd.datasets import FrameIndex, Preprocess
 
 __all__ = [
@@ -179,9 +181,49 @@ def goal_frames(store: DemoStore, demo: int, stage: str) -> tuple[int, int]:
     return (0, boundary) if stage == "pick" else (boundary, int(info["steps"]) - 1)
 
 
+def dataset_robot(
+    store: DemoStore, robot_urdf: str | os.PathLike[str] | None = "auto"
+) -> str | None:
+    """The robot URDF to simulate the demos of ``store`` with (``None``: the bundled Panda).
+
+    ``"auto"`` takes the robot its manifest records (``clfd gen-demos`` records it; older data
+    sets fall back to :func:`clfd.data.resolve_robot`). ``None``, ``""`` or ``"bundled"`` ask
+    for the bundled Panda, a path for that URDF; either must be the recorded robot (same
+    SHA-256), so a wrong robot is an error up front instead of a replay mismatch later.
+
+    Raises:
+        ValueError: the recorded URDF is gone, or the asked-for robot is another one.
+    """
+    recorded = data.manifest(store).get("robot")
+    if robot_urdf == "auto":
+        if recorded is None:
+            return data.resolve_robot("auto")
+        urdf = recorded["urdf"]
+        if urdf is not None and not pathlib.Path(urdf).is_file():
+            raise ValueError(
+                f"{store.path} was made with robot {recorded['name']} from {urdf}, which is not "
+                "there any more: pass robot_urdf (--robot-urdf) a copy of that URDF"
+            )
+    else:
+        urdf = None if robot_urdf in (None, "", "bundled") else os.fspath(robot_urdf)  # type: ignore[arg-type]
+    if recorded is not None:
+        asked = _native.robot_info(urdf)
+        if asked["urdf_sha256"] != recorded["urdf_sha256"]:
+            made = recorded["urdf"] or "the bundled low-poly Panda"
+            given = asked["urdf"] or "the bundled low-poly Panda"
+            raise ValueError(
+                f"{store.path} was made with robot {recorded['name']} ({made}, sha256 "
+                f"{recorded['urdf_sha256'][:12]}), not {asked['name']} ({given}, sha256 "
+                f"{asked['urdf_sha256'][:12]}): leave robot_urdf at 'auto' to use the data "
+                "set's robot"
+            )
+    return urdf
+
+
 class PandaPickPlaceEnv(gym.Env):
     """See the module docstring. ``encoder`` is a checkpoint of ``clfd train`` (needed for the
-    ``embedding`` goal); ``demos`` a data set of ``clfd gen-demos`` made with the same robot."""
+    ``embedding`` goal); ``demos`` a data set of ``clfd gen-demos``, whose robot and scene
+    the environment simulates (``robot_urdf``: see :func:`dataset_robot`)."""
 
     metadata = {"render_modes": ["rgb_array"], "render_fps": 20}
 
@@ -242,8 +284,13 @@ class PandaPickPlaceEnv(gym.Env):
         self.actions, self.yaw, self.max_speed = actions, yaw, max_speed
         self.ee_step, self.yaw_step = ee_step, yaw_step
         self.render_mode = render_mode
-        urdf = panda_urdf() if robot_urdf == "auto" else robot_urdf
-        self.sim = _native.Sim(robot_urdf=os.fspath(urdf) if urdf else None, seed=0)
+        self.robot_urdf = dataset_robot(self.store, robot_urdf)
+        scene = data.manifest(self.store).get("scene")
+        self.sim = _native.Sim(
+            robot_urdf=self.robot_urdf,
+            scene_json=json.dumps(scene) if scene is not None else None,
+            seed=0,
+        )
         _, _, self.velocity_limits = self.sim.joint_limits()
         self.encoder = _Encoder(encoder, embedding_dim, device) if goal == "embedding" else None
         self._goals: dict[int, tuple[np.ndarray, bytes | None]] = {}

@@ -25,11 +25,11 @@ from __future__ import annotations
 
 import argparse
 import json
+import logging
 import os
 import pathlib
 import re
 import sys
-import warnings
 from collections.abc import Iterator, Sequence
 from dataclasses import dataclass
 
@@ -38,6 +38,8 @@ import numpy as np
 from clfd import DataError, _native
 
 __all__ = ["LAYOUTS", "Recording", "find_sequences", "import_videos"]
+
+log = logging.getLogger(__name__)
 
 LAYOUTS = ("pouring", "frames", "videos")
 VIDEO_SUFFIXES = (".mov", ".mp4", ".avi", ".mkv", ".webm")
@@ -275,9 +277,8 @@ def import_videos(
                 f"{tolerance:.0%} apart (raise --tolerance to trim them to the shortest)"
             )
         if len(set(lengths)) > 1:
-            warnings.warn(
-                f"sequence {seq.name}: views have {lengths} frames; trimmed to {min(lengths)}",
-                stacklevel=2,
+            log.warning(
+                "sequence %s: views have %s frames; trimmed to %d", seq.name, lengths, min(lengths)
             )
             trimmed.append(seq.name)
         writer = _native.ImageDemoWriter(str(out), index)

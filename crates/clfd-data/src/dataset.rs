@@ -60,6 +60,30 @@ pub struct Manifest {
     /// Where the demos come from (`clfd-sim`, or the importer and its source).
     pub source: String,
     pub software: String,
+    /// Log time of simulated time 0 of every demo, nanoseconds since the Unix epoch: set when
+    /// the data set is created (a resume keeps it, so resumed demos are byte-identical to
+    /// uninterrupted ones). 0 in data sets made before it existed.
+    #[serde(default)]
+    pub time_origin_ns: u64,
+    /// The robot the demos were made with; `None` for imported videos and for data sets made
+    /// before it was recorded.
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub robot: Option<RobotInfo>,
+    /// The scene config the demos were made with (the simulator's `SceneConfig`, as JSON).
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub scene: Option<serde_json::Value>,
+}
+
+/// Which robot a data set was made with: enough to load the same one again and to notice
+/// another one.
+#[derive(Debug, Clone, PartialEq, Eq, Serialize, Deserialize)]
+pub struct RobotInfo {
+    /// The URDF's `<robot name>`.
+    pub name: String,
+    /// The URDF file, absolute; `None` for the low-poly Panda bundled in the simulator.
+    pub urdf: Option<String>,
+    /// SHA-256 of the URDF text, hex (meshes are not hashed).
+    pub urdf_sha256: String,
 }
 
 impl Manifest {
@@ -92,6 +116,9 @@ impl Manifest {
             seed,
             source: source.into(),
             software: format!("clfd {}", env!("CARGO_PKG_VERSION")),
+            time_origin_ns: 0,
+            robot: None,
+            scene: None,
         }
     }
 
@@ -155,15 +182,26 @@ fn parse_index(name: &str) -> Option<usize> {
 
 impl Dataset {
     /// Writes `manifest.json` in `dir` (creating it), or checks that the one there matches:
-    /// a resumed or sharded generation must not mix settings.
-    pub fn create(dir: &Path, manifest: &Manifest) -> Result<(), DataError> {
+    /// a resumed or sharded generation must not mix settings. Returns the manifest in force:
+    /// the one already there keeps its `time_origin_ns` (and, in data sets made before they
+    /// were recorded, its missing robot and scene are not compared).
+    pub fn create(dir: &Path, manifest: &Manifest) -> Result<Manifest, DataError> {
         manifest.check().map_err(DataError::InvalidInput)?;
+        // As it will read back: the scene's f32 values become other f64s in a JSON value than
+        // the ones parsed from the file, and would never compare equal.
+        let manifest: Manifest = serde_json::to_string(manifest)
+            .and_then(|text| serde_json::from_str(&text))
+            .map_err(|e| DataError::InvalidInput(e.to_string()))?;
+        let manifest = &manifest;
         std::fs::create_dir_all(dir).map_err(|e| DataError::io(dir, e))?;
         let path = dir.join(MANIFEST);
         if path.exists() {
             let existing = Self::read_manifest(dir)?;
             let same = Manifest {
                 software: existing.software.clone(),
+                time_origin_ns: existing.time_origin_ns,
+                robot: existing.robot.as_ref().and(manifest.robot.clone()),
+                scene: existing.scene.as_ref().and(manifest.scene.clone()),
                 ..manifest.clone()
             };
             if existing != same {
@@ -182,10 +220,15 @@ impl Dataset {
                     "seed",
                     "source",
                     "format_version",
+                    "robot",
+                    "scene",
                 ]
                 .iter()
                 .filter(|k| old.get(**k) != new.get(**k))
-                .map(|k| format!("{k}: {} -> {}", old[*k], new[*k]))
+                .map(|k| match *k {
+                    "scene" => "scene config differs".to_owned(),
+                    _ => format!("{k}: {} -> {}", old[*k], new[*k]),
+                })
                 .collect();
                 return Err(DataError::Manifest {
                     path,
@@ -195,13 +238,14 @@ impl Dataset {
                     ),
                 });
             }
-            return Ok(());
+            return Ok(existing);
         }
         let text = serde_json::to_string_pretty(manifest)
             .map_err(|e| DataError::InvalidInput(e.to_string()))?;
         let tmp = dir.join("manifest.json.partial");
         std::fs::write(&tmp, text).map_err(|e| DataError::io(&tmp, e))?;
-        std::fs::rename(&tmp, &path).map_err(|e| DataError::io(&path, e))
+        std::fs::rename(&tmp, &path).map_err(|e| DataError::io(&path, e))?;
+        Ok(manifest.clone())
     }
 
     fn read_manifest(dir: &Path) -> Result<Manifest, DataError> {

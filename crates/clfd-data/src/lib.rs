@@ -6,7 +6,10 @@
 //! (`foxglove.RawImage` or `foxglove.CompressedImage` on `/camera/<name>/image`,
 //! `foxglove.JointStates` on `/robot/joint_states`, `foxglove.PoseInFrame` on `/box/pose`,
 //! `/goal/pose` and `/robot/tcp_pose`) and `clfd.TaskState` (stage, success, grasp, action)
-//! on `/task/state`; every message of one control step carries the same log time. A demo is
+//! on `/task/state`, and for Foxglove's 3D panel `foxglove.CameraCalibration` on
+//! `/camera/<name>/calibration` and `foxglove.FrameTransforms` on `/tf`; every message of one
+//! control step carries the same log time (a real date: the data set's time origin plus the
+//! step's simulated time). A demo is
 //! written to `*.mcap.partial` and renamed when complete, so a crash loses only the demo in
 //! progress. [`DemoFile`] reads any frame through the MCAP summary and message indexes with a
 //! cache of decompressed chunks; [`Dataset`] reads batches in parallel.
@@ -17,11 +20,11 @@ mod messages;
 mod reader;
 mod writer;
 
-pub use dataset::{demo_file_name, Dataset, DemoInfo, Manifest, Split, FORMAT_VERSION};
+pub use dataset::{demo_file_name, Dataset, DemoInfo, Manifest, RobotInfo, Split, FORMAT_VERSION};
 pub use error::DataError;
 pub use messages::{ImageEncoding, TaskState, Topics};
 pub use reader::{DemoFile, DemoMetadata, DemoStates};
-pub use writer::{DemoWriter, RobotRecord, StepRecord};
+pub use writer::{CameraIntrinsics, DemoWriter, FramePose, RobotRecord, StepRecord};
 
 /// The largest image side a data set may declare. Sizes come from files: a manifest of
 /// 65536 x 65536 overflowed a multiply and asked for 2 TB; one of 0 divided by zero.

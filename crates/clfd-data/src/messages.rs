@@ -14,10 +14,18 @@ impl Topics {
     pub const BOX_POSE: &'static str = "/box/pose";
     pub const GOAL_POSE: &'static str = "/goal/pose";
     pub const TASK_STATE: &'static str = "/task/state";
+    /// `foxglove.FrameTransforms`: every frame's pose in `world` at the step (robot links,
+    /// cameras, box, goal), what Foxglove's 3D panel places things with.
+    pub const TRANSFORMS: &'static str = "/tf";
 
     /// `/camera/<name>/image`.
     pub fn camera(name: &str) -> String {
         format!("/camera/{name}/image")
+    }
+
+    /// `/camera/<name>/calibration` (`foxglove.CameraCalibration`).
+    pub fn calibration(name: &str) -> String {
+        format!("/camera/{name}/calibration")
     }
 
     /// The camera name of an image topic.

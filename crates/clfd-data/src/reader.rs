@@ -93,6 +93,11 @@ pub struct DemoMetadata {
     pub has_robot_state: bool,
     /// The software that wrote it.
     pub software: String,
+    /// Log time of simulated time 0, nanoseconds since the Unix epoch: a message's simulated
+    /// time is its log time minus this (0 in files written before it existed, whose log times
+    /// are simulated time).
+    #[serde(default)]
+    pub time_origin_ns: u64,
 }
 
 impl DemoMetadata {

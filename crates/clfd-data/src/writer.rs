@@ -6,8 +6,8 @@ use std::io::BufWriter;
 use std::path::{Path, PathBuf};
 
 use foxglove::messages::{
-    CompressedImage, JointState, JointStates, Pose, PoseInFrame, Quaternion, RawImage, Timestamp,
-    Vector3,
+    CameraCalibration, CompressedImage, FrameTransform, FrameTransforms, JointState, JointStates,
+    Pose, PoseInFrame, Quaternion, RawImage, Timestamp, Vector3,
 };
 use foxglove::Encode;
 use prost::Message as _;
@@ -36,12 +36,36 @@ pub(crate) const JOINT_NAMES: [&str; 9] = [
 /// Everything recorded at one control step.
 pub struct StepRecord<'a> {
     pub step: u32,
-    /// Simulated time of the step, nanoseconds: the log time of every message of the step.
+    /// Simulated time of the step, nanoseconds. Every message of the step is logged at the
+    /// writer's time origin plus this (see [`DemoWriter::with_time_origin`]).
     pub time_ns: u64,
     /// RGB bytes (`height x width x 3`) per camera, in the writer's camera order.
     pub images: &'a [&'a [u8]],
     /// Robot state; `None` for image-only demos (real videos).
     pub robot: Option<RobotRecord>,
+    /// Frame poses for `/tf` (needs [`DemoWriter::with_calibrations`]); empty without.
+    pub frames: &'a [FramePose],
+}
+
+/// A frame's pose in its parent frame at one step: a robot link, a camera's optical frame
+/// (x right, y down, z forward, as `foxglove.CameraCalibration` wants), the box.
+#[derive(Debug, Clone, PartialEq)]
+pub struct FramePose {
+    pub parent: String,
+    pub frame: String,
+    pub translation: [f32; 3],
+    /// Quaternion `x, y, z, w`.
+    pub rotation: [f32; 4],
+}
+
+/// A pinhole camera's intrinsics in pixels (the principal point with pixel centres at
+/// integer coordinates, as in OpenCV and ROS), written as `foxglove.CameraCalibration`.
+#[derive(Debug, Clone, Copy, PartialEq)]
+pub struct CameraIntrinsics {
+    pub fx: f64,
+    pub fy: f64,
+    pub cx: f64,
+    pub cy: f64,
 }
 
 /// The robot and object state of one step.
@@ -68,6 +92,27 @@ pub struct DemoWriter {
     encoding: ImageEncoding,
     sequence: u32,
     steps: usize,
+    /// Added to every step's simulated time to give its log time.
+    time_origin_ns: u64,
+    /// Per camera (writer order), when calibrations and `/tf` are written.
+    calibrations: Option<Vec<CameraIntrinsics>>,
+}
+
+fn vector(p: [f32; 3]) -> Vector3 {
+    Vector3 {
+        x: p[0] as f64,
+        y: p[1] as f64,
+        z: p[2] as f64,
+    }
+}
+
+fn quaternion(q: [f32; 4]) -> Quaternion {
+    Quaternion {
+        x: q[0] as f64,
+        y: q[1] as f64,
+        z: q[2] as f64,
+        w: q[3] as f64,
+    }
 }
 
 fn pose_in_frame(time: Timestamp, (p, q): ([f32; 3], [f32; 4])) -> PoseInFrame {
@@ -75,17 +120,8 @@ fn pose_in_frame(time: Timestamp, (p, q): ([f32; 3], [f32; 4])) -> PoseInFrame {
         timestamp: Some(time),
         frame_id: "world".into(),
         pose: Some(Pose {
-            position: Some(Vector3 {
-                x: p[0] as f64,
-                y: p[1] as f64,
-                z: p[2] as f64,
-            }),
-            orientation: Some(Quaternion {
-                x: q[0] as f64,
-                y: q[1] as f64,
-                z: q[2] as f64,
-                w: q[3] as f64,
-            }),
+            position: Some(vector(p)),
+            orientation: Some(quaternion(q)),
         }),
     }
 }
@@ -185,7 +221,64 @@ impl DemoWriter {
             encoding,
             sequence: 0,
             steps: 0,
+            time_origin_ns: 0,
+            calibrations: None,
         })
+    }
+
+    /// Logs every message at `origin_ns` (nanoseconds since the Unix epoch, e.g. when the
+    /// generation started) plus the step's simulated time, so viewers show a real date; the
+    /// origin is recorded in the metadata (`time_origin_ns`), so simulated time stays
+    /// `log_time - time_origin_ns`. Without it log times are simulated time (from 1970).
+    pub fn with_time_origin(mut self, origin_ns: u64) -> Self {
+        self.time_origin_ns = origin_ns;
+        self
+    }
+
+    /// Writes, at every step, `foxglove.CameraCalibration` on `/camera/<name>/calibration`
+    /// (one per camera, in the writer's camera order, frame = the camera name) and
+    /// `foxglove.FrameTransforms` on `/tf` (the step's [`StepRecord::frames`]).
+    pub fn with_calibrations(
+        mut self,
+        calibrations: Vec<CameraIntrinsics>,
+    ) -> Result<Self, DataError> {
+        if calibrations.len() != self.cameras.len() {
+            return Err(DataError::InvalidInput(format!(
+                "{} calibrations for {} cameras",
+                calibrations.len(),
+                self.cameras.len()
+            )));
+        }
+        if let Some(bad) = calibrations
+            .iter()
+            .find(|c| ![c.fx, c.fy, c.cx, c.cy].iter().all(|v| v.is_finite()) || c.fx <= 0.0)
+        {
+            return Err(DataError::InvalidInput(format!(
+                "camera intrinsics {bad:?}: need finite values and fx > 0"
+            )));
+        }
+        let partial = self.partial.clone();
+        let writer = self
+            .writer
+            .as_mut()
+            .ok_or_else(|| DataError::InvalidInput("demo already finished".into()))?;
+        let mcap_error = |e: mcap::McapError| DataError::writing(&partial, e);
+        let mut add = |topic: String, schema: Option<foxglove::Schema>| {
+            let schema = schema
+                .ok_or_else(|| DataError::InvalidInput(format!("{topic}: no Foxglove schema")))?;
+            let id = writer
+                .add_schema(&schema.name, "protobuf", &schema.data)
+                .and_then(|id| writer.add_channel(id, &topic, "protobuf", &BTreeMap::new()))
+                .map_err(mcap_error)?;
+            self.channels.insert(topic, id);
+            Ok::<_, DataError>(())
+        };
+        for camera in &self.cameras {
+            add(Topics::calibration(camera), CameraCalibration::get_schema())?;
+        }
+        add(Topics::TRANSFORMS.into(), FrameTransforms::get_schema())?;
+        self.calibrations = Some(calibrations);
+        Ok(self)
     }
 
     fn write(&mut self, topic: &str, time_ns: u64, data: &[u8]) -> Result<(), DataError> {
@@ -218,10 +311,26 @@ impl DemoWriter {
                 self.cameras.len()
             )));
         }
+        if !record.frames.is_empty() && self.calibrations.is_none() {
+            return Err(DataError::InvalidInput(format!(
+                "step {}: frame poses for a writer without calibrations and /tf",
+                record.step
+            )));
+        }
         let expected = (self.width * self.height * 3) as usize;
+        let log_ns = self
+            .time_origin_ns
+            .checked_add(record.time_ns)
+            .filter(|t| t / 1_000_000_000 <= u64::from(u32::MAX))
+            .ok_or_else(|| {
+                DataError::InvalidInput(format!(
+                    "step {}: time origin {} ns + step time {} ns is past 2106",
+                    record.step, self.time_origin_ns, record.time_ns
+                ))
+            })?;
         let time = Timestamp::new(
-            (record.time_ns / 1_000_000_000) as u32,
-            (record.time_ns % 1_000_000_000) as u32,
+            (log_ns / 1_000_000_000) as u32,
+            (log_ns % 1_000_000_000) as u32,
         );
         for (camera, rgb) in self.cameras.clone().iter().zip(record.images) {
             if rgb.len() != expected {
@@ -254,7 +363,7 @@ impl DemoWriter {
                 }
                 .encode_to_vec(),
             };
-            self.write(&Topics::camera(camera), record.time_ns, &data)?;
+            self.write(&Topics::camera(camera), log_ns, &data)?;
         }
         if let Some(robot) = &record.robot {
             let joint = |name: &str, position: f32, velocity: f32| JointState {
@@ -278,27 +387,51 @@ impl DemoWriter {
                 timestamp: Some(time),
                 joints,
             };
-            self.write(
-                Topics::JOINT_STATES,
-                record.time_ns,
-                &states.encode_to_vec(),
-            )?;
+            self.write(Topics::JOINT_STATES, log_ns, &states.encode_to_vec())?;
             for (topic, pose) in [
                 (Topics::TCP_POSE, robot.tcp),
                 (Topics::BOX_POSE, robot.box_pose),
                 (Topics::GOAL_POSE, robot.goal_pose),
             ] {
+                self.write(topic, log_ns, &pose_in_frame(time, pose).encode_to_vec())?;
+            }
+            self.write(Topics::TASK_STATE, log_ns, &robot.task.encode_to_vec())?;
+        }
+        if let Some(calibrations) = self.calibrations.clone() {
+            for (camera, c) in self.cameras.clone().iter().zip(&calibrations) {
+                let calibration = CameraCalibration {
+                    timestamp: Some(time),
+                    frame_id: camera.clone(),
+                    width: self.width,
+                    height: self.height,
+                    distortion_model: "plumb_bob".into(),
+                    d: vec![0.0; 5],
+                    k: vec![c.fx, 0.0, c.cx, 0.0, c.fy, c.cy, 0.0, 0.0, 1.0],
+                    r: vec![1.0, 0.0, 0.0, 0.0, 1.0, 0.0, 0.0, 0.0, 1.0],
+                    p: vec![
+                        c.fx, 0.0, c.cx, 0.0, 0.0, c.fy, c.cy, 0.0, 0.0, 0.0, 1.0, 0.0,
+                    ],
+                };
                 self.write(
-                    topic,
-                    record.time_ns,
-                    &pose_in_frame(time, pose).encode_to_vec(),
+                    &Topics::calibration(camera),
+                    log_ns,
+                    &calibration.encode_to_vec(),
                 )?;
             }
-            self.write(
-                Topics::TASK_STATE,
-                record.time_ns,
-                &robot.task.encode_to_vec(),
-            )?;
+            let transforms = FrameTransforms {
+                transforms: record
+                    .frames
+                    .iter()
+                    .map(|f| FrameTransform {
+                        timestamp: Some(time),
+                        parent_frame_id: f.parent.clone(),
+                        child_frame_id: f.frame.clone(),
+                        translation: Some(vector(f.translation)),
+                        rotation: Some(quaternion(f.rotation)),
+                    })
+                    .collect(),
+            };
+            self.write(Topics::TRANSFORMS, log_ns, &transforms.encode_to_vec())?;
         }
         self.steps += 1;
         Ok(())
@@ -309,14 +442,18 @@ impl DemoWriter {
         self.steps
     }
 
-    /// Writes the metadata record, the summary and the indexes, syncs, and renames the file
-    /// to its final name.
+    /// Writes the metadata record (its `time_origin_ns` set to the writer's), the summary and
+    /// the indexes, syncs, and renames the file to its final name.
     pub fn finish(mut self, metadata: &DemoMetadata) -> Result<PathBuf, DataError> {
         let Some(mut writer) = self.writer.take() else {
             return Err(DataError::InvalidInput("demo already finished".into()));
         };
         let partial = self.partial.clone();
         let mcap_error = |e: mcap::McapError| DataError::writing(&partial, e);
+        let metadata = DemoMetadata {
+            time_origin_ns: self.time_origin_ns,
+            ..metadata.clone()
+        };
         writer
             .write_metadata(&mcap::records::Metadata {
                 name: DemoMetadata::RECORD.into(),

@@ -45,6 +45,7 @@ fn write_demo(
                 time_ns: step as u64 * 50_000_000,
                 images: &refs,
                 robot: Some(robot_record(step)),
+                frames: &[],
             })
             .unwrap();
     }
@@ -64,6 +65,7 @@ fn write_demo(
             control_hz: 20.0,
             has_robot_state: true,
             software: "test".into(),
+            time_origin_ns: 0,
         })
         .unwrap()
 }
@@ -247,6 +249,7 @@ fn an_unfinished_writer_leaves_no_file_behind() {
                 time_ns: 0,
                 images: &refs,
                 robot: None,
+                frames: &[],
             })
             .unwrap();
     }
@@ -278,6 +281,7 @@ fn wrong_image_sizes_are_refused_on_write() {
             time_ns: 0,
             images: &refs,
             robot: None,
+            frames: &[],
         })
         .unwrap_err();
     assert!(err.to_string().contains("expected 12x16x3"), "{err}");
@@ -453,6 +457,7 @@ fn issue_19_verify_reports_foreign_demos_stray_names_leftovers_and_missing_demos
             time_ns: 0,
             images: &[&image, &image],
             robot: None,
+            frames: &[],
         })
         .unwrap();
     writer
@@ -471,6 +476,7 @@ fn issue_19_verify_reports_foreign_demos_stray_names_leftovers_and_missing_demos
             control_hz: 20.0,
             has_robot_state: false,
             software: "test".into(),
+            time_origin_ns: 0,
         })
         .unwrap();
     std::fs::copy(&path, Dataset::demo_path(&dir, 2)).unwrap();

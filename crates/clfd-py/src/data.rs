@@ -206,11 +206,50 @@ impl DemoStore {
     }
 }
 
-/// Generates (or resumes) a data set; returns the run's report as a dict.
+fn scene_config(config: Option<PathBuf>) -> Result<clfd_sim::SceneConfig, Error> {
+    Ok(match config {
+        Some(path) => clfd_sim::SceneConfig::from_toml_file(&path)?,
+        None => clfd_sim::SceneConfig::default(),
+    })
+}
+
+/// The robot URDF a data set is made with (`None`: the bundled Panda): `robot_urdf` is
+/// `auto`, `bundled` or a path; `auto` takes the config's, `CLFD_PANDA_URDF`, then
+/// example-robot-data's Panda in one of `search` (sys.path), as `clfd-gen-demos` does.
+#[pyfunction]
+#[pyo3(signature = (robot_urdf = None, *, config = None, search = Vec::new()))]
+fn resolve_robot_urdf(
+    robot_urdf: Option<String>,
+    config: Option<PathBuf>,
+    search: Vec<PathBuf>,
+) -> PyResult<Option<PathBuf>> {
+    let scene = scene_config(config)?;
+    Ok(clfd_sim::resolve_robot_urdf(
+        robot_urdf.as_deref(),
+        &scene.robot,
+        &search,
+    ))
+}
+
+/// What a data set records about a robot: `{"name", "urdf", "urdf_sha256"}` (`urdf` None for
+/// the bundled Panda).
+#[pyfunction]
+#[pyo3(signature = (urdf = None))]
+fn robot_info<'py>(py: Python<'py>, urdf: Option<PathBuf>) -> PyResult<Bound<'py, PyDict>> {
+    let info = clfd_sim::robot_info(urdf.as_deref()).map_err(Error::from)?;
+    let d = PyDict::new(py);
+    d.set_item("name", info.name)?;
+    d.set_item("urdf", info.urdf)?;
+    d.set_item("urdf_sha256", info.urdf_sha256)?;
+    Ok(d)
+}
+
+/// Generates (or resumes) a data set; returns the run's report as a dict. `robot_urdf` is
+/// resolved by [`resolve_robot_urdf`] with `search`.
 #[pyfunction]
 #[pyo3(signature = (out, *, demos = 150, resolution = 128, cameras = None, seed = 0, jobs = 0,
     shard = (0, 1), png = false, splits = (100, 25, 25), config = None, robot_urdf = None,
-    progress = true))]
+    search = Vec::new(), progress = true))]
 #[allow(clippy::too_many_arguments)]
 fn generate_demos<'py>(
     py: Python<'py>,
@@ -224,16 +263,12 @@ fn generate_demos<'py>(
     png: bool,
     splits: (usize, usize, usize),
     config: Option<PathBuf>,
-    robot_urdf: Option<PathBuf>,
+    robot_urdf: Option<String>,
+    search: Vec<PathBuf>,
     progress: bool,
 ) -> PyResult<Bound<'py, PyDict>> {
-    let mut scene = match config {
-        Some(path) => clfd_sim::SceneConfig::from_toml_file(&path).map_err(Error::from)?,
-        None => clfd_sim::SceneConfig::default(),
-    };
-    if robot_urdf.is_some() {
-        scene.robot.urdf = robot_urdf;
-    }
+    let mut scene = scene_config(config)?;
+    scene.robot.urdf = clfd_sim::resolve_robot_urdf(robot_urdf.as_deref(), &scene.robot, &search);
     let options = clfd_sim::GenerateOptions {
         out,
         demos,
@@ -334,5 +369,7 @@ pub(crate) fn register(m: &Bound<'_, PyModule>) -> PyResult<()> {
     m.add_class::<DemoStore>()?;
     m.add_function(wrap_pyfunction!(generate_demos, m)?)?;
     m.add_function(wrap_pyfunction!(verify_demos, m)?)?;
+    m.add_function(wrap_pyfunction!(resolve_robot_urdf, m)?)?;
+    m.add_function(wrap_pyfunction!(robot_info, m)?)?;
     Ok(())
 }

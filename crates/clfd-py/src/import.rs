@@ -126,6 +126,7 @@ impl ImageDemoWriter {
                 time_ns,
                 images: &views,
                 robot: None,
+                frames: &[],
             })
         })
         .map_err(Error::from)?;
@@ -158,6 +159,7 @@ impl ImageDemoWriter {
             control_hz: self.fps,
             has_robot_state: false,
             software: format!("clfd {}", env!("CARGO_PKG_VERSION")),
+            time_origin_ns: 0,
         };
         Ok(writer.finish(&metadata).map_err(Error::from)?)
     }

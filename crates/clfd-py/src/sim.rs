@@ -53,19 +53,28 @@ fn state_dict<'py>(py: Python<'py>, s: &clfd_sim::State) -> PyResult<Bound<'py, 
 
 #[pymethods]
 impl Sim {
-    /// A world from a scene config (TOML; default: the built-in scene) and robot URDF
-    /// (default: the config's, else the bundled low-poly Panda), reset to `seed`.
+    /// A world from a scene config (TOML file `config`, or the JSON `scene_json` a data set's
+    /// manifest records; default: the built-in scene) and robot URDF (default: the config's,
+    /// else the bundled low-poly Panda), reset to `seed`.
     #[new]
-    #[pyo3(signature = (*, config = None, robot_urdf = None, seed = 0))]
+    #[pyo3(signature = (*, config = None, robot_urdf = None, seed = 0, scene_json = None))]
     fn new(
         py: Python<'_>,
         config: Option<PathBuf>,
         robot_urdf: Option<PathBuf>,
         seed: u64,
+        scene_json: Option<String>,
     ) -> PyResult<Self> {
-        let mut scene = match config {
-            Some(path) => clfd_sim::SceneConfig::from_toml_file(&path).map_err(Error::from)?,
-            None => clfd_sim::SceneConfig::default(),
+        let mut scene = match (config, scene_json) {
+            (Some(_), Some(_)) => {
+                return Err(invalid_input("pass config or scene_json, not both"));
+            }
+            (Some(path), None) => {
+                clfd_sim::SceneConfig::from_toml_file(&path).map_err(Error::from)?
+            }
+            (None, Some(text)) => serde_json::from_str(&text)
+                .map_err(|e| invalid_input(format!("scene_json: {e}")))?,
+            (None, None) => clfd_sim::SceneConfig::default(),
         };
         if robot_urdf.is_some() {
             scene.robot.urdf = robot_urdf;

@@ -8,7 +8,8 @@ use std::sync::Mutex;
 use std::time::Instant;
 
 use clfd_data::{
-    Dataset, DemoMetadata, DemoWriter, ImageEncoding, Manifest, RobotRecord, StepRecord, TaskState,
+    Dataset, DemoMetadata, DemoWriter, FramePose, ImageEncoding, Manifest, RobotRecord, StepRecord,
+    TaskState,
 };
 
 use crate::{record_demo, Renderer, SceneConfig, SimError, Stage, World};
@@ -32,6 +33,8 @@ pub struct GenerateOptions {
     pub encoding: ImageEncoding,
     /// Train / val / test proportions.
     pub splits: [usize; 3],
+    /// The scene; its `robot.urdf` as [`crate::resolve_robot_urdf`] gave it (`None`:
+    /// `CLFD_PANDA_URDF`, else the bundled Panda).
     pub scene: SceneConfig,
     pub progress: bool,
 }
@@ -52,6 +55,58 @@ pub struct GenerateReport {
 
 fn data_error(e: clfd_data::DataError) -> SimError {
     SimError::Data(e)
+}
+
+/// The log time origin of a new data set: `SOURCE_DATE_EPOCH` (seconds, the reproducible-
+/// builds convention) when set, else now.
+fn time_origin_ns() -> Result<u64, SimError> {
+    if let Some(text) = std::env::var_os("SOURCE_DATE_EPOCH") {
+        let text = text.to_string_lossy();
+        return text
+            .trim()
+            .parse::<u64>()
+            .ok()
+            .and_then(|s| s.checked_mul(1_000_000_000))
+            .ok_or_else(|| {
+                SimError::Config(format!(
+                    "SOURCE_DATE_EPOCH={text}: expected whole seconds since 1970"
+                ))
+            });
+    }
+    std::time::SystemTime::now()
+        .duration_since(std::time::UNIX_EPOCH)
+        .map(|d| d.as_nanos() as u64)
+        .map_err(|e| SimError::Config(format!("the system clock is before 1970: {e}")))
+}
+
+/// A pose as a `/tf` entry under `world`.
+fn frame(name: &str, pose: &crate::Pose) -> FramePose {
+    let (t, r) = (pose.translation, pose.rotation);
+    FramePose {
+        parent: "world".into(),
+        frame: name.into(),
+        translation: [t.x, t.y, t.z],
+        rotation: [r.x, r.y, r.z, r.w],
+    }
+}
+
+/// Every frame of the step for `/tf`: the robot's links, the box, the goal and the recorded
+/// cameras' optical frames, all in `world`.
+fn step_frames(world: &World, renderer: &Renderer, cameras: &[String]) -> Vec<FramePose> {
+    let mut out: Vec<FramePose> = world
+        .robot_link_names()
+        .iter()
+        .enumerate()
+        .map(|(i, name)| frame(name, &world.robot_link_pose(i)))
+        .collect();
+    out.push(frame("box", &world.box_pose()));
+    out.push(frame("goal", &world.goal_pose()));
+    for (name, pose) in renderer.camera_frames(world) {
+        if cameras.iter().any(|c| c == name) {
+            out.push(frame(name, &pose));
+        }
+    }
+    out
 }
 
 /// The exclusive right to write one demo, held as an advisory lock on `demo_NNNNN.mcap.lock`
@@ -110,6 +165,9 @@ pub fn generate(options: &GenerateOptions) -> Result<GenerateReport, SimError> {
         return Err(SimError::Config("demos must be at least 1".into()));
     }
     World::new(options.scene.clone())?; // a bad config or URDF fails here, before any thread
+    let robot = crate::robot_info(crate::robot::urdf_source(&options.scene.robot).as_deref())?;
+    let mut scene = options.scene.clone();
+    scene.robot.urdf = robot.urdf.as_ref().map(PathBuf::from);
     let all: Vec<String> = options
         .scene
         .cameras
@@ -138,7 +196,7 @@ pub fn generate(options: &GenerateOptions) -> Result<GenerateReport, SimError> {
         });
     }
     let control_hz = options.scene.physics.control_hz;
-    let manifest = Manifest::new(
+    let mut manifest = Manifest::new(
         cameras.clone(),
         res,
         res,
@@ -149,7 +207,11 @@ pub fn generate(options: &GenerateOptions) -> Result<GenerateReport, SimError> {
         options.seed,
         "clfd-sim",
     );
-    Dataset::create(&options.out, &manifest).map_err(data_error)?;
+    manifest.time_origin_ns = time_origin_ns()?;
+    manifest.robot = Some(robot);
+    manifest.scene =
+        Some(serde_json::to_value(&scene).map_err(|e| SimError::Config(format!("scene: {e}")))?);
+    let manifest = Dataset::create(&options.out, &manifest).map_err(data_error)?;
     let done = Dataset::completed(&options.out).map_err(data_error)?;
     let todo: Vec<usize> = (0..options.demos)
         .filter(|i| i % shards == shard && !done.contains(i))
@@ -200,6 +262,11 @@ pub fn generate(options: &GenerateOptions) -> Result<GenerateReport, SimError> {
                         for attempt in 0..MAX_ATTEMPTS {
                             let seed = options.seed + index as u64 + attempt * options.demos as u64;
                             let path = Dataset::demo_path(&options.out, index);
+                            let calibrations = cameras
+                                .iter()
+                                .map(|c| renderer.camera_intrinsics(c, res, res))
+                                .collect::<Option<Vec<_>>>()
+                                .ok_or_else(|| SimError::Config("camera list changed".into()))?;
                             let mut writer = DemoWriter::create(
                                 &path,
                                 &cameras,
@@ -208,7 +275,9 @@ pub fn generate(options: &GenerateOptions) -> Result<GenerateReport, SimError> {
                                 options.encoding,
                                 true,
                             )
-                            .map_err(data_error)?;
+                            .and_then(|w| w.with_calibrations(calibrations))
+                            .map_err(data_error)?
+                            .with_time_origin(manifest.time_origin_ns);
                             let summary = record_demo(&mut world, seed, |world, state, action| {
                                 let images = renderer.render(world, &names, res, res)?;
                                 let refs: Vec<&[u8]> =
@@ -249,6 +318,7 @@ pub fn generate(options: &GenerateOptions) -> Result<GenerateReport, SimError> {
                                             as u64,
                                         images: &refs,
                                         robot: Some(robot),
+                                        frames: &step_frames(world, &renderer, &cameras),
                                     })
                                     .map_err(data_error)
                             })?;
@@ -275,6 +345,7 @@ pub fn generate(options: &GenerateOptions) -> Result<GenerateReport, SimError> {
                                     control_hz,
                                     has_robot_state: true,
                                     software: format!("clfd-sim {}", env!("CARGO_PKG_VERSION")),
+                                    time_origin_ns: manifest.time_origin_ns,
                                 })
                                 .map_err(data_error)?;
                             let total = frames.fetch_add(steps * cameras.len(), Ordering::Relaxed)

@@ -10,7 +10,7 @@ use std::collections::HashMap;
 use std::f32::consts::{PI, TAU};
 
 use bytemuck::{Pod, Zeroable};
-use rapier3d::glamx::{Mat4, Vec3, Vec4};
+use rapier3d::glamx::{Mat3, Mat4, Quat, Vec3, Vec4};
 use rapier3d::math::Pose;
 
 use crate::config::{CameraConfig, CameraMount, RenderConfig};
@@ -722,7 +722,9 @@ impl Renderer {
         Some((col.min(width - 1), row.min(height - 1)))
     }
 
-    fn view_proj(&self, index: usize, look: &Look, world: &World, aspect: f32) -> Mat4 {
+    /// Eye, target and up of camera `index` in the world, now (domain randomization
+    /// included).
+    fn eye_target_up(&self, index: usize, look: &Look, world: &World) -> (Vec3, Vec3, Vec3) {
         let camera = &self.cameras[index];
         let (eye_offset, target_offset) = look.camera_offsets[index];
         let mount = match camera.mount {
@@ -732,8 +734,54 @@ impl Renderer {
         let eye = mount.transform_point(Vec3::from_array(camera.eye) + eye_offset);
         let target = mount.transform_point(Vec3::from_array(camera.target) + target_offset);
         let up = mount.transform_vector(Vec3::from_array(camera.up));
+        (eye, target, up)
+    }
+
+    fn view_proj(&self, index: usize, look: &Look, world: &World, aspect: f32) -> Mat4 {
+        let camera = &self.cameras[index];
+        let (eye, target, up) = self.eye_target_up(index, look, world);
         perspective(camera.fov_y.to_radians(), aspect, camera.near, camera.far)
             * look_at(eye, target, up)
+    }
+
+    /// Every configured camera's optical frame in the world, now (as rendered, domain
+    /// randomization included): x right and y down in the image, z forward, the convention
+    /// of `foxglove.CameraCalibration` and OpenCV.
+    pub fn camera_frames(&self, world: &World) -> Vec<(&str, Pose)> {
+        let look = self.look(world);
+        (0..self.cameras.len())
+            .map(|index| {
+                let (eye, target, up) = self.eye_target_up(index, &look, world);
+                let forward = (target - eye).normalize();
+                let right = forward.cross(up).normalize();
+                let down = forward.cross(right);
+                let rotation = Quat::from_mat3(&Mat3::from_cols(right, down, forward));
+                (
+                    self.cameras[index].name.as_str(),
+                    Pose::from_parts(eye, rotation.normalize()),
+                )
+            })
+            .collect()
+    }
+
+    /// The pinhole intrinsics of `camera` in a `width x height` image (pixel centres at
+    /// integer coordinates), or `None` for an unknown camera.
+    pub fn camera_intrinsics(
+        &self,
+        camera: &str,
+        width: u32,
+        height: u32,
+    ) -> Option<clfd_data::CameraIntrinsics> {
+        let camera = self.cameras.iter().find(|c| c.name == camera)?;
+        // The projection scales y by 1 / tan(fov_y / 2) over the half height and x the same
+        // over the half width divided by the aspect: square pixels.
+        let f = f64::from(height) / 2.0 / (f64::from(camera.fov_y).to_radians() / 2.0).tan();
+        Some(clfd_data::CameraIntrinsics {
+            fx: f,
+            fy: f,
+            cx: f64::from(width) / 2.0 - 0.5,
+            cy: f64::from(height) / 2.0 - 0.5,
+        })
     }
 
     fn target(&mut self, width: u32, height: u32, views: u32) -> &Target {

@@ -12,6 +12,7 @@ use rapier3d::glamx::EulerRot;
 use rapier3d::math::{Pose, Rotation, Vector};
 use rapier3d::prelude::ColliderBuilder;
 use rapier3d_urdf::{UrdfLoaderOptions, UrdfRobot};
+use sha2::Digest as _;
 use urdf_rs::{Geometry, JointType, Robot};
 
 use crate::scene::VisualShape;
@@ -48,6 +49,8 @@ pub(crate) struct RobotModel {
     /// collision shapes).
     pub(crate) visuals_full: Vec<Vec<LinkShape>>,
     pub(crate) visuals_low: Vec<Vec<LinkShape>>,
+    /// Per template link: its URDF name (the frame name in `/tf`).
+    pub(crate) link_names: Vec<String>,
 }
 
 /// One drawable shape of a link, in the link's frame.
@@ -143,8 +146,89 @@ fn link_shapes(robot: &Robot, link: &urdf_rs::Link) -> (Vec<LinkShape>, Vec<Link
     (full, low)
 }
 
+/// example-robot-data's Panda (the PyPI package), relative to a Python `site-packages`.
+pub const EXAMPLE_ROBOT_DATA_PANDA: &str =
+    "cmeel.prefix/share/example-robot-data/robots/panda_description/urdf/panda.urdf";
+
+/// The robot URDF to make a data set with, resolved the same way by `clfd-gen-demos` and
+/// `clfd gen-demos`; `None` is the low-poly Panda bundled in this crate.
+///
+/// `requested` is `bundled`, a URDF path, or `auto` (also `None` and empty), which takes, in
+/// order: the config's `[robot] urdf`, `CLFD_PANDA_URDF`, example-robot-data's Panda in the
+/// first of `search` (Python `site-packages` folders) that has it, else the bundled Panda.
+pub fn resolve_robot_urdf(
+    requested: Option<&str>,
+    config: &RobotConfig,
+    search: &[PathBuf],
+) -> Option<PathBuf> {
+    match requested.unwrap_or("auto") {
+        "bundled" => None,
+        "auto" | "" => urdf_source(config).or_else(|| {
+            search
+                .iter()
+                .map(|dir| dir.join(EXAMPLE_ROBOT_DATA_PANDA))
+                .find(|p| p.is_file())
+        }),
+        path => Some(PathBuf::from(path)),
+    }
+}
+
+/// The `site-packages` folders of the Python environments a command line started from
+/// could mean: `$VIRTUAL_ENV`'s, then `./.venv`'s (the checkout's, made by `make build`).
+pub fn python_site_packages() -> Vec<PathBuf> {
+    let mut roots: Vec<PathBuf> = std::env::var_os("VIRTUAL_ENV")
+        .map(PathBuf::from)
+        .into_iter()
+        .collect();
+    roots.push(PathBuf::from(".venv"));
+    let mut found = Vec::new();
+    for root in roots {
+        let Ok(entries) = std::fs::read_dir(root.join("lib")) else {
+            continue;
+        };
+        let mut dirs: Vec<PathBuf> = entries
+            .flatten()
+            .filter(|e| e.file_name().to_string_lossy().starts_with("python"))
+            .map(|e| e.path().join("site-packages"))
+            .filter(|p| p.is_dir())
+            .collect();
+        dirs.sort();
+        found.extend(dirs);
+    }
+    found
+}
+
+/// What a data set records about its robot: the URDF's name, absolute path (`None` for the
+/// bundled Panda) and SHA-256.
+pub fn robot_info(urdf: Option<&Path>) -> Result<clfd_data::RobotInfo, SimError> {
+    let (path, text) = match urdf {
+        Some(path) => {
+            let read = |e: std::io::Error| SimError::Urdf {
+                path: path.into(),
+                reason: e.to_string(),
+            };
+            let absolute = std::fs::canonicalize(path).map_err(read)?;
+            let text = std::fs::read_to_string(&absolute).map_err(read)?;
+            (Some(absolute.to_string_lossy().into_owned()), text)
+        }
+        None => (None, bundled_panda_urdf().to_owned()),
+    };
+    let name = urdf_rs::read_from_string(&text)
+        .map_err(|e| SimError::Urdf {
+            path: urdf.map_or("<bundled panda_lowpoly.urdf>".into(), Path::to_path_buf),
+            reason: e.to_string(),
+        })?
+        .name;
+    let digest = sha2::Sha256::digest(text.as_bytes());
+    Ok(clfd_data::RobotInfo {
+        name,
+        urdf: path,
+        urdf_sha256: digest.iter().map(|b| format!("{b:02x}")).collect(),
+    })
+}
+
 /// Where the URDF comes from: the config, `CLFD_PANDA_URDF`, or the bundled low-poly Panda.
-fn urdf_source(config: &RobotConfig) -> Option<PathBuf> {
+pub(crate) fn urdf_source(config: &RobotConfig) -> Option<PathBuf> {
     config
         .urdf
         .clone()
@@ -336,7 +420,13 @@ impl RobotModel {
             .iter()
             .map(|l| link_shapes(robot, &robot.links[l.urdf_link_index]))
             .unzip();
+        let link_names = template
+            .links
+            .iter()
+            .map(|l| robot.links[l.urdf_link_index].name.clone())
+            .collect();
         Ok(Self {
+            link_names,
             visuals_full,
             visuals_low,
             finger_upper: limit(fingers[0], |l| l.upper),

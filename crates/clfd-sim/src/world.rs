@@ -543,6 +543,11 @@ impl World {
             .map_or(Pose::IDENTITY, |rb| *rb.position())
     }
 
+    /// The URDF names of the robot's links, in the order of [`World::robot_link_pose`].
+    pub fn robot_link_names(&self) -> Vec<&str> {
+        self.robot.link_names.iter().map(String::as_str).collect()
+    }
+
     /// The pose of the hand link (the frame the fingers hang from).
     pub fn hand_pose(&self) -> Pose {
         *self.dynamic.physics.bodies[self.dynamic.handles.hand].position()

@@ -228,3 +228,50 @@ fn antialiasing_blends_edges_and_keeps_the_size() {
         "supersampling should add blended edge colours"
     );
 }
+
+/// Where `point` lands through a camera's recorded optical frame and intrinsics (what
+/// Foxglove does with `/tf` and `foxglove.CameraCalibration`): (column, row), pixel centres at
+/// integers.
+fn pinhole(frame: &clfd_sim::Pose, k: &clfd_data::CameraIntrinsics, point: [f32; 3]) -> [f64; 2] {
+    let p = frame.inverse_transform_point(clfd_sim::Vector::from_array(point));
+    let (x, y, z) = (f64::from(p.x), f64::from(p.y), f64::from(p.z));
+    assert!(z > 0.0, "the point is behind the camera");
+    [k.fx * x / z + k.cx, k.fy * y / z + k.cy]
+}
+
+#[test]
+fn recorded_camera_frames_and_intrinsics_project_like_the_renderer() {
+    // Regression test for #18: Foxglove's 3D panel places cameras from these; they must agree
+    // with the image, for hand-mounted and randomized cameras too.
+    let mut config = SceneConfig::default();
+    config.render.randomization = Some(Default::default());
+    let (mut world, renderer) = world_and_renderer(config);
+    let (w, h) = (128u32, 96u32);
+    for seed in 0..3 {
+        let state = world.reset(seed);
+        let frames = renderer.camera_frames(&world);
+        assert_eq!(frames.len(), 5, "one optical frame per camera");
+        for (camera, frame) in &frames {
+            let k = renderer.camera_intrinsics(camera, w, h).unwrap();
+            let mut checked = 0;
+            for point in [state.box_position, state.goal_position, state.tcp_position] {
+                let Some((col, row)) = renderer.project(&world, camera, point, w, h) else {
+                    continue; // outside this view
+                };
+                let [u, v] = pinhole(frame, &k, point);
+                // project() floors the continuous position: pixel `col` spans col-0.5..col+0.5
+                // in centre coordinates.
+                assert!(
+                    (u - col as f64).abs() <= 1.0 && (v - row as f64).abs() <= 1.0,
+                    "seed {seed}, {camera}: renderer ({col}, {row}), pinhole ({u:.2}, {v:.2})"
+                );
+                checked += 1;
+            }
+            assert!(
+                checked > 0 || *camera == "wrist",
+                "{camera}: nothing in view"
+            );
+        }
+    }
+    assert!(renderer.camera_intrinsics("nowhere", w, h).is_none());
+}

@@ -2,26 +2,32 @@
 //!
 //!     clfd-gen-demos --out DIR [--demos 150] [--res 128] [--cameras all|wrist,front,...]
 //!                    [--seed 0] [--jobs N] [--shard i/n] [--png] [--splits 100/25/25]
-//!                    [--config scene.toml]
-//!     clfd-gen-demos --check DIR
+//!                    [--config scene.toml] [--robot-urdf auto|bundled|PATH]
+//!     clfd-gen-demos --check DIR          (or --out DIR --check)
 //!
 //! A rerun with the same settings resumes: completed demos are kept, a partial one redone.
+//! The robot is resolved as `clfd gen-demos` resolves it (`clfd_sim::resolve_robot_urdf`) and
+//! recorded in the manifest.
 
 use std::path::PathBuf;
 use std::process::ExitCode;
 
 use clfd_data::{Dataset, ImageEncoding};
-use clfd_sim::{generate, GenerateOptions, SceneConfig};
+use clfd_sim::{
+    generate, python_site_packages, resolve_robot_urdf, robot_info, GenerateOptions, SceneConfig,
+};
 
 fn usage() -> &'static str {
     "usage: clfd-gen-demos --out DIR [--demos N] [--res R] [--cameras all|a,b] [--seed S] \
-     [--jobs N] [--shard i/n] [--png] [--splits 100/25/25] [--config F]\n       clfd-gen-demos --check DIR"
+     [--jobs N] [--shard i/n] [--png] [--splits 100/25/25] [--config F] \
+     [--robot-urdf auto|bundled|PATH]\n       clfd-gen-demos --check DIR"
 }
 
 fn run() -> Result<ExitCode, String> {
-    let mut it = std::env::args().skip(1);
+    let mut it = std::env::args().skip(1).peekable();
     let mut out: Option<PathBuf> = None;
     let mut check: Option<PathBuf> = None;
+    let mut robot_urdf: Option<String> = None;
     let mut options = GenerateOptions {
         out: PathBuf::new(),
         demos: 150,
@@ -43,7 +49,13 @@ fn run() -> Result<ExitCode, String> {
         let number = |s: String, what: &str| s.parse::<usize>().map_err(|e| format!("{what}: {e}"));
         match flag.as_str() {
             "--out" => out = Some(value()?.into()),
-            "--check" => check = Some(value()?.into()),
+            // `--check DIR`, or `--out DIR --check` (the forms `clfd gen-demos` takes too).
+            "--check" => {
+                check = Some(match it.next_if(|v| !v.starts_with("--")) {
+                    Some(dir) => dir.into(),
+                    None => PathBuf::new(),
+                })
+            }
             "--demos" => options.demos = number(value()?, "--demos")?,
             "--res" => options.resolution = number(value()?, "--res")? as u32,
             "--seed" => options.seed = number(value()?, "--seed")? as u64,
@@ -75,6 +87,7 @@ fn run() -> Result<ExitCode, String> {
                     .try_into()
                     .map_err(|_| format!("--splits {v}: expected train/val/test"))?;
             }
+            "--robot-urdf" => robot_urdf = Some(value()?),
             "--config" => {
                 options.scene = SceneConfig::from_toml_file(&PathBuf::from(value()?))
                     .map_err(|e| e.to_string())?
@@ -87,6 +100,14 @@ fn run() -> Result<ExitCode, String> {
         }
     }
     if let Some(dir) = check {
+        let dir = if dir.as_os_str().is_empty() {
+            out.ok_or(format!(
+                "--check needs a directory (--check DIR)\n{}",
+                usage()
+            ))?
+        } else {
+            dir
+        };
         let problems = Dataset::verify(&dir);
         for (_, problem) in &problems {
             println!("BAD {problem}"); // every problem names its file
@@ -104,6 +125,17 @@ fn run() -> Result<ExitCode, String> {
         });
     }
     options.out = out.ok_or(format!("--out is required\n{}", usage()))?;
+    options.scene.robot.urdf = resolve_robot_urdf(
+        robot_urdf.as_deref(),
+        &options.scene.robot,
+        &python_site_packages(),
+    );
+    let robot = robot_info(options.scene.robot.urdf.as_deref()).map_err(|e| e.to_string())?;
+    println!(
+        "robot: {} ({})",
+        robot.name,
+        robot.urdf.as_deref().unwrap_or("bundled low-poly Panda")
+    );
     let report = generate(&options).map_err(|e| e.to_string())?;
     println!(
         "{}: wrote {} demos ({} already there), {} failed seeds retried, {} frames in {:.1} s \
