@@ -322,6 +322,38 @@ def test_rl_killed_after_its_last_checkpoint_could_never_finish(small_demos, tmp
     assert result["episodes"] == 2 and (tmp_path / "run/result.json").exists()
 
 
+def test_rl_logs_sb3_scalars_to_tensorboard_and_keeps_episodes_csv(small_demos, tmp_path):
+    from tensorboard.backend.event_processing.event_accumulator import EventAccumulator
+
+    out = tmp_path / "run"
+    config = RLConfig(
+        data=small_demos, goal="box", out=str(out), episodes=3, max_steps=8, learning_starts=4,
+        batch_size=8, eval_episodes=1, progress=False,
+    )  # fmt: skip
+    train_agent(config)  # robot_urdf "auto": the data set's own (bundled) robot
+    events = EventAccumulator(str(out / "tensorboard"))
+    events.Reload()
+    tags = set(events.Tags()["scalars"])
+    assert {"rollout/ep_rew_mean", "rollout/success_rate", "train/actor_loss"} <= tags, tags
+    rows = (out / "episodes.csv").read_text().splitlines()
+    assert len(rows) == 1 + 3
+    first = float(rows[1].split(",")[2])
+    # SB3 dumps after each episode: the first point is the first episode's reward.
+    assert events.Scalars("rollout/ep_rew_mean")[0].value == pytest.approx(first, rel=1e-5)
+
+
+def test_the_env_simulates_the_data_sets_robot_and_refuses_another(small_demos):
+    # #18: small_demos has the bundled Panda; "auto" took example-robot-data's and the place
+    # stage then failed with a replay mismatch unless one passed an undocumented "".
+    env = PandaPickPlaceEnv(small_demos, goal="box", stage="place", max_steps=4)
+    assert env.robot_urdf is None
+    env.reset(seed=0)  # replays a demo to its stage boundary
+    real = data.panda_urdf()
+    assert real is not None, "example-robot-data is a dependency"
+    with pytest.raises(ValueError, match=r"was made with robot panda_lowpoly .*not panda"):
+        PandaPickPlaceEnv(small_demos, goal="box", robot_urdf=real)
+
+
 def test_rl_without_val_demos_fails_before_training(tmp_path):
     out = tmp_path / "noval"
     data.generate(out, demos=2, resolution=16, cameras=["front"], splits=(1, 0, 1),

@@ -397,3 +397,39 @@ def test_checkpoints_from_elsewhere_and_zero_temperatures_are_named_errors(tiny_
         load_checkpoint(tmp_path / "other.pt")
     with pytest.raises(ValueError, match="temperature must be a positive number, got 0"):
         _config(tiny_demos, tmp_path / "t", temperature=0.0).validate()
+
+
+def _scalars(log_dir) -> dict[str, list[tuple[int, float]]]:
+    from tensorboard.backend.event_processing.event_accumulator import EventAccumulator
+
+    events = EventAccumulator(str(log_dir))
+    events.Reload()
+    return {
+        tag: [(e.step, e.value) for e in events.Scalars(tag)] for tag in events.Tags()["scalars"]
+    }
+
+
+def test_training_logs_its_curves_to_tensorboard_beside_metrics_jsonl(tiny_demos, tmp_path):
+    # #18: SB3 and CleanRL users look for TensorBoard; metrics.jsonl stays.
+    out = tmp_path / "run"
+    result = train(_config(tiny_demos, out, epochs=2))
+    scalars = _scalars(out / "tensorboard")
+    rows = {r["epoch"]: r for r in result.history}
+    assert [s for s, _ in scalars["charts/val_alignment_error"]] == [0, 1, 2]
+    for step, value in scalars["charts/val_alignment_error"]:
+        assert value == pytest.approx(rows[step]["val_alignment_error"], rel=1e-6)
+    for step, value in scalars["losses/loss"]:
+        assert value == pytest.approx(rows[step]["loss"], rel=1e-6)
+    assert [s for s, _ in scalars["losses/loss"]] == [1, 2]
+    assert [s for s, _ in scalars["charts/images_per_s"]] == [1, 2]
+    assert all(v == pytest.approx(1e-3) for _, v in scalars["charts/learning_rate"])
+    projector = (out / "tensorboard" / "projector_config.pbtxt").read_text()
+    assert "val_demo" in projector and "sprite" in projector
+    # A resume appends: every epoch once, the JSONL rows unchanged.
+    train(_config(tiny_demos, out, epochs=3))
+    steps = [s for s, _ in _scalars(out / "tensorboard")["charts/val_alignment_error"]]
+    assert steps == [0, 1, 2, 3]
+    assert len((out / "metrics.jsonl").read_text().splitlines()) == 4
+    off = tmp_path / "off"
+    train(_config(tiny_demos, off, epochs=1, tensorboard=False))
+    assert (off / "metrics.jsonl").exists() and not (off / "tensorboard").exists()

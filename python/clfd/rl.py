@@ -14,6 +14,7 @@ unless ``max_steps`` is given. A run directory holds::
 
     config.json      the settings
     episodes.csv     episode, steps, accumulated reward, success (the paper's curve)
+    tensorboard/     SB3's logger: rollout/ep_rew_mean, rollout/success_rate, train/* losses
     rewards.png      accumulated reward per episode
     checkpoint.zip   policy + replay buffer every checkpoint_every episodes (resume after a kill)
     policy.zip       the final policy
@@ -35,6 +36,8 @@ from typing import Any
 
 import numpy as np
 
+from clfd.board import sb3_logger
+
 __all__ = ["RLConfig", "evaluate_policy", "train_agent"]
 
 
@@ -52,7 +55,7 @@ class RLConfig:
     episodes: int = 3000
     max_steps: int = 0  # steps per episode; 0 = 1.5x the longest demonstrated stage
     seed: int = 0
-    robot_urdf: str = "auto"  # the robot the demos were made with ("" = bundled low-poly)
+    robot_urdf: str = "auto"  # auto: the data set's recorded robot; bundled | a URDF path
     demo_episodes: int = 0  # goal-demo episodes put in the replay buffer first (0: paper)
     demo_cloning: float = 0.0  # weight of a cloning loss on them (Nair et al.; 0: off)
     demo_noise: float = 0.3  # action noise of the demo episodes after the first pass (DART)
@@ -66,6 +69,7 @@ class RLConfig:
     eval_episodes: int = 100
     checkpoint_every: int = 50  # episodes
     progress: bool = True
+    tensorboard: bool = True  # SB3's logger into <out>/tensorboard (episodes.csv always)
 
     def run_dir(self) -> pathlib.Path:
         return pathlib.Path(self.out or f"runs/rl-{self.goal}-{self.stage}-s{self.seed}")
@@ -93,7 +97,7 @@ class RLConfig:
 
 
 # Settings a rerun may change without making it another run.
-RESUMABLE_CHANGES = {"progress", "checkpoint_every", "episodes"}
+RESUMABLE_CHANGES = {"progress", "checkpoint_every", "episodes", "tensorboard"}
 
 
 def _check_resumable(run_dir: pathlib.Path, config: RLConfig) -> None:
@@ -417,15 +421,21 @@ def _train_agent(config: RLConfig) -> dict[str, Any]:
             )
             model.set_demos(obs, actions, config.demo_cloning)
     remaining = config.episodes - len(log.rows)
+    board = sb3_logger(run_dir, config.tensorboard)
+    if board is not None:
+        model.set_logger(board)
     if remaining > 0:
         model.learn(
             total_timesteps=remaining * env.max_steps + 1,
             callback=log,
+            log_interval=1,  # SB3 dumps rollout/ep_rew_mean, success_rate every episode
             reset_num_timesteps=not checkpoint.exists(),
         )
         log.save()
     # else: killed after its last checkpoint, which holds every episode: nothing to redo (the
     # logger, never started, used to fail here on every rerun).
+    if board is not None:
+        board.close()
     model.save(run_dir / "policy.zip")
     train_seconds = time.perf_counter() - started
 

@@ -15,6 +15,7 @@ A run directory holds::
     metrics.jsonl   epoch, loss, val alignment error (normalised, and raw), images/s, wall time
     last.pt         everything needed to resume: a killed run continues where it stopped
     best.pt         the checkpoint with the lowest validation alignment error
+    tensorboard/    the same scalars, learning rate and embedding projections (clfd.board)
 
 Runs under ``torchrun --nproc-per-node N`` (DistributedDataParallel: NCCL on GPUs, gloo on
 CPUs); the global batch is ``N * batch_size`` and training matches one process with it.
@@ -46,6 +47,7 @@ from tqdm import tqdm
 
 import clfd
 from clfd import metrics
+from clfd.board import TrainBoard, val_projection
 from clfd.data import DemoStore
 from clfd.datasets import EpochPlan, FrameIndex, Preprocess, ViewPairs, batches, identity_collate
 from clfd.encoders import ENCODERS, ProjectionHead, build_encoder
@@ -90,6 +92,7 @@ class TrainConfig:
     device: str = "auto"  # auto | cpu | cuda
     workers: int = 0  # DataLoader worker processes
     progress: bool = True
+    tensorboard: bool = True  # also log to <out>/tensorboard (metrics.jsonl is always written)
 
     def validate(self) -> None:
         choices = {
@@ -126,7 +129,7 @@ class TrainConfig:
 
 
 # Settings that may change when a run is resumed (the rest must match the run's config.json).
-RESUMABLE_CHANGES = {"epochs", "progress", "workers", "out", "device"}
+RESUMABLE_CHANGES = {"epochs", "progress", "workers", "out", "device", "tensorboard"}
 
 
 def load_config(path: str | os.PathLike[str] | None, overrides: dict[str, Any]) -> TrainConfig:
@@ -505,11 +508,20 @@ def train(config: TrainConfig) -> TrainResult:
             trainable, device_ids=[device.index] if device.type == "cuda" else None
         )
 
+    board = TrainBoard(
+        run_dir / "tensorboard",
+        enabled=config.tensorboard and rank == 0,
+        purge_step=start_epoch + 1 if start_epoch else 0,
+        last_epoch=config.epochs,
+        projection=val_projection(encoder, store, eval_preprocess, eval_cameras, bf16=bf16),
+    )
+
     def log(row: dict[str, Any]) -> None:
         history.append(row)
         if rank == 0:
             with open(run_dir / "metrics.jsonl", "a") as f:
                 f.write(json.dumps(row) + "\n")
+            board.epoch(row, optimizer.param_groups[0]["lr"])
         if config.progress and rank == 0:
             ae = row.get("val_alignment_error")
             print(
@@ -635,6 +647,7 @@ def train(config: TrainConfig) -> TrainResult:
                 checkpoint(epoch)
             if world > 1:
                 dist.barrier()
+    board.close()
     return TrainResult(run_dir, best_error, best_epoch, config.epochs, history)
 
 
