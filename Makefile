@@ -11,7 +11,7 @@ RUST_SOURCES := $(shell find crates -name '*.rs' -o -name 'Cargo.toml' -o -name 
 # cargo test and maturin then share one release build of the dependencies.
 export PYO3_PYTHON := $(abspath $(PY))
 
-.PHONY: demo test build setup lint bench clean
+.PHONY: demo test build setup lint bench clean wheel-check
 
 demo: build
 	$(PY) -m clfd.cli demo
@@ -19,6 +19,11 @@ demo: build
 test: build lint
 	cargo test --workspace --release
 	$(PY) -m pytest
+	$(MAKE) wheel-check
+
+# The release wheel installed in a fresh venv, used from another directory (scripts/check-wheel.sh).
+wheel-check: setup
+	VENV=$(VENV) bash scripts/check-wheel.sh
 
 build: setup $(STAMPS)/native
 

@@ -15,6 +15,8 @@ __all__ = [
     "DataError",
     "DemoStore",
     "generate_demos",
+    "resolve_robot_urdf",
+    "robot_info",
     "verify_demos",
     "InvalidInputError",
     "ImageDemoWriter",
@@ -151,9 +153,32 @@ def generate_demos(
     splits: tuple[int, int, int] = (100, 25, 25),
     config: str | None = None,
     robot_urdf: str | None = None,
+    search: list[str] = ...,
     progress: bool = True,
 ) -> dict[str, object]:
-    """Generates (or resumes) a data set; returns the run's report."""
+    """Generates (or resumes) a data set; returns the run's report. ``robot_urdf`` (``auto``,
+    ``bundled`` or a path) is resolved as :func:`resolve_robot_urdf` resolves it with
+    ``search``; the robot, the scene and the log time origin go into the manifest."""
+
+def resolve_robot_urdf(
+    robot_urdf: str | None = None, *, config: str | None = None, search: list[str] = ...
+) -> str | None:
+    """The robot URDF a data set is made with (``None``: the bundled low-poly Panda), resolved
+    as ``clfd-gen-demos`` resolves it: ``bundled``, a path, or ``auto`` (also ``None``): the
+    config's ``[robot] urdf``, ``CLFD_PANDA_URDF``, example-robot-data's Panda in one of
+    ``search`` (site-packages folders), else the bundled Panda.
+
+    Raises:
+        DataError: the config cannot be read.
+    """
+
+def robot_info(urdf: str | None = None) -> dict[str, str | None]:
+    """``{"name", "urdf", "urdf_sha256"}`` of a URDF (``urdf`` absolute; ``None`` for the
+    bundled Panda), as a data set's manifest records its robot.
+
+    Raises:
+        DataError: the URDF cannot be read or parsed.
+    """
 
 def verify_demos(path: str) -> list[tuple[str, str]]:
     """Every problem in a data set as (file, problem)."""
@@ -168,7 +193,12 @@ class Sim:
     """
 
     def __init__(
-        self, *, config: str | None = None, robot_urdf: str | None = None, seed: int = 0
+        self,
+        *,
+        config: str | None = None,
+        robot_urdf: str | None = None,
+        seed: int = 0,
+        scene_json: str | None = None,
     ) -> None: ...
     def reset(self, seed: int) -> dict[str, object]:
         """Randomized box and goal of ``seed``; returns the state (as ``step``)."""

@@ -17,7 +17,11 @@ use crate::reader::DemoMetadata;
 use crate::DataError;
 
 /// Bytes of a chunk before it is compressed and flushed: an image or two per chunk keeps a
-/// random frame read to one small decompression.
+/// random frame read to one small decompression. Measured for #18 (4 demos, 128 px, five
+/// cameras, CPU time per random frame read): 256 KiB chunks made files 8 % smaller but reads
+/// 1.9x slower, 1 MiB 28 % smaller and 4.7x slower; zstd level 9 instead of the default 3 made
+/// them 9.5 % smaller at equal read speed but generation 15 % slower. Training reads random
+/// frames every epoch, so the reads won.
 const CHUNK_SIZE: u64 = 64 * 1024;
 
 /// Names of the joints in `/robot/joint_states`.

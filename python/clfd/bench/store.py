@@ -1,11 +1,15 @@
 """Benchmark of the demo store: generation speed, bytes per frame, read throughput.
 
     python -m clfd.bench.store [--demos 6] [--res 128] [--out DIR]
+    python -m clfd.bench.store --compare DIR DIR ...   # read speed of existing data sets
 
 Generates a data set with raw RGB images (zstd chunks) and one with PNG images, reports
 demos/s and five-view frames/s of generation and bytes per frame of each, then reads random
 single frames and random training-sized batches (256 frames) through ``DemoStore``, against
 a plain numpy ``.npy`` memory map of the same frames read the same way, and prints the ratios.
+``--compare`` reads existing data sets instead (e.g. one chunk size against another), in
+alternating rounds so that a shared machine's load falls on each alike, and prints bytes per
+frame and the median frames/s of each.
 """
 
 from __future__ import annotations
@@ -28,12 +32,55 @@ def frames_per_second(read, total: int, budget_s: float = 3.0) -> float:
     return done / (time.perf_counter() - start) if done else total / budget_s
 
 
+def compare(dirs: list[str], rounds: int = 5, budget_s: float = 2.0) -> None:
+    """Bytes per frame and read speed (random single frames, random batches of 256) of each
+    data set in ``dirs``, measured in ``rounds`` alternating rounds; prints the medians."""
+    stores = [data.DemoStore(d) for d in dirs]
+    indexes = [
+        [(d, s, c) for d, demo in enumerate(st.demos()) for s in range(demo["steps"])
+         for c in st.cameras]
+        for st in stores
+    ]  # fmt: skip
+    rng = np.random.default_rng(0)
+
+    def single(store, index) -> int:
+        for i in rng.integers(len(index), size=200):
+            store.read_frame(*index[i])
+        return 200
+
+    def batch(store, index) -> int:
+        d, s, c = zip(*(index[i] for i in rng.integers(len(index), size=256)), strict=True)
+        store.read_batch(list(d), list(s), list(c))
+        return 256
+
+    rates: dict[tuple[int, str], list[float]] = {}
+    for _ in range(rounds):
+        for k, index in enumerate(indexes):
+            for name, read in (("single", single), ("batch", batch)):
+                fresh = data.DemoStore(dirs[k])  # a cold chunk cache each round
+                rate = frames_per_second(lambda: read(fresh, index), 200, budget_s)  # noqa: B023
+                rates.setdefault((k, name), []).append(rate)
+    for k, d in enumerate(dirs):
+        size = sum(p.stat().st_size for p in pathlib.Path(d).glob("demo_*.mcap"))
+        per_demo = size / len(stores[k])
+        print(
+            f"{d}: {size / len(indexes[k]):.0f} bytes/frame, {per_demo / 1e3:.0f} kB/demo, "
+            f"single frames {np.median(rates[(k, 'single')]):,.0f}/s, "
+            f"batches of 256 {np.median(rates[(k, 'batch')]):,.0f} frames/s "
+            f"(medians of {rounds} rounds)"
+        )
+
+
 def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("--demos", type=int, default=6)
     parser.add_argument("--res", type=int, default=128)
     parser.add_argument("--out", default=None, help="where to generate (default: a temp dir)")
+    parser.add_argument("--compare", nargs="+", metavar="DIR", help="time existing data sets")
     args = parser.parse_args()
+    if args.compare:
+        compare(args.compare)
+        return
     root = pathlib.Path(args.out or tempfile.mkdtemp(prefix="clfd-bench-store-"))
 
     sizes = {}
