@@ -11,7 +11,9 @@ import pytest
 from clfd import _native, data
 from clfd.env import (
     ENV_ID,
+    EVAL_SEEDS,
     STAGES,
+    TRAINING_SEEDS,
     PandaPickPlaceEnv,
     demo_transitions,
     episode_steps,
@@ -124,6 +126,59 @@ def test_pick_goal_frames_were_unreachable_goal_states_pass_their_success_test(t
         np.testing.assert_allclose(
             state["joint_positions"], states["joint_positions"][-1], atol=1e-4
         )
+
+
+def test_scripted_demo_is_the_data_sets_demo_of_the_same_seed(small_demos):
+    """`Sim.scripted_demo(seed)` runs what `clfd gen-demos` records for that seed, minus the
+    images: the same states row for row, and snapshots that restore the stage boundary."""
+    store = data.DemoStore(small_demos)
+    sim = _native.Sim(seed=0)
+    for demo in (0, 3):
+        info = store.demos()[demo]
+        run = sim.scripted_demo(int(info["seed"]))
+        assert run["success"] and run["failure"] is None
+        assert run["steps"] == info["steps"] and run["stage_boundary"] == info["stage_boundary"]
+        stored = store.states(demo)
+        assert set(run["states"]) == set(stored)
+        for key, values in stored.items():
+            np.testing.assert_allclose(run["states"][key], values, atol=1e-5, err_msg=key)
+        boundary = sim.restore(run["boundary_snapshot"])
+        assert boundary["picked"] and boundary["stage"] == 1
+        np.testing.assert_allclose(
+            boundary["joint_positions"], stored["joint_positions"][info["stage_boundary"]]
+        )
+        assert sim.restore(run["last_snapshot"])["success"]
+
+
+@pytest.mark.parametrize("stage", STAGES)
+def test_scripted_scenes_are_fresh_reachable_and_held_out(small_demos, stage):
+    """Scripted scenes: every episode a new seed from the training range, whose goal state
+    passes the stage's test and whose demonstration the env's own actions can follow;
+    evaluation seeds are another range, taken in turn."""
+    env = _env(small_demos, stage=stage, goal="box", scenes="scripted", max_steps=None)
+    seeds = set()
+    for episode in range(3):
+        _, info = env.reset(seed=episode)
+        scene = env.scene
+        assert scene is not None and scene.demo is None and info["demo"] == -1
+        assert TRAINING_SEEDS <= info["scene_seed"] < EVAL_SEEDS
+        seeds.add(info["scene_seed"])
+        goal = {k: v[scene.goal] for k, v in scene.states.items()}
+        assert stage_success(stage, goal)
+        np.testing.assert_allclose(
+            env._desired, scene.states["box_position"][scene.goal], atol=1e-6
+        )
+        assert env.sim.state()["grasped"] == (stage == "place")
+    assert len(seeds) == 3
+    transitions = demo_transitions(env, {"seed": TRAINING_SEEDS + 7}, hold=3)
+    assert [t[4]["is_success"] for t in transitions[-10:]] == [True] * 10
+    held_out = _env(
+        small_demos, stage=stage, goal="box", scenes="scripted", seeds=[EVAL_SEEDS, EVAL_SEEDS + 1]
+    )
+    order = [held_out.reset(seed=k)[1]["scene_seed"] for k in range(3)]
+    assert order == [EVAL_SEEDS, EVAL_SEEDS + 1, EVAL_SEEDS]
+    with pytest.raises(ValueError, match="seeds needs scenes='scripted'"):
+        _env(small_demos, seeds=[1])
 
 
 def test_env_passes_the_gymnasium_and_sb3_checkers(small_demos, encoder):
@@ -270,7 +325,7 @@ def test_demo_transitions_through_the_envs_own_actions_do_the_stage(small_demos,
             small_demos, goal="box", stage=stage, actions=actions, robot_urdf=None
         )
         for demo in env.goal_demos:
-            transitions = demo_transitions(env, demo, hold=3)
+            transitions = demo_transitions(env, {"demo": demo}, hold=3)
             successes = [t[4]["is_success"] for t in transitions]
             assert len(transitions) == env.max_steps
             assert successes[-20:] == [True] * 20, (stage, actions, successes)
@@ -359,7 +414,11 @@ def test_rl_without_val_demos_fails_before_training(tmp_path):
     data.generate(out, demos=2, resolution=16, cameras=["front"], splits=(1, 0, 1),
                   robot_urdf=None, jobs=2, progress=False)  # fmt: skip
     with pytest.raises(ValueError, match="no demos in split 'val'"):
-        train_agent(RLConfig(data=str(out), goal="box", robot_urdf="", out=str(tmp_path / "r")))
+        train_agent(
+            RLConfig(
+                data=str(out), goal="box", scenes="demos", robot_urdf="", out=str(tmp_path / "r")
+            )
+        )
     assert not (tmp_path / "r").exists()
 
 
@@ -391,7 +450,7 @@ def test_ddpg_her_learns_to_reach_the_box_beyond_random(small_demos, tmp_path):
         def predict(self, obs, deterministic=True):
             return self.space.sample(), None
 
-    env = make_env(config, goal_split="val")
+    env = make_env(config, evaluation=True)
     env.action_space.seed(0)
     random = evaluate_policy(Random(env.action_space), env, 6, seed=10_000)
     assert result["eval_mean_reward"] > random["mean_reward"], (result, random)

@@ -272,6 +272,12 @@ class Sim:
             InvalidInputError: an unknown camera (the message lists them) or resolution.
             ClfdError: no graphics adapter.
         """
+    def scripted_demo(self, seed: int) -> dict[str, object]:
+        """The scripted demonstrator from the reset of ``seed`` to its end, without cameras:
+        ``states`` (the arrays ``DemoStore.states`` gives), ``seed``, ``success``, ``steps``,
+        ``stage_boundary`` (None if the box was never lifted), ``failure`` (None on success),
+        ``boundary_snapshot`` (bytes or None) and ``last_snapshot`` (bytes), for ``restore``.
+        The world is left at the last step."""
     def joint_limits(
         self,
     ) -> list[npt.NDArray[np.float32]]:

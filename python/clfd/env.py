@@ -10,13 +10,23 @@ Observations follow Gymnasium-Robotics' convention, a dict of
   the oracle goals the box and gripper positions instead), 7 joint angles, 7 joint velocities
   and the gripper opening;
 - ``achieved_goal``: the current embedding (oracle: the box position; ``reach``: the gripper);
-- ``desired_goal``: the embedding of the last frame of the current stage in a held-out demo
-  (test split of ``demos``), from the same camera (oracle: that frame's box position).
+- ``desired_goal``: the embedding of the last frame of the current stage in the episode's
+  demonstration, from the same camera (oracle: that frame's box position).
 
-Each episode replays one held-out demo's scene (its seed gives the box and goal positions, so
-the goal frame is reachable): ``pick`` starts from the reset, ``place`` from the demo's state
-at the stage boundary with the box in the gripper (the demo's recorded actions are replayed in
-the simulator, which is deterministic). ``reward = -||achieved - desired||`` (``sparse``:
+Each episode is judged against one demonstration of the task in its own scene (a
+:class:`Scene`; its seed gives the box and goal positions, so the goal frame is reachable):
+
+- ``scenes="demos"`` (default): one of the data set's ``goal_split`` demos (test split), its
+  goal frame read from the store;
+- ``scenes="scripted"``: the scripted demonstrator run on a fresh seed (``Sim.scripted_demo``:
+  the same run ``clfd gen-demos`` would record for that seed), a new scene every episode drawn
+  from ``[TRAINING_SEEDS, EVAL_SEEDS)``, or ``seeds`` in turn (evaluation takes ``EVAL_SEEDS``,
+  ``EVAL_SEEDS + 1``, ...); its goal frame rendered and encoded here. This is how an agent
+  trains on as many scenes as it has episodes, and is judged on scenes it never saw.
+
+``pick`` starts from the reset, ``place`` from the demonstration's state at the stage boundary
+with the box in the gripper (a data set's demo is replayed in the simulator, which is
+deterministic, to get there). ``reward = -||achieved - desired||`` (``sparse``:
 ``-1`` until within ``threshold``). ``info["is_success"]`` is the task's own success test, the
 world's: :func:`stage_success` (pick: the box held with its bottom 2 cm clear of the table, the
 same test that switches the world to the place stage; place: the box at rest on the goal
@@ -35,9 +45,9 @@ Actions (``actions=``), all in [-1, 1], the gripper last (-1 closes, +1 opens):
 
 Episodes are ``max_steps`` long; by default 1.5x the longest demonstrated stage in the data set
 (:func:`episode_steps`), which the environment also reports as ``spec.max_episode_steps``.
-``reset(options={"demo": i})`` starts from demo ``i``'s scene instead of a random goal demo;
-:func:`demo_transitions` replays a demo through this environment's actions (to seed a replay
-buffer).
+``reset(options={"demo": i})`` starts from demo ``i``'s scene, ``reset(options={"seed": s})``
+from the scripted scene of seed ``s``; :func:`demo_transitions` replays an episode's
+demonstration through this environment's actions (to seed a replay buffer).
 """
 
 from __future__ import annotations
@@ -64,7 +74,11 @@ __all__ = [
     "ACTIONS",
     "GOALS",
     "STAGES",
+    "EVAL_SEEDS",
+    "SCENES",
+    "TRAINING_SEEDS",
     "PandaPickPlaceEnv",
+    "Scene",
     "VectorPandaEnv",
     "demo_transitions",
     "episode_steps",
@@ -76,6 +90,12 @@ __all__ = [
 STAGES = ("pick", "place")
 GOALS = ("embedding", "box", "reach")
 ACTIONS = ("end_effector", "joint")
+SCENES = ("demos", "scripted")
+# First seeds of the scripted scenes: training episodes draw theirs from [TRAINING_SEEDS,
+# EVAL_SEEDS), evaluation takes EVAL_SEEDS, EVAL_SEEDS + 1, ...; a data set's seeds count up
+# from `clfd gen-demos --seed` (0), so neither range meets them.
+TRAINING_SEEDS = 1 << 40
+EVAL_SEEDS = 1 << 41
 ENV_ID = "clfd/PandaPickPlace-v0"
 # Where end-effector actions may take the grasp point (metres, world frame): the reachable
 # part of the table in front of the robot, from the fingertips touching it to 50 cm above
@@ -177,8 +197,30 @@ def goal_frames(store: DemoStore, demo: int, stage: str) -> tuple[int, int]:
     state in which the box is picked: it is the pick stage's goal and the place stage's start;
     the place goal is the last frame (the box at rest on the goal)."""
     info = store.demos()[demo]
-    boundary = int(info["stage_boundary"])
-    return (0, boundary) if stage == "pick" else (boundary, int(info["steps"]) - 1)
+    return _stage_steps(int(info["stage_boundary"]), int(info["steps"]), stage)
+
+
+def _stage_steps(boundary: int, steps: int, stage: str) -> tuple[int, int]:
+    return (0, boundary) if stage == "pick" else (boundary, steps - 1)
+
+
+@dataclasses.dataclass(frozen=True)
+class Scene:
+    """The demonstration an episode is judged against: one of the data set's demos
+    (``demo`` its index) or the scripted demonstrator run on a fresh ``seed`` (``demo`` None,
+    ``Sim.scripted_demo``). ``states`` are its arrays as ``DemoStore.states`` gives them,
+    ``start`` and ``goal`` the stage's first and goal steps (:func:`goal_frames`);
+    ``start_snapshot`` is the world at ``start`` for the place stage (None for pick, which
+    starts from the reset), ``goal_snapshot`` the world at ``goal`` for a scripted scene (to
+    render its goal frame; a data set's demo has the frame stored)."""
+
+    seed: int
+    demo: int | None
+    states: dict[str, np.ndarray]
+    start: int
+    goal: int
+    start_snapshot: bytes | None = None
+    goal_snapshot: bytes | None = None
 
 
 def dataset_robot(
@@ -244,6 +286,8 @@ class PandaPickPlaceEnv(gym.Env):
         yaw_step: float = 0.1,
         max_speed: float = 0.5,
         goal_split: str = "test",
+        scenes: str = "demos",
+        seeds: Sequence[int] | None = None,
         embedding_dim: int = 32,
         robot_urdf: str | os.PathLike[str] | None = "auto",
         device: str = "cpu",
@@ -257,6 +301,10 @@ class PandaPickPlaceEnv(gym.Env):
             raise ValueError(f"reward must be dense or sparse, got {reward!r}")
         if actions not in ACTIONS:
             raise ValueError(f"actions must be one of {', '.join(ACTIONS)}, got {actions!r}")
+        if scenes not in SCENES:
+            raise ValueError(f"scenes must be one of {', '.join(SCENES)}, got {scenes!r}")
+        if seeds is not None and (scenes != "scripted" or not len(seeds)):
+            raise ValueError("seeds needs scenes='scripted' and at least one seed")
         if max_steps is not None and max_steps < 1:
             raise ValueError(
                 f"max_steps must be at least 1 (or None: from the demos), got {max_steps}"
@@ -277,6 +325,8 @@ class PandaPickPlaceEnv(gym.Env):
                 "environment needs simulated demos to reset to"
             )
         self.stage, self.goal, self.camera, self.reward_type = stage, goal, camera, reward
+        self.scenes = scenes
+        self.seeds = None if seeds is None else [int(x) for x in seeds]
         self.threshold = (
             threshold if threshold is not None else (0.05 if goal != "embedding" else 1.0)
         )
@@ -293,7 +343,10 @@ class PandaPickPlaceEnv(gym.Env):
         )
         _, _, self.velocity_limits = self.sim.joint_limits()
         self.encoder = _Encoder(encoder, embedding_dim, device) if goal == "embedding" else None
-        self._goals: dict[int, tuple[np.ndarray, bytes | None]] = {}
+        # (scene, desired goal) per demo index or scripted seed; fresh random seeds are not kept.
+        self._scenes: dict[tuple[str, int], tuple[Scene, np.ndarray]] = {}
+        self.scene: Scene | None = None
+        self._episodes = 0  # resets so far: the turn in ``seeds``
 
         goal_dim = embedding_dim if goal == "embedding" else 3
         # Oracle features: box, grasp point, box relative to it, hand-to-box yaw.
@@ -327,13 +380,11 @@ class PandaPickPlaceEnv(gym.Env):
 
     # -- goals ---------------------------------------------------------------------------------
 
-    def _goal_for(self, demo: int) -> tuple[np.ndarray, bytes | None]:
-        """(desired goal, start snapshot for place), cached per demo."""
-        if demo in self._goals:
-            return self._goals[demo]
+    def _demo_scene(self, demo: int) -> Scene:
+        """Demo ``demo`` of the data set as a scene, checked against this simulator."""
         info = self._infos[demo]
         states = self.store.states(demo)
-        start, end = goal_frames(self.store, demo, self.stage)
+        start, goal = goal_frames(self.store, demo, self.stage)
         state = self.sim.reset(int(info["seed"]))
         if np.abs(state["box_position"] - states["box_position"][0]).max() > 1e-4:
             raise ValueError(
@@ -356,15 +407,78 @@ class PandaPickPlaceEnv(gym.Env):
                     f"{state['grasped']}): the data set was made with another scene or robot"
                 )
             snapshot = self.sim.snapshot()
-        if self.goal == "embedding":
-            assert self.encoder is not None
-            desired = self.encoder(self.store.read_frame(demo, end, self.camera)[None])[0]
-        elif self.goal == "box":
-            desired = states["box_position"][end].astype(np.float32)
-        else:  # reach: the gripper just above the box's start
-            desired = states["box_position"][0].astype(np.float32) + np.float32([0, 0, 0.02])
-        self._goals[demo] = (desired, snapshot)
-        return self._goals[demo]
+        return Scene(int(info["seed"]), demo, states, start, goal, start_snapshot=snapshot)
+
+    def scripted_scene(self, seed: int) -> Scene | None:
+        """The scripted demonstrator's run on ``seed`` as a scene; None where it fails the
+        stage (the box never lifted for pick, not placed for place)."""
+        run = self.sim.scripted_demo(int(seed))
+        boundary = run["stage_boundary"]
+        if boundary is None or (self.stage == "place" and not run["success"]):
+            return None
+        start, goal = _stage_steps(boundary, run["steps"], self.stage)
+        boundary_snapshot = run["boundary_snapshot"]
+        return Scene(
+            int(seed),
+            None,
+            run["states"],
+            start,
+            goal,
+            start_snapshot=boundary_snapshot if self.stage == "place" else None,
+            goal_snapshot=boundary_snapshot if self.stage == "pick" else run["last_snapshot"],
+        )
+
+    def _desired_goal(self, scene: Scene) -> np.ndarray:
+        if self.goal == "box":
+            return scene.states["box_position"][scene.goal].astype(np.float32)
+        if self.goal == "reach":  # the gripper just above the box's start
+            return scene.states["box_position"][0].astype(np.float32) + np.float32([0, 0, 0.02])
+        assert self.encoder is not None
+        if scene.demo is not None:
+            frame = self.store.read_frame(scene.demo, scene.goal, self.camera)[None]
+        else:
+            assert scene.goal_snapshot is not None
+            self.sim.restore(scene.goal_snapshot)
+            frame = self._frame()
+        return self.encoder(frame)[0]
+
+    def _scene_for(self, options: dict[str, Any] | None) -> tuple[Scene, np.ndarray]:
+        """(scene, desired goal) of the next episode: ``options["demo"]`` or
+        ``options["seed"]`` if given, else a random goal demo (``scenes="demos"``) or a
+        random scripted seed (``scenes="scripted"``: ``seeds`` in turn, else a fresh one)."""
+        options = options or {}
+        if "demo" in options:
+            demo = int(options["demo"])
+            if demo not in self.goal_demos:
+                raise ValueError(f"demo {demo} is not one of the goal demos {self.goal_demos}")
+            key = ("demo", demo)
+        elif "seed" in options:
+            key = ("seed", int(options["seed"]))
+        elif self.scenes == "demos":
+            key = ("demo", self.goal_demos[int(self.np_random.integers(len(self.goal_demos)))])
+        elif self.seeds is not None:
+            key = ("seed", self.seeds[self._episodes % len(self.seeds)])
+        else:
+            # A fresh scene every episode; the few seeds whose script fails are redrawn.
+            for _ in range(20):
+                seed = TRAINING_SEEDS + int(self.np_random.integers(EVAL_SEEDS - TRAINING_SEEDS))
+                scene = self.scripted_scene(seed)
+                if scene is not None:
+                    return scene, self._desired_goal(scene)
+            raise RuntimeError(f"the scripted demonstrator failed the {self.stage} stage 20 times")
+        if key not in self._scenes:
+            if key[0] == "demo":
+                scene = self._demo_scene(key[1])
+            else:
+                found = self.scripted_scene(key[1])
+                if found is None:
+                    raise ValueError(
+                        f"the scripted demonstrator fails the {self.stage} stage with seed "
+                        f"{key[1]}: no goal to make from it"
+                    )
+                scene = found
+            self._scenes[key] = (scene, self._desired_goal(scene))
+        return self._scenes[key]
 
     # -- Gymnasium API -------------------------------------------------------------------------
 
@@ -372,20 +486,13 @@ class PandaPickPlaceEnv(gym.Env):
         self, *, seed: int | None = None, options: dict[str, Any] | None = None
     ) -> tuple[dict[str, np.ndarray], dict[str, Any]]:
         super().reset(seed=seed)
-        if options and "demo" in options:
-            demo = int(options["demo"])
-            if demo not in self.goal_demos:
-                raise ValueError(f"demo {demo} is not one of the goal demos {self.goal_demos}")
+        self.scene, self._desired = self._scene_for(options)
+        self._episodes += 1
+        if self.scene.start_snapshot is None:
+            self._state = self.sim.reset(self.scene.seed)
         else:
-            demo = self.goal_demos[int(self.np_random.integers(len(self.goal_demos)))]
-        self._desired, snapshot = self._goal_for(demo)
-        info = self._infos[demo]
-        if snapshot is None:
-            self._state = self.sim.reset(int(info["seed"]))
-        else:
-            self._state = self.sim.restore(snapshot)
+            self._state = self.sim.restore(self.scene.start_snapshot)
         self._steps = 0
-        self._demo = demo
         obs = self._observe()
         return obs, self._info(obs)
 
@@ -422,7 +529,14 @@ class PandaPickPlaceEnv(gym.Env):
         return stage_success(self.stage, s)
 
     def _info(self, obs: dict[str, np.ndarray]) -> dict[str, Any]:
-        return {"is_success": self._success(), "demo": self._demo, "step": self._steps}
+        assert self.scene is not None
+        demo = -1 if self.scene.demo is None else self.scene.demo
+        return {
+            "is_success": self._success(),
+            "demo": demo,
+            "scene_seed": self.scene.seed,
+            "step": self._steps,
+        }
 
     def _advance(self, action: np.ndarray) -> None:
         """Checks and scales one action and steps the physics with it."""
@@ -488,7 +602,7 @@ class PandaPickPlaceEnv(gym.Env):
 
 def demo_transitions(
     env: PandaPickPlaceEnv,
-    demo: int,
+    options: dict[str, Any] | None = None,
     hold: int = 10,
     tolerance: float = 0.01,
     noise: float = 0.0,
@@ -498,9 +612,11 @@ def demo_transitions(
         dict[str, np.ndarray], np.ndarray, float, dict[str, np.ndarray], dict[str, Any], np.ndarray
     ]
 ]:
-    """Demo ``demo``'s stage replayed through ``env``'s own actions: ``(obs, action, reward,
-    next_obs, info, expert_action)`` per step, real transitions of this environment (its
-    rendering, encoder and rewards), to seed a replay buffer (Nair et al. 2018).
+    """The stage of the scene ``env.reset(options=options)`` picks (a goal demo, or a
+    scripted scene: see :class:`Scene`) replayed through ``env``'s own actions: ``(obs,
+    action, reward, next_obs, info, expert_action)`` per step, real transitions of this
+    environment (its rendering, encoder and rewards), to seed a replay buffer (Nair et al.
+    2018).
 
     With ``noise`` the executed ``action`` is the expert's plus Gaussian noise of that standard
     deviation (clipped to [-1, 1]) while ``expert_action`` stays the tracker's correction: the
@@ -517,11 +633,11 @@ def demo_transitions(
     target stays put until ``env.max_steps``: success is judged at the episode's end, so the
     demos show keeping it.
     """
-    states = env.store.states(demo)
-    start, _ = goal_frames(env.store, demo, env.stage)
+    obs, info = env.reset(options=options)
+    assert env.scene is not None
+    states, start = env.scene.states, env.scene.start
     last = len(states["tcp_position"]) - 1  # beyond the goal too: the demo goes on lifting
     dt = 1.0 / env.sim.control_hz()
-    obs, info = env.reset(options={"demo": demo})
     out = []
     row, held = start + 1, 0  # held: steps since the stage first succeeded
     for _ in range(env.max_steps):

@@ -99,6 +99,9 @@ class Profile:
     rl_actions: str = "end_effector"  # or "joint", the paper's joint velocities
     rl_demo_episodes: int = 0  # goal-demo episodes seeding the replay buffer (0: the paper's)
     rl_demo_cloning: float = 0.0
+    # Training scenes: scripted (a fresh one per episode, judged on held-out seeds) or demos
+    # (the test demos' scenes, judged on the validation demos').
+    rl_scenes: str = "scripted"
     suite: bool = True  # the temporal evaluation suite (clfd.suite) on every run
     notes: tuple[str, ...] = field(default_factory=tuple)
 
@@ -152,6 +155,7 @@ PROFILES = {
         rl_eval_episodes=10,
         rl_demo_episodes=8,
         rl_demo_cloning=1.0,
+        rl_scenes="demos",  # as its committed result was made, before scripted scenes came
         notes=(
             "standard profile: sized to answer the paper's questions on a 2-core CPU in about "
             "two hours (20 demos at 64 px, 12/4/4 split, 3 seeds, 20 epochs on every 3rd step "
@@ -430,6 +434,7 @@ def reproduce(
                             actions=profile.rl_actions,
                             demo_episodes=profile.rl_demo_episodes,
                             demo_cloning=profile.rl_demo_cloning,
+                            scenes=profile.rl_scenes,
                             camera=seen[0],
                             seed=seed,
                             progress=progress,

@@ -47,6 +47,7 @@ class RLConfig:
     encoder: str = ""  # checkpoint of `clfd train` (for goal=embedding)
     out: str = ""  # run directory (default runs/rl-<goal>-<stage>-s<seed>)
     stage: str = "pick"  # pick | place
+    scenes: str = "scripted"  # training scenes: scripted (a fresh seed each episode) | demos
     goal: str = "embedding"  # embedding | box (oracle) | reach (easy: gripper to the box)
     camera: str = "front"
     reward: str = "dense"  # dense -||a - g|| | sparse
@@ -76,6 +77,8 @@ class RLConfig:
 
     def validate(self) -> None:
         """Raises ValueError for settings no run can have, before anything is written."""
+        if self.scenes not in ("scripted", "demos"):
+            raise ValueError(f"scenes must be scripted or demos, got {self.scenes!r}")
         if self.episodes < 1:
             raise ValueError(f"episodes must be at least 1, got {self.episodes}")
         if self.max_steps < 0:
@@ -105,9 +108,10 @@ def _check_resumable(run_dir: pathlib.Path, config: RLConfig) -> None:
     saved_path = run_dir / "config.json"
     if not saved_path.exists():
         return
-    # A run saved before a setting existed had that setting's default, except the actions:
-    # they were joint velocities before end-effector actions came.
-    saved = {**dataclasses.asdict(RLConfig()), "actions": "joint"}
+    # A run saved before a setting existed had that setting's default, except the actions
+    # (joint velocities before end-effector actions came) and the scenes (the test demos
+    # before scripted scenes came).
+    saved = {**dataclasses.asdict(RLConfig()), "actions": "joint", "scenes": "demos"}
     saved.update(json.loads(saved_path.read_text()))
     mine = dataclasses.asdict(config)
     changed = {
@@ -126,9 +130,15 @@ def _check_resumable(run_dir: pathlib.Path, config: RLConfig) -> None:
         )
 
 
-def make_env(config: RLConfig, goal_split: str = "test"):
-    from clfd.env import PandaPickPlaceEnv
+def make_env(config: RLConfig, evaluation: bool = False):
+    """The training environment, or (``evaluation``) the held-out one: for scripted scenes
+    the seeds ``EVAL_SEEDS``, ``EVAL_SEEDS + 1``, ... in turn (never a training seed); for
+    demo scenes the validation demos (training takes the test demos)."""
+    from clfd.env import EVAL_SEEDS, PandaPickPlaceEnv
 
+    seeds = None
+    if config.scenes == "scripted" and evaluation:
+        seeds = [EVAL_SEEDS + k for k in range(max(config.eval_episodes, 1))]
     return PandaPickPlaceEnv(
         config.data,
         encoder=config.encoder or None,
@@ -139,7 +149,9 @@ def make_env(config: RLConfig, goal_split: str = "test"):
         max_steps=config.max_steps or None,
         actions=config.actions,
         yaw=config.yaw,
-        goal_split=goal_split,
+        goal_split="val" if evaluation else "test",
+        scenes=config.scenes,
+        seeds=seeds,
         robot_urdf=config.robot_urdf or None,
     )
 
@@ -200,12 +212,14 @@ def demo_cloning_ddpg():
 def add_demo_episodes(
     model, env, episodes: int, noise: float = 0.0, seed: int = 0
 ) -> tuple[dict[str, np.ndarray], np.ndarray]:
-    """Puts ``episodes`` goal-demo episodes (cycling over ``env``'s goal demos, replayed through
-    its own actions: :func:`clfd.env.demo_transitions`) in the model's replay buffer, each
-    ending as a time-out so that its last value is bootstrapped; returns their observations
-    and the expert's actions (stacked), for the cloning loss. After one clean pass over the
-    demos, the executed actions get ``noise`` (see :func:`clfd.env.demo_transitions`)."""
-    from clfd.env import demo_transitions
+    """Puts ``episodes`` demo episodes in the model's replay buffer, each replayed through
+    ``env``'s own actions (:func:`clfd.env.demo_transitions`) and ending as a time-out so that
+    its last value is bootstrapped; returns their observations and the expert's actions
+    (stacked), for the cloning loss. With demo scenes they cycle over ``env``'s goal demos,
+    with scripted scenes each is a fresh scene. The first pass over the goal demos (scripted:
+    the first half) is clean; later ones get ``noise`` (DART, see
+    :func:`clfd.env.demo_transitions`)."""
+    from clfd.env import EVAL_SEEDS, TRAINING_SEEDS, demo_transitions
 
     def batch(x: dict[str, np.ndarray]) -> dict[str, np.ndarray]:
         return {k: v[None] for k, v in x.items()}
@@ -213,11 +227,21 @@ def add_demo_episodes(
     observations: list[dict[str, np.ndarray]] = []
     actions: list[np.ndarray] = []
     rng = np.random.default_rng(seed)
+    scripted = env.scenes == "scripted"
+    clean = (episodes + 1) // 2 if scripted else len(env.goal_demos)
     for k in range(episodes):
-        # The first pass over the goal demos is clean; later ones add noise (DART).
-        demo = env.goal_demos[k % len(env.goal_demos)]
-        noisy = noise if k >= len(env.goal_demos) else 0.0
-        transitions = demo_transitions(env, demo, noise=noisy, rng=rng)
+        if scripted:
+            options = {"seed": TRAINING_SEEDS + int(rng.integers(EVAL_SEEDS - TRAINING_SEEDS))}
+        else:
+            options = {"demo": env.goal_demos[k % len(env.goal_demos)]}
+        try:
+            transitions = demo_transitions(
+                env, options, noise=noise if k >= clean else 0.0, rng=rng
+            )
+        except ValueError:
+            if scripted:  # the script fails this seed's stage: no demo to learn from
+                continue
+            raise
         for t, (obs, action, reward, next_obs, info, expert) in enumerate(transitions):
             last = t == len(transitions) - 1
             model.replay_buffer.add(
@@ -365,8 +389,8 @@ def _train_agent(config: RLConfig) -> dict[str, Any]:
     if (run_dir / "result.json").exists():
         return json.loads((run_dir / "result.json").read_text())
     env = make_env(config)  # refuses bad data, encoder or camera before anything is written
-    # Evaluation needs val demos: find out now, not after all the training.
-    eval_env = make_env(config, goal_split="val")
+    # Evaluation (demo scenes: the val demos) must be possible: find out now, not after training.
+    eval_env = make_env(config, evaluation=True)
     run_dir.mkdir(parents=True, exist_ok=True)
     (run_dir / "config.json").write_text(json.dumps(dataclasses.asdict(config), indent=2))
     started = time.perf_counter()
@@ -379,12 +403,10 @@ def _train_agent(config: RLConfig) -> dict[str, Any]:
     if checkpoint.exists() and (run_dir / "replay.pkl").exists():
         model = DDPG.load(checkpoint, env=env, device="cpu")
         model.load_replay_buffer(run_dir / "replay.pkl")
-        if config.demo_cloning:  # the demos are in the replay buffer; the cloning set is not
-            from clfd.env import demo_transitions
-
-            rows = [t for d in env.goal_demos for t in demo_transitions(env, d)]
-            obs = {k: np.stack([r[0][k] for r in rows]) for k in rows[0][0]}
-            model.set_demos(obs, np.stack([r[5] for r in rows]), config.demo_cloning)
+        if config.demo_cloning:  # the demos are in the replay buffer, the cloning set here
+            with np.load(run_dir / "demos.npz") as saved:
+                obs = {k.removeprefix("obs/"): saved[k] for k in saved if k.startswith("obs/")}
+                model.set_demos(obs, saved["actions"], config.demo_cloning)
     else:
         log.rows = []
         model = DDPG(
@@ -420,6 +442,9 @@ def _train_agent(config: RLConfig) -> dict[str, Any]:
                 model, env, config.demo_episodes, config.demo_noise, config.seed
             )
             model.set_demos(obs, actions, config.demo_cloning)
+            tmp = run_dir / "demos.partial.npz"
+            np.savez(tmp, actions=actions, **{f"obs/{k}": v for k, v in obs.items()})
+            os.replace(tmp, run_dir / "demos.npz")
     remaining = config.episodes - len(log.rows)
     board = sb3_logger(run_dir, config.tensorboard)
     if board is not None:
@@ -443,6 +468,7 @@ def _train_agent(config: RLConfig) -> dict[str, Any]:
     rewards = [r["reward"] for r in log.rows]
     result = {
         "stage": config.stage,
+        "scenes": config.scenes,
         "goal": config.goal,
         "encoder": config.encoder,
         "actions": config.actions,
@@ -464,7 +490,7 @@ def _train_agent(config: RLConfig) -> dict[str, Any]:
     )
     plot_rewards({label: rewards}, run_dir / "rewards.png", f"{config.stage} stage")
     (run_dir / "result.json").write_text(json.dumps(result, indent=2))
-    for leftover in (checkpoint, run_dir / "replay.pkl"):
+    for leftover in (checkpoint, run_dir / "replay.pkl", run_dir / "demos.npz"):
         leftover.unlink(missing_ok=True)  # the run is complete: policy.zip is what stays
     return result
 

@@ -11,6 +11,32 @@ use pyo3::types::{PyDict, PyList, PyTuple};
 use crate::errors::{check_fits_in_memory, invalid_input, Error};
 use crate::pool::in_process_pool;
 
+/// A demo's state arrays as the dict `DemoStore.states` (and `Sim.scripted_demo`) return.
+pub(crate) fn states_dict<'py>(
+    py: Python<'py>,
+    s: &clfd_data::DemoStates,
+) -> PyResult<Bound<'py, PyDict>> {
+    let d = PyDict::new(py);
+    d.set_item("joint_positions", rows(py, &s.joint_positions)?)?;
+    d.set_item("joint_velocities", rows(py, &s.joint_velocities)?)?;
+    d.set_item("finger_positions", rows(py, &s.finger_positions)?)?;
+    d.set_item("tcp_position", rows(py, &s.tcp_position)?)?;
+    d.set_item("box_position", rows(py, &s.box_position)?)?;
+    d.set_item("box_rotation", rows(py, &s.box_rotation)?)?;
+    d.set_item("goal_position", rows(py, &s.goal_position)?)?;
+    d.set_item("action", rows(py, &s.action)?)?;
+    d.set_item(
+        "gripper_command",
+        PyArray1::from_slice(py, &s.gripper_command),
+    )?;
+    d.set_item("stage", PyArray1::from_slice(py, &s.stage))?;
+    d.set_item("success", PyArray1::from_slice(py, &s.success))?;
+    d.set_item("grasped", PyArray1::from_slice(py, &s.grasped))?;
+    d.set_item("picked", PyArray1::from_slice(py, &s.picked))?;
+    d.set_item("phase", PyArray1::from_slice(py, &s.phase))?;
+    Ok(d)
+}
+
 /// A demo data set opened for reading: any frame, a batch of frames, a demo's state arrays.
 #[pyclass(frozen, module = "clfd._native")]
 pub(crate) struct DemoStore {
@@ -165,22 +191,7 @@ impl DemoStore {
         let s = py
             .detach(|| self.dataset.demo(demo)?.file.states())
             .map_err(Error::from)?;
-        let d = PyDict::new(py);
-        d.set_item("joint_positions", rows(py, &s.joint_positions)?)?;
-        d.set_item("joint_velocities", rows(py, &s.joint_velocities)?)?;
-        d.set_item("finger_positions", rows(py, &s.finger_positions)?)?;
-        d.set_item("tcp_position", rows(py, &s.tcp_position)?)?;
-        d.set_item("box_position", rows(py, &s.box_position)?)?;
-        d.set_item("box_rotation", rows(py, &s.box_rotation)?)?;
-        d.set_item("goal_position", rows(py, &s.goal_position)?)?;
-        d.set_item("action", rows(py, &s.action)?)?;
-        d.set_item("gripper_command", PyArray1::from_vec(py, s.gripper_command))?;
-        d.set_item("stage", PyArray1::from_vec(py, s.stage))?;
-        d.set_item("success", PyArray1::from_vec(py, s.success))?;
-        d.set_item("grasped", PyArray1::from_vec(py, s.grasped))?;
-        d.set_item("picked", PyArray1::from_vec(py, s.picked))?;
-        d.set_item("phase", PyArray1::from_vec(py, s.phase))?;
-        Ok(d)
+        states_dict(py, &s)
     }
 
     /// Pickles as its path, so DataLoader workers (spawned or forked) reopen it.

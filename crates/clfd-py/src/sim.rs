@@ -51,6 +51,37 @@ fn state_dict<'py>(py: Python<'py>, s: &clfd_sim::State) -> PyResult<Bound<'py, 
     Ok(d)
 }
 
+/// Appends one recorded step to `states` as a data set's reader would return it.
+fn push_state(
+    states: &mut clfd_data::DemoStates,
+    s: &clfd_sim::State,
+    action: Option<&clfd_sim::Action>,
+    phase: clfd_sim::Phase,
+) {
+    states.joint_positions.push(s.joint_positions);
+    states.joint_velocities.push(s.joint_velocities);
+    states.finger_positions.push(s.finger_positions);
+    states.tcp_position.push(s.tcp_position);
+    states.box_position.push(s.box_position);
+    states.box_rotation.push(s.box_rotation);
+    states.goal_position.push(s.goal_position);
+    states.stage.push(match s.stage {
+        clfd_sim::Stage::Pick => 0,
+        clfd_sim::Stage::Place => 1,
+    });
+    states.success.push(s.success);
+    states.grasped.push(s.grasped);
+    states.picked.push(s.picked);
+    states.phase.push(phase.index() as i8);
+    states.gripper_command.push(s.gripper_command);
+    let mut row = [0.0; 8];
+    if let Some(action) = action {
+        row[..7].copy_from_slice(&action.joint_velocities);
+        row[7] = action.gripper;
+    }
+    states.action.push(row);
+}
+
 #[pymethods]
 impl Sim {
     /// A world from a scene config (TOML file `config`, or the JSON `scene_json` a data set's
@@ -194,6 +225,47 @@ impl Sim {
         }
         let flat = PyArray1::from_vec(py, pixels);
         flat.reshape([images.len(), side, side, 3])
+    }
+
+    /// Runs the scripted demonstrator from the reset of `seed` to its end, without cameras
+    /// (what `clfd gen-demos` records, minus the images): returns a dict with `states` (the
+    /// arrays `DemoStore.states` gives for a demo), `seed`, `success`, `steps`,
+    /// `stage_boundary` (the first place-stage step, or None if the box was never lifted),
+    /// `failure` (why it failed, or None) and the world snapshots `boundary_snapshot` (at the
+    /// stage boundary, or None) and `last_snapshot` (the last step), for `restore`. The world
+    /// is left at the last step.
+    fn scripted_demo<'py>(&mut self, py: Python<'py>, seed: u64) -> PyResult<Bound<'py, PyDict>> {
+        let world = &mut self.world;
+        let (summary, states, boundary) = py
+            .detach(|| {
+                let mut states = clfd_data::DemoStates::default();
+                let mut boundary = None;
+                let summary = clfd_sim::record_demo(world, seed, |world, s, action, phase| {
+                    if boundary.is_none() && s.stage == clfd_sim::Stage::Place {
+                        boundary = Some(world.snapshot());
+                    }
+                    push_state(&mut states, s, action, phase);
+                    Ok(())
+                })?;
+                Ok::<_, clfd_sim::SimError>((summary, states, boundary))
+            })
+            .map_err(Error::from)?;
+        let d = PyDict::new(py);
+        d.set_item("states", crate::data::states_dict(py, &states)?)?;
+        d.set_item("seed", summary.seed)?;
+        d.set_item("success", summary.success)?;
+        d.set_item("steps", summary.steps)?;
+        d.set_item("stage_boundary", summary.stage_boundary)?;
+        d.set_item("failure", summary.failure)?;
+        d.set_item(
+            "boundary_snapshot",
+            boundary.map(|b| PyBytes::new(py, b.as_bytes())),
+        )?;
+        d.set_item(
+            "last_snapshot",
+            PyBytes::new(py, self.world.snapshot().as_bytes()),
+        )?;
+        Ok(d)
     }
 
     /// Arm joint limits from the URDF: `(lower, upper, velocity)`, 7 values each.

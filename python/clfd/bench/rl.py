@@ -86,21 +86,31 @@ def _plot(curves: dict[str, list[tuple[np.ndarray, np.ndarray]]], path: pathlib.
     save_curves(fig, ax, path, title=title, xlabel="env steps", ylabel="training success (last 50)")
 
 
+SETTINGS = ("paper", "demos")
+
+
 def main(argv: list[str] | None = None) -> dict[str, Any]:
     parser = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
     parser.add_argument("--data", default="data/bench-rl")
-    parser.add_argument("--demos", type=int, default=150, help="demos to generate (no --data)")
+    parser.add_argument("--demos", type=int, default=30, help="demos to generate (no --data)")
     parser.add_argument("--out", default="runs/bench-rl")
     parser.add_argument("--agents", default="oracle,clfd,tcn,cmc")
     parser.add_argument("--stages", default="pick,place")
+    parser.add_argument(
+        "--settings",
+        default="paper,demos",
+        help="paper: no demonstrations in the agent; demos: --demo-episodes of them in its "
+        "replay buffer and the cloning loss (Nair et al.)",
+    )
     parser.add_argument("--seeds", type=int, default=3)
-    parser.add_argument("--episodes", type=int, default=150, help="per agent, seed and stage")
-    parser.add_argument("--eval-episodes", type=int, default=100, help="held-out scenes")
+    parser.add_argument("--episodes", type=int, default=60, help="per agent, seed and stage")
+    parser.add_argument("--eval-episodes", type=int, default=50, help="held-out scenes")
+    parser.add_argument("--scenes", default="scripted", choices=["scripted", "demos"])
     parser.add_argument("--actions", default="end_effector", choices=["end_effector", "joint"])
-    parser.add_argument("--demo-episodes", type=int, default=0)
-    parser.add_argument("--demo-cloning", type=float, default=0.0)
+    parser.add_argument("--demo-episodes", type=int, default=40)
+    parser.add_argument("--demo-cloning", type=float, default=1.0)
     parser.add_argument("--encoder", action="append", default=[], help="METHOD=CHECKPOINT")
-    parser.add_argument("--encoder-epochs", type=int, default=4)
+    parser.add_argument("--encoder-epochs", type=int, default=10)
     parser.add_argument("--camera", default="front")
     parser.add_argument("--progress", action=argparse.BooleanOptionalAction, default=False)
     args = parser.parse_args(argv)
@@ -108,14 +118,17 @@ def main(argv: list[str] | None = None) -> dict[str, Any]:
     unknown = sorted(set(args.agents) - {"oracle", *METHODS})
     if unknown:
         parser.error(f"unknown agents {unknown}: choose from oracle, {', '.join(METHODS)}")
+    settings = args.settings.split(",")
+    if set(settings) - set(SETTINGS):
+        parser.error(f"--settings: choose from {', '.join(SETTINGS)}")
     out = pathlib.Path(args.out)
     out.mkdir(parents=True, exist_ok=True)
     data_path = pathlib.Path(args.data)
     started = time.perf_counter()
     if not (data_path / "manifest.json").exists():
-        # Validation demos are the held-out evaluation scenes; test demos the training goals.
-        val = max(1, min(100, args.demos // 3))
-        test = max(1, args.demos // 6)
+        # The encoders train on it; scripted scenes need no more. With --scenes demos the
+        # validation demos are the held-out evaluation scenes, the test demos the training goals.
+        val = test = max(1, args.demos // 6)
         data.generate(
             data_path,
             demos=args.demos,
@@ -129,39 +142,31 @@ def main(argv: list[str] | None = None) -> dict[str, Any]:
     results: dict[str, Any] = {"args": vars(args), "stages": {}}
     for stage in args.stages.split(","):
         rows, curves = {}, {}
-        for agent in args.agents:
-            runs = []
-            for seed in range(args.seeds):
-                config = RLConfig(
-                    data=str(data_path),
-                    encoder=checkpoints.get(agent, ""),
-                    goal="box" if agent == "oracle" else "embedding",
-                    stage=stage,
-                    out=str(out / stage / f"{agent}-s{seed}"),
-                    camera=args.camera,
-                    actions=args.actions,
-                    episodes=args.episodes,
-                    eval_episodes=args.eval_episodes,
-                    demo_episodes=args.demo_episodes,
-                    demo_cloning=args.demo_cloning,
-                    seed=seed,
-                    progress=args.progress,
-                )
-                result = train_agent(config)
-                runs.append(result)
-                curves.setdefault(agent, []).append(_curve(config.run_dir()))
-            successes = sum(round(r["eval_success_rate"] * r["eval_episodes"]) for r in runs)
-            n = sum(r["eval_episodes"] for r in runs)
-            low, high = (max(0.0, v / 100) for v in wilson_interval(successes, n))  # fractions
-            rows[agent] = {
-                "eval_success": successes / max(n, 1),
-                "interval": [low, high],
-                "eval_episodes": n,
-                "per_seed": [r["eval_success_rate"] for r in runs],
-                "train_success_last_100": [r["train_success_last_100"] for r in runs],
-                "env_steps": int(np.mean([r["env_steps"] for r in runs])),
-                "env_steps_per_s": float(np.mean([r["env_steps_per_s"] for r in runs])),
-            }
+        for setting in settings:
+            demo_episodes = args.demo_episodes if setting == "demos" else 0
+            for agent in args.agents:
+                runs = []
+                for seed in range(args.seeds):
+                    config = RLConfig(
+                        data=str(data_path),
+                        encoder=checkpoints.get(agent, ""),
+                        goal="box" if agent == "oracle" else "embedding",
+                        stage=stage,
+                        scenes=args.scenes,
+                        out=str(out / stage / setting / f"{agent}-s{seed}"),
+                        camera=args.camera,
+                        actions=args.actions,
+                        episodes=args.episodes,
+                        eval_episodes=args.eval_episodes,
+                        demo_episodes=demo_episodes,
+                        demo_cloning=args.demo_cloning if demo_episodes else 0.0,
+                        seed=seed,
+                        progress=args.progress,
+                    )
+                    result = train_agent(config)
+                    runs.append(result)
+                    curves.setdefault(f"{agent}, {setting}", []).append(_curve(config.run_dir()))
+                rows[f"{setting}/{agent}"] = _row(setting, agent, runs)
         _plot(curves, out / f"success-{stage}.png", f"DDPG + HER, {stage} stage")
         results["stages"][stage] = rows
     results["wall_s"] = time.perf_counter() - started
@@ -169,23 +174,43 @@ def main(argv: list[str] | None = None) -> dict[str, Any]:
 
     print(
         f"\n## DDPG + HER: {args.episodes} episodes x {args.seeds} seeds per agent, "
-        f"{args.actions} actions, demo episodes {args.demo_episodes} (cloning "
-        f"{args.demo_cloning}), wall {results['wall_s'] / 60:.1f} min\n"
+        f"{args.actions} actions, {args.scenes} scenes, demos setting: {args.demo_episodes} demo "
+        f"episodes, cloning {args.demo_cloning}; wall {results['wall_s'] / 60:.1f} min\n"
     )
-    header = "| stage | agent | held-out success (95 % CI) | per seed | training, last 100 |"
-    print(header + " env steps/s |")
-    print("|---|---|---|---|---|---|")
+    header = "| stage | setting | agent | held-out success (95 % CI) | per seed |"
+    print(header + " training, last 100 | env steps/s |")
+    print("|---|---|---|---|---|---|---|")
     for stage, rows in results["stages"].items():
-        for agent, row in rows.items():
+        for row in rows.values():
             low, high = row["interval"]
             print(
-                f"| {stage} | {agent} | {100 * row['eval_success']:.0f} % "
-                f"[{100 * low:.0f}, {100 * high:.0f}] of {row['eval_episodes']} | "
+                f"| {stage} | {row['setting']} | {row['agent']} | "
+                f"{100 * row['eval_success']:.0f} % [{100 * low:.0f}, {100 * high:.0f}] of "
+                f"{row['eval_episodes']} | "
                 f"{', '.join(f'{100 * s:.0f}' for s in row['per_seed'])} | "
                 f"{', '.join(f'{100 * s:.0f}' for s in row['train_success_last_100'])} | "
                 f"{row['env_steps_per_s']:.0f} |"
             )
     return results
+
+
+def _row(setting: str, agent: str, runs: list[dict[str, Any]]) -> dict[str, Any]:
+    """Held-out success of one agent over its seeds: pooled over seeds x scenes, with the
+    Wilson interval of the pooled count (the per-seed rates beside it show the spread)."""
+    successes = sum(round(r["eval_success_rate"] * r["eval_episodes"]) for r in runs)
+    n = sum(r["eval_episodes"] for r in runs)
+    low, high = (max(0.0, v / 100) for v in wilson_interval(successes, n))  # fractions
+    return {
+        "setting": setting,
+        "agent": agent,
+        "eval_success": successes / max(n, 1),
+        "interval": [low, high],
+        "eval_episodes": n,
+        "per_seed": [r["eval_success_rate"] for r in runs],
+        "train_success_last_100": [r["train_success_last_100"] for r in runs],
+        "env_steps": int(np.mean([r["env_steps"] for r in runs])),
+        "env_steps_per_s": float(np.mean([r["env_steps_per_s"] for r in runs])),
+    }
 
 
 if __name__ == "__main__":
