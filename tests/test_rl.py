@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import csv
 import json
 import math
 
@@ -456,41 +457,38 @@ def test_ddpg_her_learns_to_reach_the_box_beyond_random(small_demos, tmp_path):
     assert result["eval_mean_reward"] > random["mean_reward"], (result, random)
 
 
-def test_oracle_learns_to_pick_from_the_goal_demo_with_end_effector_actions(small_demos, tmp_path):
+def test_oracle_learns_to_pick_in_scenes_it_never_saw(small_demos, tmp_path):
     """The issue's smallest claim that RL works: a seeded oracle (true box position) with
-    end-effector actions, its replay buffer seeded with the goal demo's own transitions and a
-    cloning loss on them, picks the box in its training scene after 15 episodes, judged by the
-    task's own success test (box held 2 cm clear of the table at the episode's end). Measured:
-    seeds 0 and 1 succeed, seed 2 not yet at this budget (on a Sapphire Rapids Xeon; torch's
-    kernels differ by CPU, so other machines follow other trajectories): the test passes if
-    one of four seeds does, and stops at the first that does."""
-    from clfd.rl import demo_cloning_ddpg, evaluate_policy, make_env
-
+    end-effector actions, trained on scripted scenes (a fresh one every episode) with 20 demo
+    episodes in its replay buffer and the cloning loss on them, picks the box in held-out
+    scenes after 10 episodes, judged by the task's own success test (box held 2 cm clear of
+    the table at the episode's end). Measured: 75 % of 20 held-out scenes for seed 0 (on a
+    Sapphire Rapids Xeon; torch's kernels differ by CPU, so other machines follow other
+    trajectories): the test asks for one success in 8 scenes from one of two seeds."""
     outcomes = []
-    for seed in (0, 1, 2, 3):
+    for seed in (0, 1):
         config = RLConfig(
             data=small_demos,
             goal="box",
             stage="pick",
             robot_urdf="",
             out=str(tmp_path / f"pick-s{seed}"),
-            episodes=15,
-            demo_episodes=12,
+            episodes=10,
+            demo_episodes=20,
             demo_cloning=1.0,
-            learning_starts=0,
-            batch_size=128,
-            hidden=128,
-            eval_episodes=1,
+            eval_episodes=8,
             checkpoint_every=100,
             seed=seed,
             progress=False,
+            tensorboard=False,
         )
         result = train_agent(config)
         assert result["max_steps"] == episode_steps(data.DemoStore(small_demos), "pick")
-        assert result["actions"] == "end_effector" and result["demo_episodes"] == 12
-        env = make_env(config)  # the training scene (the test split's goal demo)
-        model = demo_cloning_ddpg().load(config.run_dir() / "policy.zip", env=env, device="cpu")
-        outcomes.append(evaluate_policy(model, env, 1, seed=0)["success_rate"])
+        assert result["actions"] == "end_effector" and result["scenes"] == "scripted"
+        with open(config.run_dir() / "episodes.csv") as f:
+            scenes = [int(row["scene_seed"]) for row in csv.DictReader(f)]
+        assert len(set(scenes)) == 10 and all(TRAINING_SEEDS <= s < EVAL_SEEDS for s in scenes)
+        outcomes.append(result["eval_success_rate"])
         if outcomes[-1] > 0:
             break
     assert max(outcomes) > 0, outcomes
@@ -502,5 +500,6 @@ def test_frozen_encoder_graph_gives_the_eager_embeddings(small_demos, encoder):
     env.encoder.optimize = True
     frozen = env.encoder(frames)
     env.encoder.optimize = False
-    np.testing.assert_allclose(frozen, env.encoder(frames), rtol=1e-4, atol=1e-4)
+    eager = env.encoder(frames)
+    np.testing.assert_allclose(frozen, eager, rtol=1e-4, atol=1e-4)
     assert frozen.shape == (3, 32) and frozen.dtype == np.float32

@@ -52,6 +52,7 @@ demonstration through this environment's actions (to seed a replay buffer).
 
 from __future__ import annotations
 
+import concurrent.futures
 import dataclasses
 import json
 import math
@@ -112,7 +113,10 @@ class _Encoder:
     ``optimize_for_inference``) on its first call; the embeddings equal eager mode's to float
     rounding (a test checks it). Off by default: ``python -m clfd.bench.env`` measured no gain
     over eager inference mode at 64 px with 1 thread, and a collapse with 2 threads on a busy
-    machine. What matters is the thread count: 1 torch thread (``clfd rl`` sets it)."""
+    machine. What matters is the thread count: 1 torch thread (``clfd rl`` sets it). bf16
+    autocast is not used: on the Sapphire Rapids Xeon (AMX) it gave the TCN encoder at 64 px no
+    gain for one image (10.2 ms) and 1.4x for four, while rounding the embeddings by 0.01, a
+    seventh of what five control steps move them."""
 
     def __init__(
         self,
@@ -700,6 +704,12 @@ class VectorPandaEnv(gym.vector.VectorEnv):
         )
         self.action_space = gym.vector.utils.batch_space(self.single_action_space, self.num_envs)
         self.max_steps = self.envs[0].max_steps
+        workers = min(self.num_envs, len(os.sched_getaffinity(0)))
+        self._pool = concurrent.futures.ThreadPoolExecutor(workers, "clfd-env")
+
+    def close(self, **kwargs: Any) -> None:
+        self._pool.shutdown()
+        super().close(**kwargs)
 
     def reset(
         self, *, seed: int | list[int | None] | None = None, options: dict[str, Any] | None = None
@@ -726,12 +736,12 @@ class VectorPandaEnv(gym.vector.VectorEnv):
         expected = (self.num_envs, *self.single_action_space.shape)
         if actions.shape != expected:
             raise ValueError(f"actions must have shape {expected}, got {actions.shape}")
-        # Physics for every env, then one render per env and one batched encoder call.
-        for env, action in zip(self.envs, actions, strict=True):
-            env._advance(action)
+        # Physics and rendering of the envs on all cores (the simulator lets go of the GIL),
+        # then one batched encoder call.
+        list(self._pool.map(lambda env, a: env._advance(a), self.envs, actions))
         encoder = self.envs[0].encoder
         if encoder is not None:
-            embeddings = encoder(np.concatenate([env._frame() for env in self.envs]))
+            embeddings = encoder(np.concatenate(list(self._pool.map(_frame_of, self.envs))))
             features = [(e, e) for e in embeddings]
         else:
             features = [env._features() for env in self.envs]
@@ -757,6 +767,10 @@ class VectorPandaEnv(gym.vector.VectorEnv):
 
     def _stack(self, observations: list[dict[str, np.ndarray]]) -> dict[str, np.ndarray]:
         return {k: np.stack([o[k] for o in observations]) for k in self.single_observation_space}
+
+
+def _frame_of(env: PandaPickPlaceEnv) -> np.ndarray:
+    return env._frame()
 
 
 def _make_vector(num_envs: int = 1, **kwargs: Any) -> VectorPandaEnv:

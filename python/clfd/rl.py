@@ -7,16 +7,21 @@ Read top to bottom: the config, the environment, the agent (stable-baselines3's 
 HerReplayBuffer, gamma 0.99), optionally the goal demos' own transitions in its replay buffer
 (``demo_episodes``, Nair et al. 2018; off by default, as in the paper), a callback that logs
 each episode's accumulated reward and task success, training, then evaluation of the final
-policy on ``eval_episodes`` episodes of the held-out *validation* demos (scenes the agent
-never trained on). Actions are end-effector displacements by default (``actions``; the paper
-uses joint velocities, ``--actions joint``); episodes are 1.5x the longest demonstrated stage
-unless ``max_steps`` is given. A run directory holds::
+policy on ``eval_episodes`` held-out scenes. Scenes (``scenes``) are scripted by default: every
+training episode is a fresh scene (box, goal) with its goal made by the scripted demonstrator
+there (``clfd.env.Scene``), and evaluation takes the seeds ``clfd.env.EVAL_SEEDS`` + 0, 1, ...,
+which training never draws; ``--scenes demos`` trains on the test demos' scenes and evaluates
+on the validation demos' (with a small data set, a handful of scenes). Actions are end-effector
+displacements by default (``actions``; the paper uses joint velocities, ``--actions joint``);
+episodes are 1.5x the longest demonstrated stage unless ``max_steps`` is given. A run
+directory holds::
 
     config.json      the settings
-    episodes.csv     episode, steps, accumulated reward, success (the paper's curve)
+    episodes.csv     episode, steps, accumulated reward, success (the paper's curve), scene seed
     tensorboard/     SB3's logger: rollout/ep_rew_mean, rollout/success_rate, train/* losses
     rewards.png      accumulated reward per episode
     checkpoint.zip   policy + replay buffer every checkpoint_every episodes (resume after a kill)
+    demos.npz        the demo episodes' observations and expert actions (the cloning set)
     policy.zip       the final policy
     result.json      success over the last 100 training episodes and in evaluation
 """
@@ -276,6 +281,7 @@ def _episode_logger(path: pathlib.Path, total: int, progress: bool):
                             "steps": int(r["steps"]),
                             "reward": float(r["reward"]),
                             "success": int(r["success"]),
+                            "scene_seed": int(r.get("scene_seed") or -1),
                         }
                         for r in csv.DictReader(f)
                     ]
@@ -302,6 +308,7 @@ def _episode_logger(path: pathlib.Path, total: int, progress: bool):
                         "steps": self.steps,
                         "reward": self.reward,
                         "success": int(info["is_success"]),
+                        "scene_seed": int(info["scene_seed"]),
                     }
                 )
                 recent = self.rows[-100:]
@@ -318,7 +325,7 @@ def _episode_logger(path: pathlib.Path, total: int, progress: bool):
         def save(self) -> None:
             tmp = path.with_name(path.name + ".partial")
             with open(tmp, "w", newline="") as f:
-                writer = csv.DictWriter(f, ["episode", "steps", "reward", "success"])
+                writer = csv.DictWriter(f, ["episode", "steps", "reward", "success", "scene_seed"])
                 writer.writeheader()
                 writer.writerows(self.rows)
             if self.checkpoint is not None:
