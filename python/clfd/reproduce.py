@@ -102,6 +102,7 @@ class Profile:
     # Training scenes: scripted (a fresh one per episode, judged on held-out seeds) or demos
     # (the test demos' scenes, judged on the validation demos').
     rl_scenes: str = "scripted"
+    rl_seeds: tuple[int, ...] | None = None  # None: the profile's seeds
     suite: bool = True  # the temporal evaluation suite (clfd.suite) on every run
     notes: tuple[str, ...] = field(default_factory=tuple)
 
@@ -124,10 +125,15 @@ PROFILES = {
         stage_images=2000,
         stage_test_images=500,
         rl_episodes=10,
-        rl_eval_episodes=5,
+        rl_eval_episodes=10,
+        rl_demo_episodes=20,
+        rl_demo_cloning=1.0,
+        rl_seeds=(0,),
         notes=(
             "quick profile: a smoke-sized run of the whole chain on a 2-core CPU (10 demos at "
-            "64 px, 4 short epochs on every 3rd step, 2 seeds, 10 RL episodes); its numbers "
+            "64 px, 4 short epochs on every 3rd step, 2 seeds; RL one seed, 10 episodes on "
+            "fresh scripted scenes after 20 demo episodes with the cloning loss, judged on 10 "
+            "held-out scenes); its numbers "
             "show the chain works and the early trend, not the paper's converged values: with "
             "2 seeds the intervals are wide (t quantile 12.7) and most verdicts are ties",
         ),
@@ -417,7 +423,7 @@ def reproduce(
         agents = [(m, rl_encoder or profile.encoders[0]) for m in profile.methods]
         agents.append(("oracle", ""))
         for label, encoder in agents:
-            for seed in profile.seeds:
+            for seed in profile.rl_seeds if profile.rl_seeds is not None else profile.seeds:
                 run = _run_name(label, encoder, seed) if encoder else f"oracle-s{seed}"
                 say(f"[4/5] DDPG + HER, {profile.rl_stage} stage: {run}")
                 rl_results.setdefault(label, []).append(
@@ -828,6 +834,13 @@ def _write_report(
             if profile.rl_demo_episodes
             else "no demonstrations (the paper's setting)"
         )
+        scripted = profile.rl_scenes == "scripted"
+        scene_text = (
+            "Every training episode is a fresh scene (box and goal drawn from a new seed), its "
+            "goal frame made by the scripted demonstrator there."
+            if scripted
+            else "Training episodes take the test demos' scenes and goal frames."
+        )
         lines += [
             "",
             f"## Reinforcement learning ({profile.rl_stage} stage)",
@@ -838,7 +851,8 @@ def _write_report(
             "the true box position. "
             "Success is the task's own test, the one that switches the world to the place "
             "stage (box held, 2 cm clear of the table) or, for place, the box at rest on the "
-            f"goal. Evaluation: {eval_episodes} episodes per seed on held-out validation demos, "
+            f"goal. {scene_text} Evaluation: {eval_episodes} episodes per seed on held-out "
+            f"{'scenes (seeds training never draws)' if scripted else 'validation demos'}, "
             "deterministic policy.",
             "",
             "| agent | seeds | evaluation success | success, last 100 training episodes | "

@@ -65,6 +65,43 @@ def _encoders(args: argparse.Namespace, data_path: pathlib.Path, out: pathlib.Pa
     return checkpoints
 
 
+def box_probe(checkpoint: str, data_path: pathlib.Path, camera: str, untrained: bool = False):
+    """How well the box's position can be read off an encoder's embeddings, the one thing an
+    embedding-rewarded agent must find to pick it: R^2 of a ridge regression from the
+    embedding of every approach-phase frame (box at rest, the arm moving) of the training
+    demos to the box's x, y, scored on the other demos' frames (1: exact, 0: no better than
+    the mean position). ``untrained``: the same architecture at its random initialisation
+    (seed 0), the baseline that training should beat."""
+    import torch
+
+    from clfd.encoders import build_encoder
+    from clfd.evaluate import preprocess_for
+    from clfd.train import embed_frames, load_checkpoint
+
+    store = data.DemoStore(str(data_path))
+    model, config = load_checkpoint(checkpoint, "cpu")
+    if untrained:
+        torch.manual_seed(0)
+        model = build_encoder(config.encoder, embedding_dim=config.embedding_dim).eval()
+    demos = [d for d, info in enumerate(store.demos()) if info["has_robot_state"]]
+    with torch.inference_mode():
+        views = embed_frames(model, store, preprocess_for(config, store), demos, [camera])
+    features, targets, train = [], [], []
+    for d, per_camera in zip(demos, views, strict=True):
+        states = store.states(d)
+        approach = states["phase"] == 0
+        features.append(per_camera[0][approach])
+        targets.append(states["box_position"][approach, :2])
+        train.append(np.full(approach.sum(), store.demos()[d]["split"] == "train"))
+    x, y, fit = np.concatenate(features), np.concatenate(targets), np.concatenate(train)
+    mean, scale = x[fit].mean(0), x[fit].std(0) + 1e-6
+    x = np.hstack([(x - mean) / scale, np.ones((len(x), 1))])
+    ridge = 1e-2 * len(x[fit]) * np.eye(x.shape[1])
+    weights = np.linalg.solve(x[fit].T @ x[fit] + ridge, x[fit].T @ y[fit])
+    residual = ((x[~fit] @ weights - y[~fit]) ** 2).sum()
+    return float(1.0 - residual / ((y[~fit] - y[fit].mean(0)) ** 2).sum())
+
+
 def _curve(run_dir: pathlib.Path, window: int = 50) -> tuple[np.ndarray, np.ndarray]:
     """(cumulative env steps, running success rate over the last ``window`` episodes)."""
     with open(run_dir / "episodes.csv") as f:
@@ -138,8 +175,12 @@ def main(argv: list[str] | None = None) -> dict[str, Any]:
             progress=args.progress,
         )
     checkpoints = _encoders(args, data_path, out)
+    probes = {m: box_probe(c, data_path, args.camera) for m, c in checkpoints.items()}
+    if checkpoints:
+        first = next(iter(checkpoints.values()))
+        probes["untrained"] = box_probe(first, data_path, args.camera, untrained=True)
 
-    results: dict[str, Any] = {"args": vars(args), "stages": {}}
+    results: dict[str, Any] = {"args": vars(args), "box_probe_r2": probes, "stages": {}}
     for stage in args.stages.split(","):
         rows, curves = {}, {}
         for setting in settings:
@@ -191,6 +232,10 @@ def main(argv: list[str] | None = None) -> dict[str, Any]:
                 f"{', '.join(f'{100 * s:.0f}' for s in row['train_success_last_100'])} | "
                 f"{row['env_steps_per_s']:.0f} |"
             )
+    print(
+        "\nBox position (x, y) read off the embeddings of approach frames, R^2 of a ridge "
+        "probe on held-out demos: " + ", ".join(f"{m.upper()} {r:.2f}" for m, r in probes.items())
+    )
     return results
 
 
