@@ -99,6 +99,7 @@ def test_reproduce_runs_the_whole_chain_and_resumes(tiny_demos, tmp_path):
         rl_episodes=2,
         rl_max_steps=10,
         rl_eval_episodes=1,
+        rl_demo_episodes=2,
         seeds=(0, 1),
     )
     out = tmp_path / "report"
@@ -115,7 +116,8 @@ def test_reproduce_runs_the_whole_chain_and_resumes(tiny_demos, tmp_path):
     assert "Seen: front, top; unseen: wrist" in report
     rl = _table_rows(report, "| agent | seeds")
     assert [r[0] for r in rl] == ["clfd", "tcn", "cmc", "tcc", "oracle"]
-    assert all(r[1] == "2" and cell.match(r[2]) for r in rl), rl
+    assert all(r[1] == "1" and cell.match(r[2]) for r in rl), rl  # quick: RL on one seed
+    assert "held-out scenes (seeds training never draws)" in report
     claims = _table_rows(report, "| claim")
     # 2 encoders x the 2 baselines with paper figures (TCC has none), 2 stage rows, RL.
     assert len(claims) == 2 * 2 + 2 + 1, claims

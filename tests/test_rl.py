@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import csv
+import dataclasses
 import json
 import math
 
@@ -492,6 +493,34 @@ def test_oracle_learns_to_pick_in_scenes_it_never_saw(small_demos, tmp_path):
         if outcomes[-1] > 0:
             break
     assert max(outcomes) > 0, outcomes
+
+
+def test_rl_with_several_envs_learns_from_all_of_them(small_demos, tmp_path):
+    """`clfd rl --envs 2`: SB3's DDPG + HER over the batched vector env, demo episodes added
+    two at a time, every finished episode of either env logged with its own scene."""
+    config = RLConfig(
+        data=small_demos,
+        goal="box",
+        robot_urdf="",
+        out=str(tmp_path / "two"),
+        envs=2,
+        episodes=4,
+        max_steps=12,
+        demo_episodes=3,  # rounded up to 4: two parallel pairs
+        demo_cloning=1.0,
+        eval_episodes=1,
+        checkpoint_every=2,
+        progress=False,
+        tensorboard=False,
+    )
+    result = train_agent(config)
+    assert result["envs"] == 2 and result["episodes"] == 4
+    with open(config.run_dir() / "episodes.csv") as f:
+        rows = list(csv.DictReader(f))
+    assert [int(r["steps"]) for r in rows] == [12] * 4
+    assert len({r["scene_seed"] for r in rows}) == 4
+    with pytest.raises(ValueError, match="envs must be at least 1"):
+        train_agent(dataclasses.replace(config, envs=0))
 
 
 def test_frozen_encoder_graph_gives_the_eager_embeddings(small_demos, encoder):

@@ -55,6 +55,9 @@ class RLConfig:
     scenes: str = "scripted"  # training scenes: scripted (a fresh seed each episode) | demos
     goal: str = "embedding"  # embedding | box (oracle) | reach (easy: gripper to the box)
     camera: str = "front"
+    envs: int = (
+        1  # environments stepped together (images encoded in one batch, physics on all cores)
+    )
     reward: str = "dense"  # dense -||a - g|| | sparse
     actions: str = "end_effector"  # end_effector (Fetch / panda-gym) | joint (the paper's)
     yaw: bool = True  # end-effector actions turn the hand about the vertical too
@@ -98,9 +101,12 @@ class RLConfig:
                 f"demo_cloning (got {self.demo_cloning}) must be 0, or positive with "
                 "demo_episodes > 0 (it clones the demo transitions)"
             )
-        if min(self.checkpoint_every, self.batch_size, self.train_every, self.hidden) < 1:
+        if (
+            min(self.checkpoint_every, self.batch_size, self.train_every, self.hidden, self.envs)
+            < 1
+        ):
             raise ValueError(
-                "checkpoint_every, batch_size, train_every and hidden must be at least 1"
+                "checkpoint_every, batch_size, train_every, hidden and envs must be at least 1"
             )
 
 
@@ -159,6 +165,80 @@ def make_env(config: RLConfig, evaluation: bool = False):
         seeds=seeds,
         robot_urdf=config.robot_urdf or None,
     )
+
+
+def sb3_vector_env(config: RLConfig, first=None):
+    """``config.envs`` training environments as stable-baselines3's ``VecEnv``: one
+    :class:`clfd.env.VectorPandaEnv` (a Gymnasium ``VectorEnv`` that encodes every env's
+    image in one batch and steps the physics on all cores) behind SB3's interface, which
+    wants lists of infos with the last observation of a finished episode in
+    ``info["terminal_observation"]``. ``first``: an environment of ``config`` already made,
+    to be the first of them."""
+    from stable_baselines3.common.vec_env import VecEnv
+
+    from clfd.env import VectorPandaEnv
+
+    class Sb3VectorEnv(VecEnv):
+        def __init__(self, vector: VectorPandaEnv) -> None:
+            self.vector = vector
+            super().__init__(
+                vector.num_envs, vector.single_observation_space, vector.single_action_space
+            )
+            self._actions = np.zeros((vector.num_envs, *vector.single_action_space.shape))
+
+        def reset(self) -> dict[str, np.ndarray]:
+            seeds = [None if s is None else int(s) for s in self._seeds] or None
+            obs, infos = self.vector.reset(seed=seeds)
+            self.reset_infos = [self._info(infos, i) for i in range(self.num_envs)]
+            self._reset_seeds()
+            return obs
+
+        def step_async(self, actions: np.ndarray) -> None:
+            self._actions = actions
+
+        def step_wait(self):
+            obs, rewards, terminated, truncated, infos = self.vector.step(self._actions)
+            out = []
+            for i in range(self.num_envs):
+                if terminated[i] or truncated[i]:
+                    info = self._info(infos["final_info"], i)
+                    info["terminal_observation"] = infos["final_obs"][i]
+                    info["TimeLimit.truncated"] = bool(truncated[i] and not terminated[i])
+                else:
+                    info = self._info(infos, i)
+                out.append(info)
+            return obs, rewards.astype(np.float32), terminated | truncated, out
+
+        @staticmethod
+        def _info(infos: dict[str, Any], i: int) -> dict[str, Any]:
+            return {
+                k: v[i]
+                for k, v in infos.items()
+                if not k.startswith("_") and k not in ("final_obs", "final_info")
+            }
+
+        def close(self) -> None:
+            self.vector.close()
+
+        def _targets(self, indices) -> list:
+            return [self.vector.envs[i] for i in self._get_indices(indices)]
+
+        def get_attr(self, attr_name: str, indices=None) -> list[Any]:
+            return [getattr(env, attr_name) for env in self._targets(indices)]
+
+        def set_attr(self, attr_name: str, value: Any, indices=None) -> None:
+            for env in self._targets(indices):
+                setattr(env, attr_name, value)
+
+        def env_method(self, method_name: str, *args, indices=None, **kwargs) -> list[Any]:
+            return [getattr(env, method_name)(*args, **kwargs) for env in self._targets(indices)]
+
+        def env_is_wrapped(self, wrapper_class, indices=None) -> list[bool]:
+            return [isinstance(env, wrapper_class) for env in self._targets(indices)]
+
+    envs = [first] if first is not None else []
+    envs += [make_env(config) for _ in range(config.envs - len(envs))]
+    return Sb3VectorEnv(VectorPandaEnv(envs))
 
 
 def demo_cloning_ddpg():
@@ -223,44 +303,47 @@ def add_demo_episodes(
     (stacked), for the cloning loss. With demo scenes they cycle over ``env``'s goal demos,
     with scripted scenes each is a fresh scene. The first pass over the goal demos (scripted:
     the first half) is clean; later ones get ``noise`` (DART, see
-    :func:`clfd.env.demo_transitions`)."""
+    :func:`clfd.env.demo_transitions`). A buffer of ``n`` parallel environments takes them
+    ``n`` at a time (every demo episode lasts ``env.max_steps``), so ``episodes`` is rounded
+    up to a multiple of ``n``."""
     from clfd.env import EVAL_SEEDS, TRAINING_SEEDS, demo_transitions
 
-    def batch(x: dict[str, np.ndarray]) -> dict[str, np.ndarray]:
-        return {k: v[None] for k, v in x.items()}
-
-    observations: list[dict[str, np.ndarray]] = []
-    actions: list[np.ndarray] = []
+    parallel = model.replay_buffer.n_envs
+    episodes = -(-episodes // parallel) * parallel
     rng = np.random.default_rng(seed)
     scripted = env.scenes == "scripted"
     clean = (episodes + 1) // 2 if scripted else len(env.goal_demos)
-    for k in range(episodes):
+    recorded = []
+    k = 0
+    while len(recorded) < episodes:
         if scripted:
             options = {"seed": TRAINING_SEEDS + int(rng.integers(EVAL_SEEDS - TRAINING_SEEDS))}
         else:
             options = {"demo": env.goal_demos[k % len(env.goal_demos)]}
+        noisy = noise if len(recorded) >= clean else 0.0
+        k += 1
         try:
-            transitions = demo_transitions(
-                env, options, noise=noise if k >= clean else 0.0, rng=rng
-            )
+            recorded.append(demo_transitions(env, options, noise=noisy, rng=rng))
         except ValueError:
             if scripted:  # the script fails this seed's stage: no demo to learn from
                 continue
             raise
-        for t, (obs, action, reward, next_obs, info, expert) in enumerate(transitions):
-            last = t == len(transitions) - 1
+    for group in range(0, episodes, parallel):
+        batch = recorded[group : group + parallel]
+        for t in range(env.max_steps):
+            rows = [episode[t] for episode in batch]
+            last = t == env.max_steps - 1
             model.replay_buffer.add(
-                batch(obs),
-                batch(next_obs),
-                action[None],
-                np.float32([reward]),
-                np.array([last]),
-                [{**info, "TimeLimit.truncated": last}],
+                {key: np.stack([r[0][key] for r in rows]) for key in rows[0][0]},
+                {key: np.stack([r[3][key] for r in rows]) for key in rows[0][3]},
+                np.stack([r[1] for r in rows]),
+                np.float32([r[2] for r in rows]),
+                np.array([last] * parallel),
+                [{**r[4], "TimeLimit.truncated": last} for r in rows],
             )
-            observations.append(obs)
-            actions.append(expert)
-    stacked = {k: np.stack([o[k] for o in observations]) for k in observations[0]}
-    return stacked, np.stack(actions)
+    transitions = [t for episode in recorded for t in episode]
+    stacked = {key: np.stack([t[0][key] for t in transitions]) for key in transitions[0][0]}
+    return stacked, np.stack([t[5] for t in transitions])
 
 
 def _episode_logger(path: pathlib.Path, total: int, progress: bool):
@@ -285,8 +368,8 @@ def _episode_logger(path: pathlib.Path, total: int, progress: bool):
                         }
                         for r in csv.DictReader(f)
                     ]
-            self.reward = 0.0
-            self.steps = 0
+            self.reward: np.ndarray | None = None  # per environment, the running episode's
+            self.steps: np.ndarray | None = None
             self.bar = tqdm(
                 total=total,
                 initial=len(self.rows),
@@ -298,15 +381,20 @@ def _episode_logger(path: pathlib.Path, total: int, progress: bool):
             self.checkpoint: pathlib.Path | None = None
 
         def _on_step(self) -> bool:
-            self.reward += float(self.locals["rewards"][0])
+            rewards, dones = self.locals["rewards"], self.locals["dones"]
+            if self.reward is None or self.steps is None:
+                self.reward, self.steps = np.zeros(len(dones)), np.zeros(len(dones), int)
+            self.reward += rewards
             self.steps += 1
-            if self.locals["dones"][0]:
-                info = self.locals["infos"][0]
+            for i in np.flatnonzero(dones):
+                if len(self.rows) >= total:
+                    break
+                info = self.locals["infos"][i]
                 self.rows.append(
                     {
                         "episode": len(self.rows),
-                        "steps": self.steps,
-                        "reward": self.reward,
+                        "steps": int(self.steps[i]),
+                        "reward": float(self.reward[i]),
                         "success": int(info["is_success"]),
                         "scene_seed": int(info["scene_seed"]),
                     }
@@ -314,10 +402,10 @@ def _episode_logger(path: pathlib.Path, total: int, progress: bool):
                 recent = self.rows[-100:]
                 self.bar.update(1)
                 self.bar.set_postfix(
-                    reward=f"{self.reward:.1f}",
+                    reward=f"{self.reward[i]:.1f}",
                     success=f"{np.mean([r['success'] for r in recent]):.2f}",
                 )
-                self.reward, self.steps = 0.0, 0
+                self.reward[i], self.steps[i] = 0.0, 0
                 if self.save_every and len(self.rows) % self.save_every == 0:
                     self.save()
             return len(self.rows) < total
@@ -395,13 +483,15 @@ def _train_agent(config: RLConfig) -> dict[str, Any]:
     _check_resumable(run_dir, config)
     if (run_dir / "result.json").exists():
         return json.loads((run_dir / "result.json").read_text())
-    env = make_env(config)  # refuses bad data, encoder or camera before anything is written
+    # Refuses bad data, encoder or camera before anything is written.
+    single = make_env(config)  # demo episodes run in it; with --envs it is the first of them
+    env = single if config.envs == 1 else sb3_vector_env(config, first=single)
     # Evaluation (demo scenes: the val demos) must be possible: find out now, not after training.
     eval_env = make_env(config, evaluation=True)
     run_dir.mkdir(parents=True, exist_ok=True)
     (run_dir / "config.json").write_text(json.dumps(dataclasses.asdict(config), indent=2))
     started = time.perf_counter()
-    action_dim = env.action_space.shape[0]
+    action_dim = single.action_space.shape[0]
 
     checkpoint = run_dir / "checkpoint.zip"
     log = _episode_logger(run_dir / "episodes.csv", config.episodes, config.progress)
@@ -425,7 +515,9 @@ def _train_agent(config: RLConfig) -> dict[str, Any]:
                 "goal_selection_strategy": "future",
             },
             # The whole run fits (SB3's default of 1e6 transitions costs seconds to allocate).
-            buffer_size=min(10**6, (config.episodes + config.demo_episodes) * env.max_steps + 1),
+            buffer_size=min(
+                10**6, (config.episodes + config.demo_episodes + config.envs) * single.max_steps
+            ),
             gamma=0.99,
             learning_rate=config.learning_rate,
             batch_size=config.batch_size,
@@ -433,9 +525,11 @@ def _train_agent(config: RLConfig) -> dict[str, Any]:
             learning_starts=(
                 config.learning_starts
                 if config.demo_episodes
-                else max(config.learning_starts, env.max_steps + 1)
+                else max(config.learning_starts, config.envs * single.max_steps + 1)
             ),
+            # One gradient step per transition, however many environments make them.
             train_freq=(config.train_every, "step"),
+            gradient_steps=config.envs,
             action_noise=NormalActionNoise(
                 np.zeros(action_dim), config.action_noise * np.ones(action_dim)
             ),
@@ -446,7 +540,7 @@ def _train_agent(config: RLConfig) -> dict[str, Any]:
         )
         if config.demo_episodes:
             obs, actions = add_demo_episodes(
-                model, env, config.demo_episodes, config.demo_noise, config.seed
+                model, single, config.demo_episodes, config.demo_noise, config.seed
             )
             model.set_demos(obs, actions, config.demo_cloning)
             tmp = run_dir / "demos.partial.npz"
@@ -458,7 +552,7 @@ def _train_agent(config: RLConfig) -> dict[str, Any]:
         model.set_logger(board)
     if remaining > 0:
         model.learn(
-            total_timesteps=remaining * env.max_steps + 1,
+            total_timesteps=(remaining + config.envs) * single.max_steps,
             callback=log,
             log_interval=1,  # SB3 dumps rollout/ep_rew_mean, success_rate every episode
             reset_num_timesteps=not checkpoint.exists(),
@@ -482,7 +576,8 @@ def _train_agent(config: RLConfig) -> dict[str, Any]:
         "demo_episodes": config.demo_episodes,
         "demo_cloning": config.demo_cloning,
         "episodes": len(log.rows),
-        "max_steps": env.max_steps,
+        "max_steps": single.max_steps,
+        "envs": config.envs,
         "env_steps": sum(r["steps"] for r in log.rows),
         "train_success_last_100": float(np.mean([r["success"] for r in log.rows[-100:]])),
         "eval_success_rate": evaluation["success_rate"],
