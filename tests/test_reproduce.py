@@ -100,6 +100,7 @@ def test_reproduce_runs_the_whole_chain_and_resumes(tiny_demos, tmp_path):
         rl_max_steps=10,
         rl_eval_episodes=1,
         rl_demo_episodes=2,
+        rl_methods=None,  # every method's agent, for the claims table's RL row
         seeds=(0, 1),
     )
     out = tmp_path / "report"

@@ -103,6 +103,7 @@ class Profile:
     # (the test demos' scenes, judged on the validation demos').
     rl_scenes: str = "scripted"
     rl_seeds: tuple[int, ...] | None = None  # None: the profile's seeds
+    rl_methods: tuple[str, ...] | None = None  # embedding agents (None: the profile's methods)
     suite: bool = True  # the temporal evaluation suite (clfd.suite) on every run
     notes: tuple[str, ...] = field(default_factory=tuple)
 
@@ -126,14 +127,15 @@ PROFILES = {
         stage_test_images=500,
         rl_episodes=10,
         rl_eval_episodes=10,
-        rl_demo_episodes=20,
+        rl_demo_episodes=40,
         rl_demo_cloning=1.0,
         rl_seeds=(0,),
+        rl_methods=("clfd",),  # and the oracle; the claims row needs TCN and CMC agents too
         notes=(
             "quick profile: a smoke-sized run of the whole chain on a 2-core CPU (10 demos at "
-            "64 px, 4 short epochs on every 3rd step, 2 seeds; RL one seed, 10 episodes on "
-            "fresh scripted scenes after 20 demo episodes with the cloning loss, judged on 10 "
-            "held-out scenes); its numbers "
+            "64 px, 4 short epochs on every 3rd step, 2 seeds; RL: the CLfD and oracle agents, "
+            "one seed, 10 episodes on fresh scripted scenes after 40 demo episodes with the "
+            "cloning loss, judged on 10 held-out scenes); its numbers "
             "show the chain works and the early trend, not the paper's converged values: with "
             "2 seeds the intervals are wide (t quantile 12.7) and most verdicts are ties",
         ),
@@ -420,7 +422,8 @@ def reproduce(
     rl_results: dict[str, list[dict[str, Any]]] = {}
     rl_encoder = profile.rl_encoder if profile.rl_encoder in profile.encoders else None
     if has_stages and profile.rl_episodes > 0:
-        agents = [(m, rl_encoder or profile.encoders[0]) for m in profile.methods]
+        rl_methods = profile.rl_methods if profile.rl_methods is not None else profile.methods
+        agents = [(m, rl_encoder or profile.encoders[0]) for m in rl_methods]
         agents.append(("oracle", ""))
         for label, encoder in agents:
             for seed in profile.rl_seeds if profile.rl_seeds is not None else profile.seeds:
@@ -647,7 +650,7 @@ def _claims(
                 f"| {label}, CLfD, {stage_encoder} encoder, MLP, holds at >= 90 % | "
                 f"{_cell(summary[group], ' %')} | {_threshold_verdict(summary[group], 90)} |"
             )
-    if "clfd" in rl_results:
+    if "clfd" in rl_results and len(set(rl_results) - {"clfd", "oracle"}):
         clfd = _rl_summary(rl_results["clfd"])
         others = {m: _rl_summary(rl_results[m]) for m in rl_results if m not in ("clfd",)}
         versus = [f"{m.upper()} {_cell(s, ' %')}" for m, s in others.items() if m != "oracle"]
@@ -870,7 +873,13 @@ def _write_report(
         lines += [
             "",
             "Rewards of different encoders live in different embedding spaces, so "
-            "compare success rates across agents, and reward curves only within one.",
+            "compare success rates across agents, and reward curves only within one."
+            + (
+                ""
+                if set(rl_results) - {"clfd", "oracle"}
+                else " This profile runs no TCN or CMC agent, so the claims table has no RL "
+                "row (the standard profile and `python -m clfd.bench.rl` have them)."
+            ),
         ]
         figures["Accumulated reward per episode (DDPG + HER, first seed)"] = "rl-rewards.png"
 

@@ -1,23 +1,22 @@
 """Does reinforcement learning learn? DDPG + HER agents on the pick stage, then the place stage:
 the oracle (true box position) and agents rewarded by CLfD, TCN and CMC embeddings (TCN encoder
-backbone, as the paper's RL figure), several seeds each, the same budget for all; success on
-held-out scenes with 95 % Wilson intervals, and success-against-env-steps curves (PNG).
+backbone, as the paper's RL figure), several seeds each, the same budget for all, with and
+without demonstrations (``--settings paper,demos``); success on held-out scenes with 95 %
+Wilson intervals, success-against-env-steps curves (PNG), and a probe of how well each
+encoder's embeddings locate the box (what an embedding-rewarded agent must find).
 
-    python -m clfd.bench.rl                               # the full run: about an hour, 2 cores
-    python -m clfd.bench.rl --episodes 40 --seeds 1 --eval-episodes 10 --agents oracle
-    python -m clfd.bench.rl --demo-episodes 20 --demo-cloning 1.0     # learning from the demos
+    python -m clfd.bench.rl                               # everything: hours on 2 cores
+    python -m clfd.bench.rl --stages pick --seeds 2 --settings demos   # what the README shows
+    python -m clfd.bench.rl --agents oracle --settings paper,demos --seeds 3
 
-Without ``--data`` a data set is generated into ``data/bench-rl`` (64 px, front/top/overhead,
-held-out validation demos for evaluation, test demos for the training goals); the encoders are
-trained on it (``--encoder-epochs``) unless given as ``--encoder clfd=PATH`` (repeatable). Every
-run keeps its directory under ``--out``, so a rerun resumes and reuses finished agents. Prints
-a Markdown table and writes ``results.json``, ``success-<stage>.png`` to ``--out``.
-
-Run so far only at a tiny budget (the full run is about an hour and has not been run):
-``--demos 24 --agents oracle,clfd --stages pick --seeds 1 --episodes 10 --eval-episodes 10
---demo-episodes 12 --demo-cloning 1.0 --encoder-epochs 1``, 6.2 min on 2 busy cores (load
-average 5-6): oracle and CLfD 0/10 on held-out scenes (95 % interval 0-28 %); 54 and 24 env
-steps/s with learning. Ten episodes over four training scenes do not generalise to new ones.
+Without ``--data`` a data set is generated into ``data/bench-rl`` (30 demos, 64 px,
+front/top/overhead); the encoders are trained on it (``--encoder-epochs``) unless given as
+``--encoder clfd=PATH`` (repeatable). Agents train on scripted scenes (a fresh one every
+episode) and are judged on held-out seeds (``--scenes demos``: the data set's test and
+validation demos instead). Every run keeps its directory under ``--out``, so a rerun resumes
+and reuses finished agents (a smaller ``--seeds`` reuses the first seeds). Prints a Markdown
+table and writes ``results.json``, ``success-<stage>.png`` to ``--out``. The README's "What
+learns" section has the figures and what was tried.
 """
 
 from __future__ import annotations
