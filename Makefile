@@ -16,9 +16,11 @@ export PYO3_PYTHON := $(abspath $(PY))
 demo: build
 	$(PY) -m clfd.cli demo
 
+# pytest's temporary files (checkpoints, data sets: ~3 GB a run) go to a folder removed after
+# the run: by default pytest keeps the last three runs in /tmp, which once filled a disk.
 test: build lint
 	cargo test --workspace --release
-	$(PY) -m pytest
+	tmp=$$(mktemp -d) && { $(PY) -m pytest --basetemp=$$tmp; status=$$?; rm -rf $$tmp; exit $$status; }
 	$(MAKE) wheel-check
 
 # The release wheel installed in a fresh venv, used from another directory (scripts/check-wheel.sh).
