@@ -171,7 +171,7 @@ def _log_to_stderr() -> None:
 
 
 def main(argv: list[str] | None = None) -> int:
-    from clfd import reproduce, video  # torch loads here, not on `import clfd.cli`
+    from clfd import lerobot, reproduce, video  # torch loads here, not on `import clfd.cli`
 
     _log_to_stderr()
 
@@ -225,6 +225,10 @@ def main(argv: list[str] | None = None) -> int:
     reproduce.add_arguments(rep)
     imp = commands.add_parser("import-videos", help="convert multi-view recordings into a store")
     video.add_arguments(imp)
+    lerobot_parser = commands.add_parser(
+        "export-lerobot", help="write a data set as a LeRobotDataset (v3.0)"
+    )
+    lerobot.add_arguments(lerobot_parser)
     commands.add_parser("rl", help="DDPG + HER on embedding rewards; see clfd rl -h")
     tokens = sys.argv[1:] if argv is None else list(argv)
     if tokens and tokens[0] in ("train", "rl"):  # they parse their own flags
@@ -248,6 +252,10 @@ def _dispatch(args: argparse.Namespace) -> int:
 
     if args.command == "import-videos":
         return video.run(args)
+    if args.command == "export-lerobot":
+        from clfd import lerobot
+
+        return lerobot.run(args)
     if args.command == "rl":
         return rl.main(args.rest)
     if args.command == "train":

@@ -11,6 +11,9 @@ Layouts (``SRC`` is the folder given):
   video files (``.mov``, ``.mp4``, ``.avi``), one per view. Splits come from the folders.
 - ``frames``: ``SRC/<sequence>/<view>/`` folders of numbered images (``.png``, ``.jpg``).
 - ``videos``: ``SRC/<sequence>/`` folders of one video per view (views sorted by file name).
+- ``lerobot``: a LeRobotDataset v3.0 folder (``meta/info.json``, ``meta/episodes/``,
+  ``videos/``; see ``clfd.lerobot``): episodes become sequences, video features views named
+  after their keys, at the data set's fps; splits from ``info.json`` when it names val or test.
 
 For ``frames`` and ``videos`` the splits are drawn by ``--seed`` in the proportions of
 ``--splits``. Views of one sequence that differ in length are trimmed to the shortest with a
@@ -18,7 +21,7 @@ warning, or refused when they differ by more than ``--tolerance`` (a fraction of
 Frames are resized (area-averaged) to ``--res`` x ``--res`` after a centre crop to a square;
 ``--fps`` resamples videos in time (default: every frame). The imported demos have images only:
 training and alignment evaluation run on them unchanged; stage classification and RL refuse.
-Cameras are named ``view0``, ``view1``, ...
+Cameras are named ``view0``, ``view1``, ... (``lerobot``: after the video keys).
 """
 
 from __future__ import annotations
@@ -41,7 +44,7 @@ __all__ = ["LAYOUTS", "Recording", "find_sequences", "import_videos"]
 
 log = logging.getLogger(__name__)
 
-LAYOUTS = ("pouring", "frames", "videos")
+LAYOUTS = ("pouring", "frames", "videos", "lerobot")
 VIDEO_SUFFIXES = (".mov", ".mp4", ".avi", ".mkv", ".webm")
 IMAGE_SUFFIXES = (".png", ".jpg", ".jpeg")
 _POURING_SPLITS = {
@@ -56,12 +59,15 @@ _VIEW_NAME = re.compile(r"^(?P<sequence>.+)_view(?P<view>\d+)$")
 
 @dataclass
 class Recording:
-    """One synchronized recording: a name, its views (video files or frame folders), and the
-    split it belongs to when the layout says (``None``: drawn at import)."""
+    """One synchronized recording: a name, its views (video files or frame folders), the
+    split it belongs to when the layout says (``None``: drawn at import), and each view's
+    ``(start, end)`` seconds in its file when the recording is part of one (LeRobot's files
+    hold many episodes)."""
 
     name: str
     views: list[pathlib.Path]
     split: str | None = None
+    spans: list[tuple[float, float]] | None = None
 
 
 def find_sequences(src: pathlib.Path, layout: str) -> list[Recording]:
@@ -96,6 +102,10 @@ def find_sequences(src: pathlib.Path, layout: str) -> list[Recording]:
             views = sorted(f for f in seq.iterdir() if f.suffix.lower() in VIDEO_SUFFIXES)
             if views:
                 sequences.append(Recording(seq.name, views))
+    elif layout == "lerobot":
+        from clfd import lerobot
+
+        sequences = lerobot.find_episodes(src)
     else:
         raise ValueError(f"layout must be one of {', '.join(LAYOUTS)}, got {layout!r}")
     if not sequences:
@@ -103,6 +113,7 @@ def find_sequences(src: pathlib.Path, layout: str) -> list[Recording]:
             "pouring": "videos/<train|val|test>/<sequence>_view<i>.mov files",
             "frames": "<sequence>/<view>/ folders of numbered images",
             "videos": "<sequence>/ folders of video files",
+            "lerobot": "episodes in meta/episodes/",
         }[layout]
         raise DataError(f"{src}: no sequences found for layout {layout!r} (expected {hint})")
     counts = {len(s.views) for s in sequences}
@@ -130,8 +141,11 @@ def _square(frame: np.ndarray, side: int) -> np.ndarray:
     return x[0].permute(1, 2, 0).round().clamp(0, 255).byte().numpy()
 
 
-def _read_view(path: pathlib.Path, side: int, fps: float | None) -> list[np.ndarray]:
-    """All frames of one view (a video file or a folder of images), squared to ``side``."""
+def _read_view(
+    path: pathlib.Path, side: int, fps: float | None, span: tuple[float, float] | None = None
+) -> list[np.ndarray]:
+    """All frames of one view (a video file, its ``span`` in seconds, or a folder of images),
+    squared to ``side``."""
     if path.is_dir():
         files = sorted(f for f in path.iterdir() if f.suffix.lower() in IMAGE_SUFFIXES)
         if not files:
@@ -150,10 +164,12 @@ def _read_view(path: pathlib.Path, side: int, fps: float | None) -> list[np.ndar
                 image = np.repeat(image[:, :, None], 3, axis=2)
             frames.append(_square(image, side))
         return frames
-    return list(_decode_video(path, side, fps))
+    return list(_decode_video(path, side, fps, span))
 
 
-def _decode_video(path: pathlib.Path, side: int, fps: float | None) -> Iterator[np.ndarray]:
+def _decode_video(
+    path: pathlib.Path, side: int, fps: float | None, span: tuple[float, float] | None = None
+) -> Iterator[np.ndarray]:
     import av
 
     try:
@@ -167,8 +183,16 @@ def _decode_video(path: pathlib.Path, side: int, fps: float | None) -> Iterator[
         rate = float(stream.average_rate or 0) or None
         keep_every = max(1.0, rate / fps) if fps and rate else 1.0
         next_keep = 0.0
+        # A frame belongs to the span when its time is in [start, end), to half a frame.
+        half = 0.5 / rate if rate else 0.0
+        start, end = (span[0] - half, span[1] - half) if span else (float("-inf"), float("inf"))
         try:
-            for k, frame in enumerate(container.decode(stream)):
+            if span and span[0] > 0:
+                container.seek(int(span[0] / stream.time_base), stream=stream, backward=True)
+            frames = (f for f in container.decode(stream) if f.time is None or f.time >= start)
+            for k, frame in enumerate(frames):
+                if frame.time is not None and frame.time >= end:
+                    break
                 if k + 1e-9 >= next_keep:
                     next_keep += keep_every
                     yield _square(frame.to_ndarray(format="rgb24"), side)
@@ -236,6 +260,10 @@ def import_videos(
     n_views = len(sequences[0].views)
     cameras = [f"view{i}" for i in range(n_views)]
     rate = fps or _video_fps(sequences[0].views[0]) or 30.0
+    if layout == "lerobot":
+        from clfd import lerobot
+
+        cameras, rate = lerobot.camera_names(src), fps or lerobot.fps_of(src)
     _check_resumable_import(
         out,
         {
@@ -266,7 +294,10 @@ def import_videos(
         if (out / f"demo_{index:05d}.mcap").exists():
             skipped += 1
             continue
-        views = [_read_view(v, resolution, fps) for v in seq.views]
+        spans = seq.spans or [None] * len(seq.views)
+        views = [
+            _read_view(v, resolution, fps, span) for v, span in zip(seq.views, spans, strict=True)
+        ]
         lengths = [len(v) for v in views]
         if min(lengths) == 0:
             empty = seq.views[lengths.index(0)]
