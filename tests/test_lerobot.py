@@ -116,6 +116,11 @@ def test_round_trip_keeps_demos_frames_cameras_and_splits(
             assert error < 8, (i, camera, error)  # H.264 at 32 px, yuv420p chroma
             assert error < 0.8 * np.abs(x[10:] - y[:-10]).mean()  # and frame t is frame t
 
+    again = lerobot.export(back, tmp_path / "again", progress=False)  # images only
+    features = json.loads((tmp_path / "again/meta/info.json").read_text())["features"]
+    assert again["episodes"] == 3 and "observation.state" not in features
+    assert {f"observation.images.{c}" for c in CAMERAS} <= set(features)
+
 
 def test_export_refuses_an_existing_out(demos: str, exported: pathlib.Path) -> None:
     with pytest.raises(InvalidInputError, match="exists"):

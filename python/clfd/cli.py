@@ -248,13 +248,11 @@ def main(argv: list[str] | None = None) -> int:
 
 
 def _dispatch(args: argparse.Namespace) -> int:
-    from clfd import reproduce, rl, train, video
+    from clfd import lerobot, reproduce, rl, train, video
 
     if args.command == "import-videos":
         return video.run(args)
     if args.command == "export-lerobot":
-        from clfd import lerobot
-
         return lerobot.run(args)
     if args.command == "rl":
         return rl.main(args.rest)
