@@ -122,6 +122,29 @@ def test_round_trip_keeps_demos_frames_cameras_and_splits(
     assert {f"observation.images.{c}" for c in CAMERAS} <= set(features)
 
 
+WRITTEN_BY_LEROBOT = pathlib.Path(__file__).parent / "data" / "lerobot-0.4.4-written"
+
+
+def test_a_data_set_written_by_lerobot_imports(tmp_path: pathlib.Path) -> None:
+    """lerobot 0.4.4's own writer: AV1 video, per-episode stats columns, one split."""
+    report = video.import_videos(WRITTEN_BY_LEROBOT, tmp_path / "out", layout="lerobot",
+                                 resolution=32, progress=False)  # fmt: skip
+    assert report["demos"] == 3
+    store = data.DemoStore(str(tmp_path / "out"))
+    assert store.cameras == ["left", "right"]
+    assert sorted(d["split"] for d in store.demos()) == ["train", "train", "val"]  # drawn 8/1/1
+    for i, demo in enumerate(store.demos()):
+        episode, steps = demo["steps"] - 12, list(range(demo["steps"]))
+        left = store.read_batch([i] * len(steps), steps, ["left"] * len(steps)).astype(int)
+        right = store.read_batch([i] * len(steps), steps, ["right"] * len(steps)).astype(int)
+        for t in steps:
+            expected = np.zeros((32, 32, 3), int)
+            expected[:, : 2 * t + 2] = 200
+            expected[..., 1] = 40 * episode
+            assert np.abs(left[t] - expected).mean() < 6, (episode, t)
+            assert np.abs(right[t] - expected[:, ::-1]).mean() < 6, (episode, t)
+
+
 def test_export_refuses_an_existing_out(demos: str, exported: pathlib.Path) -> None:
     with pytest.raises(InvalidInputError, match="exists"):
         lerobot.export(demos, exported)
