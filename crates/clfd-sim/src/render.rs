@@ -88,6 +88,9 @@ struct CameraUniform {
     light: [f32; 4],
 }
 
+// Lighting is per vertex, which llvmpipe shades far fewer times than pixels. Meshes and boxes
+// have face normals, so their pixels come out the same as with per-pixel lighting; only
+// curved primitives (the bundled Panda's capsules) shade a little differently.
 const SHADER: &str = r#"
 struct Camera { view_proj: mat4x4<f32>, light_direction: vec4<f32>, light: vec4<f32> };
 struct Visual { model: mat4x4<f32>, colour: vec4<f32> };
@@ -96,9 +99,8 @@ struct Visual { model: mat4x4<f32>, colour: vec4<f32> };
 
 struct VsOut {
     @builtin(position) position: vec4<f32>,
-    @location(0) normal: vec3<f32>,
-    @location(1) colour: vec3<f32>,
-    @location(2) distance: f32,
+    @location(0) colour: vec3<f32>,
+    @location(1) distance: f32,
 };
 
 struct FsOut {
@@ -113,16 +115,21 @@ fn vs_main(@location(0) position: vec3<f32>, @location(1) normal: vec3<f32>,
     var out: VsOut;
     out.position = camera.view_proj * v.model * vec4<f32>(position, 1.0);
     out.distance = out.position.w;
-    out.normal = (v.model * vec4<f32>(normal, 0.0)).xyz;
-    out.colour = v.colour.rgb;
+    let n = (v.model * vec4<f32>(normal, 0.0)).xyz;
+    let lambert = max(dot(normalize(n), -normalize(camera.light_direction.xyz)), 0.0);
+    out.colour = v.colour.rgb * (camera.light.x + camera.light.y * lambert);
     return out;
 }
 
 @fragment
-fn fs_main(in: VsOut) -> FsOut {
-    let lambert = max(dot(normalize(in.normal), -normalize(camera.light_direction.xyz)), 0.0);
+fn fs_colour(in: VsOut) -> @location(0) vec4<f32> {
+    return vec4<f32>(in.colour, 1.0);
+}
+
+@fragment
+fn fs_depth(in: VsOut) -> FsOut {
     var out: FsOut;
-    out.colour = vec4<f32>(in.colour * (camera.light.x + camera.light.y * lambert), 1.0);
+    out.colour = vec4<f32>(in.colour, 1.0);
     out.distance = in.distance;
     return out;
 }
@@ -400,7 +407,8 @@ struct Target {
 pub struct Renderer {
     device: wgpu::Device,
     queue: wgpu::Queue,
-    pipeline: wgpu::RenderPipeline,
+    colour_pipeline: wgpu::RenderPipeline,
+    depth_pipeline: wgpu::RenderPipeline,
     bind_group: wgpu::BindGroup,
     vertices: wgpu::Buffer,
     index_buffer: wgpu::Buffer,
@@ -580,45 +588,54 @@ impl Renderer {
             bind_group_layouts: &[Some(&layout)],
             immediate_size: 0,
         });
-        let pipeline = device.create_render_pipeline(&wgpu::RenderPipelineDescriptor {
-            label: Some("scene pipeline"),
-            layout: Some(&pipeline_layout),
-            vertex: wgpu::VertexState {
-                module: &shader,
-                entry_point: Some("vs_main"),
-                compilation_options: Default::default(),
-                buffers: &[Some(wgpu::VertexBufferLayout {
-                    array_stride: std::mem::size_of::<Vertex>() as u64,
-                    step_mode: wgpu::VertexStepMode::Vertex,
-                    attributes: &wgpu::vertex_attr_array![0 => Float32x3, 1 => Float32x3, 2 => Uint32],
-                })],
-            },
-            primitive: wgpu::PrimitiveState {
-                cull_mode: Some(wgpu::Face::Back),
-                ..Default::default()
-            },
-            depth_stencil: Some(wgpu::DepthStencilState {
-                format: DEPTH_FORMAT,
-                depth_write_enabled: Some(true),
-                depth_compare: Some(wgpu::CompareFunction::Less),
-                stencil: Default::default(),
-                bias: Default::default(),
-            }),
-            multisample: Default::default(),
-            fragment: Some(wgpu::FragmentState {
-                module: &shader,
-                entry_point: Some("fs_main"),
-                compilation_options: Default::default(),
-                targets: &[Some(COLOR_FORMAT.into()), Some(DISTANCE_FORMAT.into())],
-            }),
-            multiview_mask: None,
-            cache: None,
-        });
+        // Without depth the distance target is left out: llvmpipe would shade and store it.
+        let pipeline = |entry: &str, targets: &[Option<wgpu::ColorTargetState>]| {
+            device.create_render_pipeline(&wgpu::RenderPipelineDescriptor {
+                label: Some("scene pipeline"),
+                layout: Some(&pipeline_layout),
+                vertex: wgpu::VertexState {
+                    module: &shader,
+                    entry_point: Some("vs_main"),
+                    compilation_options: Default::default(),
+                    buffers: &[Some(wgpu::VertexBufferLayout {
+                        array_stride: std::mem::size_of::<Vertex>() as u64,
+                        step_mode: wgpu::VertexStepMode::Vertex,
+                        attributes: &wgpu::vertex_attr_array![0 => Float32x3, 1 => Float32x3, 2 => Uint32],
+                    })],
+                },
+                primitive: wgpu::PrimitiveState {
+                    cull_mode: Some(wgpu::Face::Back),
+                    ..Default::default()
+                },
+                depth_stencil: Some(wgpu::DepthStencilState {
+                    format: DEPTH_FORMAT,
+                    depth_write_enabled: Some(true),
+                    depth_compare: Some(wgpu::CompareFunction::Less),
+                    stencil: Default::default(),
+                    bias: Default::default(),
+                }),
+                multisample: Default::default(),
+                fragment: Some(wgpu::FragmentState {
+                    module: &shader,
+                    entry_point: Some(entry),
+                    compilation_options: Default::default(),
+                    targets,
+                }),
+                multiview_mask: None,
+                cache: None,
+            })
+        };
+        let colour_pipeline = pipeline("fs_colour", &[Some(COLOR_FORMAT.into())]);
+        let depth_pipeline = pipeline(
+            "fs_depth",
+            &[Some(COLOR_FORMAT.into()), Some(DISTANCE_FORMAT.into())],
+        );
         Ok(Self {
             max_cameras,
             device,
             queue,
-            pipeline,
+            colour_pipeline,
+            depth_pipeline,
             bind_group,
             index_count: indices.len() as u32,
             vertices,
@@ -975,34 +992,31 @@ impl Renderer {
         let target = &self.targets[&(width, height, views)];
         let colour_view = target.colour.create_view(&Default::default());
         let distance_view = target.distance.create_view(&Default::default());
+        let attachments = [
+            Some(wgpu::RenderPassColorAttachment {
+                view: &colour_view,
+                depth_slice: None,
+                resolve_target: None,
+                ops: wgpu::Operations {
+                    load: wgpu::LoadOp::Clear(background),
+                    store: wgpu::StoreOp::Store,
+                },
+            }),
+            Some(wgpu::RenderPassColorAttachment {
+                view: &distance_view,
+                depth_slice: None,
+                resolve_target: None,
+                ops: wgpu::Operations {
+                    load: wgpu::LoadOp::Clear(wgpu::Color::TRANSPARENT),
+                    store: wgpu::StoreOp::Store,
+                },
+            }),
+        ];
         let mut encoder = self.device.create_command_encoder(&Default::default());
         {
             let mut pass = encoder.begin_render_pass(&wgpu::RenderPassDescriptor {
                 label: Some("cameras"),
-                color_attachments: &[
-                    Some(wgpu::RenderPassColorAttachment {
-                        view: &colour_view,
-                        depth_slice: None,
-                        resolve_target: None,
-                        ops: wgpu::Operations {
-                            load: wgpu::LoadOp::Clear(background),
-                            store: wgpu::StoreOp::Store,
-                        },
-                    }),
-                    Some(wgpu::RenderPassColorAttachment {
-                        view: &distance_view,
-                        depth_slice: None,
-                        resolve_target: None,
-                        ops: wgpu::Operations {
-                            load: wgpu::LoadOp::Clear(wgpu::Color::TRANSPARENT),
-                            store: if self.with_depth {
-                                wgpu::StoreOp::Store
-                            } else {
-                                wgpu::StoreOp::Discard
-                            },
-                        },
-                    }),
-                ],
+                color_attachments: &attachments[..if self.with_depth { 2 } else { 1 }],
                 depth_stencil_attachment: Some(wgpu::RenderPassDepthStencilAttachment {
                     view: &target.depth,
                     depth_ops: Some(wgpu::Operations {
@@ -1013,7 +1027,11 @@ impl Renderer {
                 }),
                 ..Default::default()
             });
-            pass.set_pipeline(&self.pipeline);
+            pass.set_pipeline(if self.with_depth {
+                &self.depth_pipeline
+            } else {
+                &self.colour_pipeline
+            });
             pass.set_vertex_buffer(0, self.vertices.slice(..));
             pass.set_index_buffer(self.index_buffer.slice(..), wgpu::IndexFormat::Uint32);
             for i in 0..views {
