@@ -193,11 +193,13 @@ pub struct PhysicsConfig {
     pub dt: f32,
     /// Control (action) rate in Hz; each action is held for `round(1 / (control_hz * dt))` steps.
     pub control_hz: f32,
-    /// Rapier's substeps per physics step. Each substep rebuilds the arm's mass matrix, which
-    /// was 30 % of a five-view observation's CPU time at 8. Over seeds 0-299 of the scripted
-    /// demos, 2 did what 8 did with either robot: every demo succeeded, as long, with the same
-    /// worst grip slip (example-robot-data's Panda 2.1 mm at both, the bundled 0.54 against
-    /// 0.46 mm) and table penetration (0.34 against 0.32 mm). 1 failed a third of them.
+    /// Rapier's substeps per physics step (its default, 4). Each substep rebuilds the arm's
+    /// mass matrix, which was 30 % of a five-view observation's CPU time at 8. Over seeds
+    /// 0-99 of the scripted demos 4 did what 8 did with either robot: every demo succeeded,
+    /// as long, with the same worst grip slip (0.45 against 0.46 mm) and table penetration
+    /// (0.33 against 0.32 mm). 2 did as well over seeds 0-299 but left DDPG+HER's reach test
+    /// (`test_ddpg_her_learns_to_reach_the_box_beyond_random`) no better than random; 1
+    /// failed a third of the demos.
     pub solver_iterations: usize,
     /// Natural frequency (Hz) of the contact constraint softness.
     pub contact_natural_frequency: f32,
@@ -211,7 +213,7 @@ impl Default for PhysicsConfig {
         Self {
             dt: 1.0 / 240.0,
             control_hz: 20.0,
-            solver_iterations: 2,
+            solver_iterations: 4,
             contact_natural_frequency: 120.0,
             contact_prediction_distance: 0.0005,
             gravity: 9.81,
