@@ -5,7 +5,7 @@ releases the GIL while it works. Anything else is refused with ``InvalidInputErr
 wrappers in ``clfd.metrics`` convert first.
 """
 
-from typing import Final, final
+from typing import Final, TypedDict, final, type_check_only
 
 import numpy as np
 import numpy.typing as npt
@@ -14,6 +14,7 @@ __all__ = [
     "ClfdError",
     "DataError",
     "DemoStore",
+    "generate_defaults",
     "generate_demos",
     "resolve_robot_urdf",
     "robot_info",
@@ -182,22 +183,40 @@ class DemoStore:
 def generate_demos(
     out: str,
     *,
-    demos: int = 150,
-    resolution: int = 128,
+    demos: int | None = None,
+    resolution: int | None = None,
     cameras: list[str] | None = None,
-    seed: int = 0,
-    jobs: int = 0,
-    shard: tuple[int, int] = (0, 1),
-    png: bool = False,
-    splits: tuple[int, int, int] = (100, 25, 25),
+    seed: int | None = None,
+    jobs: int | None = None,
+    shard: tuple[int, int] | None = None,
+    png: bool | None = None,
+    splits: tuple[int, int, int] | None = None,
     config: str | None = None,
     robot_urdf: str | None = None,
     search: list[str] = ...,
-    progress: bool = True,
+    progress: bool | None = None,
 ) -> dict[str, object]:
     """Generates (or resumes) a data set; returns the run's report. ``robot_urdf`` (``auto``,
     ``bundled`` or a path) is resolved as :func:`resolve_robot_urdf` resolves it with
-    ``search``; the robot, the scene and the log time origin go into the manifest."""
+    ``search``; the robot, the scene and the log time origin go into the manifest. An option
+    left ``None`` takes the Rust default (:func:`generate_defaults`)."""
+
+@type_check_only
+class GenerateDefaults(TypedDict):
+    """The generation options ``generate_demos`` uses for those left ``None``."""
+
+    demos: int
+    resolution: int
+    seed: int
+    jobs: int
+    shard: tuple[int, int]
+    splits: tuple[int, int, int]
+    png: bool
+    progress: bool
+
+def generate_defaults() -> GenerateDefaults:
+    """The defaults of the generation options (Rust's ``GenerateOptions::default()``): demos,
+    resolution, seed, jobs (0 = one per core), shard, splits, png, progress."""
 
 def resolve_robot_urdf(
     robot_urdf: str | None = None, *, config: str | None = None, search: list[str] = ...

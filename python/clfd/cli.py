@@ -65,8 +65,10 @@ def gen_demos(args: argparse.Namespace) -> int:
     info_ = clfd._native.robot_info(robot)
     print(f"robot: {info_['name']} ({info_['urdf'] or 'bundled low-poly Panda'})")
     cameras = None if args.cameras == "all" else args.cameras.split(",")
-    shard = _ints("--shard", args.shard, 2, "i/n, e.g. 0/2")
-    splits = _ints("--splits", args.splits, 3, "train/val/test, e.g. 100/25/25")
+    shard = _ints("--shard", args.shard, 2, "i/n, e.g. 0/2") if args.shard else None
+    splits = (
+        _ints("--splits", args.splits, 3, "train/val/test, e.g. 100/25/25") if args.splits else None
+    )
     report = data.generate(
         args.out,
         demos=args.demos,
@@ -181,15 +183,28 @@ def main(argv: list[str] | None = None) -> int:
     demo_parser = commands.add_parser("demo", help=demo.__doc__)
     demo_parser.add_argument("--out", default="reports/quick", help="report directory")
     gen = commands.add_parser("gen-demos", help=gen_demos.__doc__)
+    # Unset flags stay None: the simulator's defaults apply, and are shown here.
+    defaults = clfd._native.generate_defaults()
+    shard, splits = defaults["shard"], defaults["splits"]
     gen.add_argument("--out", default=None, help="data set directory")
-    gen.add_argument("--demos", type=int, default=150)
-    gen.add_argument("--res", type=int, default=128, help="image side in pixels")
+    gen.add_argument("--demos", type=int, help=f"demos to generate (default: {defaults['demos']})")
+    gen.add_argument(
+        "--res", type=int, help=f"image side in pixels (default: {defaults['resolution']})"
+    )
     gen.add_argument("--cameras", default="all", help="all, or a comma-separated list")
-    gen.add_argument("--seed", type=int, default=0)
-    gen.add_argument("--jobs", type=int, default=0, help="worker threads (0 = one per core)")
-    gen.add_argument("--shard", default="0/1", help="i/n: generate every n-th demo from i")
-    gen.add_argument("--png", action="store_true", help="store PNG instead of raw RGB")
-    gen.add_argument("--splits", default="100/25/25", help="train/val/test proportions")
+    gen.add_argument("--seed", type=int, help=f"seed of demo 0 (default: {defaults['seed']})")
+    gen.add_argument("--jobs", type=int, help="worker threads (default: 0 = one per core)")
+    gen.add_argument(
+        "--shard",
+        help=f"i/n: generate every n-th demo from i (default: {shard[0]}/{shard[1]})",
+    )
+    gen.add_argument(
+        "--png", action="store_true", default=None, help="store PNG instead of raw RGB"
+    )
+    gen.add_argument(
+        "--splits",
+        help=f"train/val/test proportions (default: {'/'.join(str(n) for n in splits)})",
+    )
     gen.add_argument("--config", default=None, help="scene config (TOML)")
     gen.add_argument(
         "--robot-urdf",

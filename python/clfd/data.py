@@ -21,12 +21,21 @@ from typing import Any
 from clfd._native import (
     DemoStore,
     InvalidInputError,
+    generate_defaults,
     generate_demos,
     resolve_robot_urdf,
     verify_demos,
 )
 
-__all__ = ["DemoStore", "generate", "manifest", "panda_urdf", "resolve_robot", "verify"]
+__all__ = [
+    "DemoStore",
+    "generate",
+    "generate_defaults",
+    "manifest",
+    "panda_urdf",
+    "resolve_robot",
+    "verify",
+]
 
 
 def resolve_robot(
@@ -59,19 +68,23 @@ def panda_urdf() -> str | None:
 def generate(
     out: str | os.PathLike[str],
     *,
-    demos: int = 150,
-    resolution: int = 128,
+    demos: int | None = None,
+    resolution: int | None = None,
     cameras: Sequence[str] | None = None,
-    seed: int = 0,
-    jobs: int = 0,
-    shard: tuple[int, int] = (0, 1),
-    png: bool = False,
-    splits: tuple[int, int, int] = (100, 25, 25),
+    seed: int | None = None,
+    jobs: int | None = None,
+    shard: tuple[int, int] | None = None,
+    png: bool | None = None,
+    splits: tuple[int, int, int] | None = None,
     config: str | os.PathLike[str] | None = None,
     robot_urdf: str | os.PathLike[str] | None = "auto",
-    progress: bool = True,
+    progress: bool | None = None,
 ) -> dict[str, Any]:
     """Generates (or resumes) a data set of scripted demos; see ``clfd-gen-demos --help``.
+
+    An option left ``None`` takes the simulator's default (:func:`generate_defaults`: 150
+    demos at 128 px from seed 0, one job per core, all cameras, raw RGB, splits 100/25/25,
+    a progress bar). ``jobs=0`` is also one job per core.
 
     The robot is :func:`resolve_robot` of ``robot_urdf`` and ``config`` (``"auto"``: the
     config's, ``CLFD_PANDA_URDF``, the real Panda when example-robot-data is installed, else
@@ -87,11 +100,13 @@ def generate(
     """
     for name, value, least in (("demos", demos, 1), ("resolution", resolution, 1),
                                ("seed", seed, 0), ("jobs", jobs, 0)):  # fmt: skip
-        if isinstance(value, bool) or not isinstance(value, int) or value < least:
+        if value is not None and (
+            isinstance(value, bool) or not isinstance(value, int) or value < least
+        ):
             raise InvalidInputError(f"{name} must be an integer >= {least}, got {value!r}")
-    if len(shard) != 2 or not 0 <= shard[0] < shard[1]:
+    if shard is not None and (len(shard) != 2 or not 0 <= shard[0] < shard[1]):
         raise InvalidInputError(f"shard must be (i, n) with 0 <= i < n, got {shard!r}")
-    if len(splits) != 3 or min(splits) < 0 or sum(splits) == 0:
+    if splits is not None and (len(splits) != 3 or min(splits) < 0 or sum(splits) == 0):
         raise InvalidInputError(
             f"splits must be 3 non-negative train/val/test proportions, got {splits!r}"
         )

@@ -247,50 +247,48 @@ fn robot_info<'py>(py: Python<'py>, urdf: Option<PathBuf>) -> PyResult<Bound<'py
 }
 
 /// Generates (or resumes) a data set; returns the run's report as a dict. `robot_urdf` is
-/// resolved by [`resolve_robot_urdf`] with `search`.
+/// resolved by [`resolve_robot_urdf`] with `search`. An option left `None` takes its value
+/// from `clfd_sim::GenerateOptions::default()` (see [`generate_defaults`]).
 #[pyfunction]
-#[pyo3(signature = (out, *, demos = 150, resolution = 128, cameras = None, seed = 0, jobs = 0,
-    shard = (0, 1), png = false, splits = (100, 25, 25), config = None, robot_urdf = None,
-    search = Vec::new(), progress = true))]
+#[pyo3(signature = (out, *, demos = None, resolution = None, cameras = None, seed = None,
+    jobs = None, shard = None, png = None, splits = None, config = None, robot_urdf = None,
+    search = Vec::new(), progress = None))]
 #[allow(clippy::too_many_arguments)]
 fn generate_demos<'py>(
     py: Python<'py>,
     out: PathBuf,
-    demos: usize,
-    resolution: u32,
+    demos: Option<usize>,
+    resolution: Option<u32>,
     cameras: Option<Vec<String>>,
-    seed: u64,
-    jobs: usize,
-    shard: (usize, usize),
-    png: bool,
-    splits: (usize, usize, usize),
+    seed: Option<u64>,
+    jobs: Option<usize>,
+    shard: Option<(usize, usize)>,
+    png: Option<bool>,
+    splits: Option<(usize, usize, usize)>,
     config: Option<PathBuf>,
     robot_urdf: Option<String>,
     search: Vec<PathBuf>,
-    progress: bool,
+    progress: Option<bool>,
 ) -> PyResult<Bound<'py, PyDict>> {
     let mut scene = scene_config(config)?;
     scene.robot.urdf = clfd_sim::resolve_robot_urdf(robot_urdf.as_deref(), &scene.robot, &search);
+    let d = clfd_sim::GenerateOptions::default();
     let options = clfd_sim::GenerateOptions {
         out,
-        demos,
-        resolution,
-        cameras: cameras.unwrap_or_default(),
-        seed,
-        jobs: if jobs == 0 {
-            std::thread::available_parallelism().map_or(1, |n| n.get())
-        } else {
-            jobs
+        demos: demos.unwrap_or(d.demos),
+        resolution: resolution.unwrap_or(d.resolution),
+        cameras: cameras.unwrap_or(d.cameras),
+        seed: seed.unwrap_or(d.seed),
+        jobs: jobs.unwrap_or(d.jobs),
+        shard: shard.unwrap_or(d.shard),
+        encoding: match png {
+            Some(true) => ImageEncoding::Png,
+            Some(false) => ImageEncoding::Raw,
+            None => d.encoding,
         },
-        shard,
-        encoding: if png {
-            ImageEncoding::Png
-        } else {
-            ImageEncoding::Raw
-        },
-        splits: [splits.0, splits.1, splits.2],
+        splits: splits.map_or(d.splits, |(train, val, test)| [train, val, test]),
         scene,
-        progress,
+        progress: progress.unwrap_or(d.progress),
     };
     let report = py
         .detach(|| clfd_sim::generate(&options))
@@ -302,6 +300,23 @@ fn generate_demos<'py>(
     d.set_item("given_up", report.given_up)?;
     d.set_item("frames", report.frames)?;
     d.set_item("seconds", report.seconds)?;
+    Ok(d)
+}
+
+/// The generation defaults (`clfd_sim::GenerateOptions::default()`), for help texts: demos,
+/// resolution, seed, jobs (0 = one per core), shard, splits, png, progress.
+#[pyfunction]
+fn generate_defaults(py: Python<'_>) -> PyResult<Bound<'_, PyDict>> {
+    let o = clfd_sim::GenerateOptions::default();
+    let d = PyDict::new(py);
+    d.set_item("demos", o.demos)?;
+    d.set_item("resolution", o.resolution)?;
+    d.set_item("seed", o.seed)?;
+    d.set_item("jobs", o.jobs)?;
+    d.set_item("shard", o.shard)?;
+    d.set_item("splits", PyTuple::new(py, o.splits)?)?;
+    d.set_item("png", o.encoding == ImageEncoding::Png)?;
+    d.set_item("progress", o.progress)?;
     Ok(d)
 }
 
@@ -370,6 +385,7 @@ pub(crate) fn register(m: &Bound<'_, PyModule>) -> PyResult<()> {
     m.add_function(wrap_pyfunction!(render_throughput, m)?)?;
     m.add_class::<DemoStore>()?;
     m.add_function(wrap_pyfunction!(generate_demos, m)?)?;
+    m.add_function(wrap_pyfunction!(generate_defaults, m)?)?;
     m.add_function(wrap_pyfunction!(verify_demos, m)?)?;
     m.add_function(wrap_pyfunction!(resolve_robot_urdf, m)?)?;
     m.add_function(wrap_pyfunction!(robot_info, m)?)?;

@@ -12,12 +12,14 @@ use clfd_data::{
     TaskState,
 };
 
-use crate::{record_demo, Renderer, SceneConfig, SimError, Stage, World};
+use crate::{record_demo, Action, Renderer, SceneConfig, SimError, Stage, State, World};
 
 /// Seeds tried for one demo before it is given up.
 const MAX_ATTEMPTS: u64 = 10;
 
-/// What to generate.
+/// What to generate. [`GenerateOptions::default`] holds the defaults of every front end
+/// (`clfd-gen-demos`, `clfd gen-demos`, `clfd.data.generate`): set `out` and what differs,
+/// `GenerateOptions { out, demos: 6, ..Default::default() }`.
 #[derive(Debug, Clone)]
 pub struct GenerateOptions {
     pub out: PathBuf,
@@ -26,7 +28,9 @@ pub struct GenerateOptions {
     pub resolution: u32,
     /// Camera names; empty = all cameras of the scene.
     pub cameras: Vec<String>,
+    /// Seed of demo 0; demo `i` starts from `seed + i`.
     pub seed: u64,
+    /// Worker threads, each with its own world and renderer; 0 = one per core.
     pub jobs: usize,
     /// `(i, n)`: generate only demos whose index is `i` modulo `n`.
     pub shard: (usize, usize),
@@ -36,7 +40,26 @@ pub struct GenerateOptions {
     /// The scene; its `robot.urdf` as [`crate::resolve_robot_urdf`] gave it (`None`:
     /// `CLFD_PANDA_URDF`, else the bundled Panda).
     pub scene: SceneConfig,
+    /// Draw a progress bar on stderr.
     pub progress: bool,
+}
+
+impl Default for GenerateOptions {
+    fn default() -> Self {
+        Self {
+            out: PathBuf::new(),
+            demos: 150,
+            resolution: 128,
+            cameras: Vec::new(),
+            seed: 0,
+            jobs: 0,
+            shard: (0, 1),
+            encoding: ImageEncoding::Raw,
+            splits: [100, 25, 25],
+            scene: SceneConfig::default(),
+            progress: true,
+        }
+    }
 }
 
 /// What a generation run did.
@@ -51,10 +74,6 @@ pub struct GenerateReport {
     pub given_up: Vec<usize>,
     pub frames: usize,
     pub seconds: f64,
-}
-
-fn data_error(e: clfd_data::DataError) -> SimError {
-    SimError::Data(e)
 }
 
 /// The log time origin of a new data set: `SOURCE_DATE_EPOCH` (seconds, the reproducible-
@@ -122,11 +141,9 @@ impl DemoClaim {
     fn take(out: &std::path::Path, index: usize) -> Result<Option<Self>, SimError> {
         let demo = Dataset::demo_path(out, index);
         let path = demo.with_extension("mcap.lock");
-        let io = |e: std::io::Error| {
-            SimError::Data(clfd_data::DataError::Io {
-                path: path.clone(),
-                source: e,
-            })
+        let io = |e: std::io::Error| clfd_data::DataError::Io {
+            path: path.clone(),
+            source: e,
         };
         let lock = std::fs::OpenOptions::new()
             .create(true)
@@ -137,7 +154,7 @@ impl DemoClaim {
         match lock.try_lock() {
             Ok(()) => {}
             Err(std::fs::TryLockError::WouldBlock) => return Ok(None),
-            Err(std::fs::TryLockError::Error(e)) => return Err(io(e)),
+            Err(std::fs::TryLockError::Error(e)) => return Err(io(e).into()),
         }
         // Leftovers of a killed writer of this demo: nobody else can be writing them now.
         let prefix = format!("{}.", clfd_data::demo_file_name(index));
@@ -165,27 +182,66 @@ pub fn generate(options: &GenerateOptions) -> Result<GenerateReport, SimError> {
         return Err(SimError::Config("demos must be at least 1".into()));
     }
     World::new(options.scene.clone())?; // a bad config or URDF fails here, before any thread
+    let manifest = Dataset::create(&options.out, &new_manifest(options)?)?;
+    let done = Dataset::completed(&options.out)?;
+    let mine: Vec<usize> = (0..options.demos).filter(|i| i % shards == shard).collect();
+    let todo: Vec<usize> = mine.iter().copied().filter(|i| !done.contains(i)).collect();
+    let run = Run {
+        options,
+        bar: progress_bar(todo.len(), options.progress),
+        skipped: mine.len() - todo.len(),
+        todo,
+        manifest,
+        start,
+        next: AtomicUsize::new(0),
+        frames: AtomicUsize::new(0),
+        elsewhere: AtomicUsize::new(0),
+        failed_seeds: Mutex::new(Vec::new()),
+        given_up: Mutex::new(Vec::new()),
+    };
+    let jobs = match options.jobs {
+        0 => std::thread::available_parallelism().map_or(1, |n| n.get()),
+        n => n,
+    };
+    let first_error: Mutex<Option<SimError>> = Mutex::new(None);
+    std::thread::scope(|scope| {
+        for _ in 0..jobs.clamp(1, run.todo.len().max(1)) {
+            scope.spawn(|| {
+                if let Err(e) = run.work() {
+                    if let Ok(mut slot) = first_error.lock() {
+                        slot.get_or_insert(e);
+                    }
+                    run.next.store(usize::MAX / 2, Ordering::Relaxed); // the others stop too
+                }
+            });
+        }
+    });
+    run.bar.finish_and_clear();
+    if let Some(e) = first_error.into_inner().ok().flatten() {
+        return Err(e);
+    }
+    let report = run.report();
+    write_report(options, &report)?;
+    Ok(report)
+}
+
+/// The manifest `options` describe, with the robot and scene they are made with; checks the
+/// cameras and resolution.
+fn new_manifest(options: &GenerateOptions) -> Result<Manifest, SimError> {
     let robot = crate::robot_info(crate::robot::urdf_source(&options.scene.robot).as_deref())?;
     let mut scene = options.scene.clone();
     scene.robot.urdf = robot.urdf.as_ref().map(PathBuf::from);
-    let all: Vec<String> = options
-        .scene
-        .cameras
-        .iter()
-        .map(|c| c.name.clone())
-        .collect();
+    let all: Vec<String> = scene.cameras.iter().map(|c| c.name.clone()).collect();
     let cameras = if options.cameras.is_empty() {
         all.clone()
     } else {
         options.cameras.clone()
     };
-    for camera in &cameras {
-        if !all.contains(camera) {
-            return Err(SimError::UnknownCamera {
-                name: camera.clone(),
-                known: all.join(", "),
-            });
-        }
+    if let Some(unknown) = cameras.iter().find(|c| !all.contains(c)) {
+        return Err(SimError::UnknownCamera {
+            name: unknown.clone(),
+            known: all.join(", "),
+        });
     }
     let res = options.resolution;
     if res == 0 || res > crate::MAX_RESOLUTION {
@@ -195,13 +251,12 @@ pub fn generate(options: &GenerateOptions) -> Result<GenerateReport, SimError> {
             max: crate::MAX_RESOLUTION,
         });
     }
-    let control_hz = options.scene.physics.control_hz;
     let mut manifest = Manifest::new(
-        cameras.clone(),
+        cameras,
         res,
         res,
         options.encoding,
-        control_hz,
+        scene.physics.control_hz,
         options.demos,
         options.splits,
         options.seed,
@@ -211,15 +266,12 @@ pub fn generate(options: &GenerateOptions) -> Result<GenerateReport, SimError> {
     manifest.robot = Some(robot);
     manifest.scene =
         Some(serde_json::to_value(&scene).map_err(|e| SimError::Config(format!("scene: {e}")))?);
-    let manifest = Dataset::create(&options.out, &manifest).map_err(data_error)?;
-    let done = Dataset::completed(&options.out).map_err(data_error)?;
-    let todo: Vec<usize> = (0..options.demos)
-        .filter(|i| i % shards == shard && !done.contains(i))
-        .collect();
-    let skipped = (0..options.demos).filter(|i| i % shards == shard).count() - todo.len();
+    Ok(manifest)
+}
 
-    let bar = indicatif::ProgressBar::new(todo.len() as u64);
-    if options.progress {
+fn progress_bar(demos: usize, show: bool) -> indicatif::ProgressBar {
+    let bar = indicatif::ProgressBar::new(demos as u64);
+    if show {
         bar.set_style(
             indicatif::ProgressStyle::with_template(
                 "{bar:30} {pos}/{len} demos  {per_sec}  eta {eta}  {msg}",
@@ -229,179 +281,214 @@ pub fn generate(options: &GenerateOptions) -> Result<GenerateReport, SimError> {
     } else {
         bar.set_draw_target(indicatif::ProgressDrawTarget::hidden());
     }
-    let next = AtomicUsize::new(0);
-    let frames = AtomicUsize::new(0);
-    let elsewhere = AtomicUsize::new(0);
-    let failed = Mutex::new(Vec::new());
-    let given_up = Mutex::new(Vec::new());
-    let first_error: Mutex<Option<SimError>> = Mutex::new(None);
-    let jobs = options.jobs.clamp(1, todo.len().max(1));
-    std::thread::scope(|scope| {
-        for _ in 0..jobs {
-            scope.spawn(|| {
-                let run = || -> Result<(), SimError> {
-                    let mut world = World::new(options.scene.clone())?;
-                    let mut renderer = Renderer::new(&world)?;
-                    let names: Vec<&str> = cameras.iter().map(String::as_str).collect();
-                    loop {
-                        let i = next.fetch_add(1, Ordering::Relaxed);
-                        let Some(&index) = todo.get(i) else {
-                            return Ok(());
-                        };
-                        let Some(_claim) = DemoClaim::take(&options.out, index)? else {
-                            elsewhere.fetch_add(1, Ordering::Relaxed);
-                            bar.inc(1);
-                            continue; // another live writer has it
-                        };
-                        if Dataset::demo_path(&options.out, index).exists() {
-                            elsewhere.fetch_add(1, Ordering::Relaxed);
-                            bar.inc(1);
-                            continue; // finished by another writer since we listed
-                        }
-                        let mut success = false;
-                        for attempt in 0..MAX_ATTEMPTS {
-                            let seed = options.seed + index as u64 + attempt * options.demos as u64;
-                            let path = Dataset::demo_path(&options.out, index);
-                            let calibrations = cameras
-                                .iter()
-                                .map(|c| renderer.camera_intrinsics(c, res, res))
-                                .collect::<Option<Vec<_>>>()
-                                .ok_or_else(|| SimError::Config("camera list changed".into()))?;
-                            let mut writer = DemoWriter::create(
-                                &path,
-                                &cameras,
-                                res,
-                                res,
-                                options.encoding,
-                                true,
-                            )
-                            .and_then(|w| w.with_calibrations(calibrations))
-                            .map_err(data_error)?
-                            .with_time_origin(manifest.time_origin_ns);
-                            let summary =
-                                record_demo(&mut world, seed, |world, state, action, phase| {
-                                    let images = renderer.render(world, &names, res, res)?;
-                                    let refs: Vec<&[u8]> =
-                                        images.iter().map(|i| i.rgb.as_slice()).collect();
-                                    let task = TaskState {
-                                        step: state.step as u32,
-                                        stage: if state.stage == Stage::Place {
-                                            "place"
-                                        } else {
-                                            "pick"
-                                        }
-                                        .into(),
-                                        success: state.success,
-                                        grasped: state.grasped,
-                                        picked: state.picked,
-                                        phase: phase.name().into(),
-                                        gripper_command: state.gripper_command as f64,
-                                        action: action.map_or(Vec::new(), |a| {
-                                            a.joint_velocities
-                                                .iter()
-                                                .chain([&a.gripper])
-                                                .map(|v| *v as f64)
-                                                .collect()
-                                        }),
-                                    };
-                                    let robot = RobotRecord {
-                                        joint_positions: state.joint_positions,
-                                        joint_velocities: state.joint_velocities,
-                                        finger_positions: state.finger_positions,
-                                        tcp: (state.tcp_position, state.tcp_rotation),
-                                        box_pose: (state.box_position, state.box_rotation),
-                                        goal_pose: (state.goal_position, state.goal_rotation),
-                                        task,
-                                    };
-                                    writer
-                                        .write_step(&StepRecord {
-                                            step: state.step as u32,
-                                            time_ns: (state.step as f64 * 1e9 / control_hz as f64)
-                                                as u64,
-                                            images: &refs,
-                                            robot: Some(robot),
-                                            frames: &step_frames(world, &renderer, &cameras),
-                                        })
-                                        .map_err(data_error)
-                                })?;
-                            if !summary.success {
-                                if let Ok(mut f) = failed.lock() {
-                                    f.push(seed);
-                                }
-                                continue; // dropping the writer deletes the partial file
-                            }
-                            let steps = writer.steps();
-                            writer
-                                .finish(&DemoMetadata {
-                                    format_version: clfd_data::FORMAT_VERSION,
-                                    index,
-                                    seed,
-                                    split: manifest.split_of(index).name().into(),
-                                    success: true,
-                                    cameras: cameras.clone(),
-                                    width: res,
-                                    height: res,
-                                    image_encoding: options.encoding,
-                                    steps,
-                                    stage_boundary: summary.stage_boundary,
-                                    control_hz,
-                                    has_robot_state: true,
-                                    software: format!("clfd-sim {}", env!("CARGO_PKG_VERSION")),
-                                    time_origin_ns: manifest.time_origin_ns,
-                                })
-                                .map_err(data_error)?;
-                            let total = frames.fetch_add(steps * cameras.len(), Ordering::Relaxed)
-                                + steps * cameras.len();
-                            bar.set_message(format!(
-                                "{:.0} frames/s",
-                                total as f64 / start.elapsed().as_secs_f64()
-                            ));
-                            success = true;
-                            break;
-                        }
-                        if !success {
-                            if let Ok(mut g) = given_up.lock() {
-                                g.push(index);
-                            }
-                        }
-                        bar.inc(1);
+    bar
+}
+
+/// One generation run, shared by its worker threads.
+struct Run<'a> {
+    options: &'a GenerateOptions,
+    /// The manifest in force (an existing one keeps its time origin).
+    manifest: Manifest,
+    /// This shard's demos not yet complete when the run started.
+    todo: Vec<usize>,
+    /// This shard's demos already complete then.
+    skipped: usize,
+    start: Instant,
+    bar: indicatif::ProgressBar,
+    /// Position in `todo` of the next demo to take.
+    next: AtomicUsize,
+    frames: AtomicUsize,
+    /// Demos of `todo` another writer had claimed or finished.
+    elsewhere: AtomicUsize,
+    failed_seeds: Mutex<Vec<u64>>,
+    given_up: Mutex<Vec<usize>>,
+}
+
+impl Run<'_> {
+    /// One worker: its own world and renderer, demos taken from `todo` until none is left.
+    fn work(&self) -> Result<(), SimError> {
+        let mut world = World::new(self.options.scene.clone())?;
+        let mut renderer = Renderer::new(&world)?;
+        while let Some(&index) = self.todo.get(self.next.fetch_add(1, Ordering::Relaxed)) {
+            let out = &self.options.out;
+            match DemoClaim::take(out, index)? {
+                // Unless another writer finished it since we listed.
+                Some(_claim) if !Dataset::demo_path(out, index).exists() => {
+                    if !self.demo(&mut world, &mut renderer, index)? {
+                        lock(&self.given_up).push(index);
                     }
-                };
-                if let Err(e) = run() {
-                    if let Ok(mut slot) = first_error.lock() {
-                        slot.get_or_insert(e);
-                    }
-                    next.store(usize::MAX / 2, Ordering::Relaxed);
                 }
-            });
+                _ => {
+                    self.elsewhere.fetch_add(1, Ordering::Relaxed);
+                }
+            }
+            self.bar.inc(1);
         }
-    });
-    bar.finish_and_clear();
-    if let Some(e) = first_error.into_inner().ok().flatten() {
-        return Err(e);
+        Ok(())
     }
-    let mut failed_seeds = failed.into_inner().unwrap_or_default();
-    failed_seeds.sort_unstable();
-    let mut given_up = given_up.into_inner().unwrap_or_default();
-    given_up.sort_unstable();
-    let elsewhere = elsewhere.into_inner();
-    let report = GenerateReport {
-        written: todo.len() - given_up.len() - elsewhere,
-        skipped: skipped + elsewhere,
-        failed_seeds,
-        given_up,
-        frames: frames.into_inner(),
-        seconds: start.elapsed().as_secs_f64(),
-    };
-    // One report per shard, beside the manifest: shards never write the same file.
-    let report_path = options
+
+    /// Demo `index`: seeds tried in turn until one succeeds; false when every one failed.
+    fn demo(
+        &self,
+        world: &mut World,
+        renderer: &mut Renderer,
+        index: usize,
+    ) -> Result<bool, SimError> {
+        for attempt in 0..MAX_ATTEMPTS {
+            let seed = self.options.seed + index as u64 + attempt * self.options.demos as u64;
+            if self.attempt(world, renderer, index, seed)? {
+                return Ok(true);
+            }
+            lock(&self.failed_seeds).push(seed);
+        }
+        Ok(false)
+    }
+
+    /// Records demo `index` from `seed` into its file; false (and no file) when the
+    /// demonstrator failed.
+    fn attempt(
+        &self,
+        world: &mut World,
+        renderer: &mut Renderer,
+        index: usize,
+        seed: u64,
+    ) -> Result<bool, SimError> {
+        let manifest = &self.manifest;
+        let (cameras, res) = (&manifest.cameras, manifest.width);
+        let calibrations = cameras
+            .iter()
+            .map(|c| renderer.camera_intrinsics(c, res, res))
+            .collect::<Option<Vec<_>>>()
+            .ok_or_else(|| SimError::Config("camera list changed".into()))?;
+        let mut writer = DemoWriter::create(
+            &Dataset::demo_path(&self.options.out, index),
+            cameras,
+            res,
+            res,
+            manifest.image_encoding,
+            true,
+        )?
+        .with_calibrations(calibrations)?
+        .with_time_origin(manifest.time_origin_ns);
+        let names: Vec<&str> = cameras.iter().map(String::as_str).collect();
+        let summary = record_demo(world, seed, |world, state, action, phase| {
+            let images = renderer.render(world, &names, res, res)?;
+            let images: Vec<&[u8]> = images.iter().map(|i| i.rgb.as_slice()).collect();
+            let mut robot = RobotRecord::from(state);
+            robot.task.phase = phase.name().into();
+            robot.task.action = action.map_or_else(Vec::new, action_values);
+            writer.write_step(&StepRecord {
+                step: state.step as u32,
+                time_ns: (state.step as f64 * 1e9 / manifest.control_hz as f64) as u64,
+                images: &images,
+                robot: Some(robot),
+                frames: &step_frames(world, renderer, cameras),
+            })?;
+            Ok(())
+        })?;
+        if !summary.success {
+            return Ok(false); // dropping the writer deletes the partial file
+        }
+        let steps = writer.steps();
+        writer.finish(&DemoMetadata {
+            format_version: clfd_data::FORMAT_VERSION,
+            index,
+            seed,
+            split: manifest.split_of(index).name().into(),
+            success: true,
+            cameras: cameras.clone(),
+            width: res,
+            height: res,
+            image_encoding: manifest.image_encoding,
+            steps,
+            stage_boundary: summary.stage_boundary,
+            control_hz: manifest.control_hz,
+            has_robot_state: true,
+            software: format!("clfd-sim {}", env!("CARGO_PKG_VERSION")),
+            time_origin_ns: manifest.time_origin_ns,
+        })?;
+        let frames = steps * cameras.len();
+        let total = self.frames.fetch_add(frames, Ordering::Relaxed) + frames;
+        self.bar.set_message(format!(
+            "{:.0} frames/s",
+            total as f64 / self.start.elapsed().as_secs_f64()
+        ));
+        Ok(true)
+    }
+
+    fn report(self) -> GenerateReport {
+        let mut failed_seeds = self.failed_seeds.into_inner().unwrap_or_default();
+        failed_seeds.sort_unstable();
+        let mut given_up = self.given_up.into_inner().unwrap_or_default();
+        given_up.sort_unstable();
+        let elsewhere = self.elsewhere.into_inner();
+        GenerateReport {
+            written: self.todo.len() - given_up.len() - elsewhere,
+            skipped: self.skipped + elsewhere,
+            failed_seeds,
+            given_up,
+            frames: self.frames.into_inner(),
+            seconds: self.start.elapsed().as_secs_f64(),
+        }
+    }
+}
+
+/// The list behind `mutex`, also when another worker panicked holding it.
+fn lock<T>(mutex: &Mutex<T>) -> std::sync::MutexGuard<'_, T> {
+    mutex
+        .lock()
+        .unwrap_or_else(std::sync::PoisonError::into_inner)
+}
+
+impl From<&State> for RobotRecord {
+    /// The robot, box and goal of `state` and its task state; the demonstrator's `phase` and
+    /// `action`, which the state does not know, are left empty.
+    fn from(state: &State) -> Self {
+        RobotRecord {
+            joint_positions: state.joint_positions,
+            joint_velocities: state.joint_velocities,
+            finger_positions: state.finger_positions,
+            tcp: (state.tcp_position, state.tcp_rotation),
+            box_pose: (state.box_position, state.box_rotation),
+            goal_pose: (state.goal_position, state.goal_rotation),
+            task: TaskState {
+                step: state.step as u32,
+                stage: match state.stage {
+                    Stage::Pick => "pick",
+                    Stage::Place => "place",
+                }
+                .into(),
+                success: state.success,
+                grasped: state.grasped,
+                picked: state.picked,
+                phase: String::new(),
+                gripper_command: state.gripper_command as f64,
+                action: Vec::new(),
+            },
+        }
+    }
+}
+
+/// The 8 values of `action` as recorded: the joint velocities, then the gripper.
+fn action_values(action: &Action) -> Vec<f64> {
+    action
+        .joint_velocities
+        .iter()
+        .chain([&action.gripper])
+        .map(|v| *v as f64)
+        .collect()
+}
+
+/// One report per shard, beside the manifest: shards never write the same file.
+fn write_report(options: &GenerateOptions, report: &GenerateReport) -> Result<(), SimError> {
+    let (shard, shards) = options.shard;
+    let path = options
         .out
         .join(format!("generation-shard-{shard}-of-{shards}.json"));
     let text = format!(
         "{{\n  \"written\": {},\n  \"skipped\": {},\n  \"failed_seeds\": {:?},\n  \"given_up\": {:?},\n  \"frames\": {},\n  \"seconds\": {:.1}\n}}\n",
         report.written, report.skipped, report.failed_seeds, report.given_up, report.frames, report.seconds
     );
-    std::fs::write(&report_path, text)
-        .map_err(|e| SimError::Render(format!("writing {}: {e}", report_path.display())))?;
-    Ok(report)
+    std::fs::write(&path, text).map_err(|source| clfd_data::DataError::Io { path, source })?;
+    Ok(())
 }

@@ -5,8 +5,8 @@
 
 use std::path::PathBuf;
 
-use clfd_data::{Dataset, ImageEncoding};
-use clfd_sim::{generate, GenerateOptions, SceneConfig};
+use clfd_data::Dataset;
+use clfd_sim::{generate, GenerateOptions};
 
 fn options(out: &std::path::Path, shard: (usize, usize)) -> GenerateOptions {
     GenerateOptions {
@@ -14,13 +14,11 @@ fn options(out: &std::path::Path, shard: (usize, usize)) -> GenerateOptions {
         demos: 6,
         resolution: 16,
         cameras: vec!["front".into()],
-        seed: 0,
         jobs: 1,
         shard,
-        encoding: ImageEncoding::Raw,
         splits: [4, 1, 1],
-        scene: SceneConfig::default(),
         progress: false,
+        ..Default::default()
     }
 }
 

@@ -1,9 +1,11 @@
 //! Generates a demo data set, or checks one.
 //!
-//!     clfd-gen-demos --out DIR [--demos 150] [--res 128] [--cameras all|wrist,front,...]
-//!                    [--seed 0] [--jobs N] [--shard i/n] [--png] [--splits 100/25/25]
+//!     clfd-gen-demos --out DIR [--demos N] [--res R] [--cameras all|wrist,front,...]
+//!                    [--seed S] [--jobs N] [--shard i/n] [--png] [--splits train/val/test]
 //!                    [--config scene.toml] [--robot-urdf auto|bundled|PATH]
 //!     clfd-gen-demos --check DIR          (or --out DIR --check)
+//!
+//! The defaults are [`GenerateOptions::default`]'s (`--help` prints them).
 //!
 //! A rerun with the same settings resumes: completed demos are kept, a partial one redone.
 //! The robot is resolved as `clfd gen-demos` resolves it (`clfd_sim::resolve_robot_urdf`) and
@@ -17,10 +19,20 @@ use clfd_sim::{
     generate, python_site_packages, resolve_robot_urdf, robot_info, GenerateOptions, SceneConfig,
 };
 
-fn usage() -> &'static str {
-    "usage: clfd-gen-demos --out DIR [--demos N] [--res R] [--cameras all|a,b] [--seed S] \
-     [--jobs N] [--shard i/n] [--png] [--splits 100/25/25] [--config F] \
-     [--robot-urdf auto|bundled|PATH]\n       clfd-gen-demos --check DIR"
+fn usage() -> String {
+    let d = GenerateOptions::default();
+    format!(
+        "usage: clfd-gen-demos --out DIR [--demos {}] [--res {}] [--cameras all|a,b] \
+         [--seed {}] [--jobs N (0 = one per core)] [--shard {}/{}] [--png] \
+         [--splits {}] [--config F] [--robot-urdf auto|bundled|PATH]\n       \
+         clfd-gen-demos --check DIR",
+        d.demos,
+        d.resolution,
+        d.seed,
+        d.shard.0,
+        d.shard.1,
+        d.splits.map(|s| s.to_string()).join("/"),
+    )
 }
 
 fn run() -> Result<ExitCode, String> {
@@ -28,19 +40,7 @@ fn run() -> Result<ExitCode, String> {
     let mut out: Option<PathBuf> = None;
     let mut check: Option<PathBuf> = None;
     let mut robot_urdf: Option<String> = None;
-    let mut options = GenerateOptions {
-        out: PathBuf::new(),
-        demos: 150,
-        resolution: 128,
-        cameras: Vec::new(),
-        seed: 0,
-        jobs: std::thread::available_parallelism().map_or(1, |n| n.get()),
-        shard: (0, 1),
-        encoding: ImageEncoding::Raw,
-        splits: [100, 25, 25],
-        scene: SceneConfig::default(),
-        progress: true,
-    };
+    let mut options = GenerateOptions::default();
     while let Some(flag) = it.next() {
         let mut value = || {
             it.next()
@@ -59,7 +59,7 @@ fn run() -> Result<ExitCode, String> {
             "--demos" => options.demos = number(value()?, "--demos")?,
             "--res" => options.resolution = number(value()?, "--res")? as u32,
             "--seed" => options.seed = number(value()?, "--seed")? as u64,
-            "--jobs" => options.jobs = number(value()?, "--jobs")?.max(1),
+            "--jobs" => options.jobs = number(value()?, "--jobs")?,
             "--png" => options.encoding = ImageEncoding::Png,
             "--cameras" => {
                 let v = value()?;
