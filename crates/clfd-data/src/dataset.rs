@@ -122,6 +122,36 @@ impl Manifest {
         }
     }
 
+    /// The manifest of imported image-only demos, `splits` the demos of train, val and test
+    /// (in index order), `fps` the recordings' frame rate.
+    pub fn for_images(
+        cameras: Vec<String>,
+        width: u32,
+        height: u32,
+        image_encoding: ImageEncoding,
+        fps: f32,
+        splits: [usize; 3],
+        source: &str,
+    ) -> Result<Self, DataError> {
+        if !(fps > 0.0 && fps.is_finite()) {
+            return Err(DataError::InvalidInput(format!(
+                "fps must be positive, got {fps}"
+            )));
+        }
+        let demos = splits.iter().sum();
+        Ok(Self::new(
+            cameras,
+            width,
+            height,
+            image_encoding,
+            fps,
+            demos,
+            splits,
+            0,
+            source,
+        ))
+    }
+
     /// Why a data set with this manifest could not be read, if it could not: an image size
     /// out of bounds, no camera, or a camera twice.
     pub fn check(&self) -> Result<(), String> {
@@ -248,7 +278,9 @@ impl Dataset {
         Ok(manifest.clone())
     }
 
-    fn read_manifest(dir: &Path) -> Result<Manifest, DataError> {
+    /// The manifest of the data set in `dir`, checked: a missing one is an I/O error, an
+    /// unreadable one or one of another format a [`DataError::Manifest`].
+    pub fn read_manifest(dir: &Path) -> Result<Manifest, DataError> {
         let path = dir.join(MANIFEST);
         let text = std::fs::read_to_string(&path).map_err(|e| DataError::io(&path, e))?;
         let manifest: Manifest = serde_json::from_str(&text).map_err(|e| DataError::Manifest {

@@ -103,6 +103,29 @@ pub struct DemoMetadata {
 impl DemoMetadata {
     pub const RECORD: &'static str = "clfd.demo";
 
+    /// The metadata of a successful demo `index`, `steps` long, of a data set with `manifest`
+    /// (its split, cameras, image size, encoding, rate and time origin), without robot state,
+    /// seed or stage labels: set what differs with `DemoMetadata { seed, ..new(...) }`.
+    pub fn new(manifest: &crate::Manifest, index: usize, steps: usize) -> Self {
+        Self {
+            format_version: crate::FORMAT_VERSION,
+            index,
+            seed: 0,
+            split: manifest.split_of(index).name().into(),
+            success: true,
+            cameras: manifest.cameras.clone(),
+            width: manifest.width,
+            height: manifest.height,
+            image_encoding: manifest.image_encoding,
+            steps,
+            stage_boundary: None,
+            control_hz: manifest.control_hz,
+            has_robot_state: false,
+            software: format!("clfd {}", env!("CARGO_PKG_VERSION")),
+            time_origin_ns: manifest.time_origin_ns,
+        }
+    }
+
     pub(crate) fn to_map(&self) -> BTreeMap<String, String> {
         let value = serde_json::to_value(self).unwrap_or_default();
         let mut map = BTreeMap::new();

@@ -230,6 +230,25 @@ impl DemoWriter {
         })
     }
 
+    /// Starts demo `index` of the data set in `dir` with `manifest`: its cameras, image size,
+    /// encoding and time origin. `with_robot` adds the robot and task state topics.
+    pub fn for_demo(
+        dir: &Path,
+        manifest: &crate::Manifest,
+        index: usize,
+        with_robot: bool,
+    ) -> Result<Self, DataError> {
+        let writer = Self::create(
+            &crate::Dataset::demo_path(dir, index),
+            &manifest.cameras,
+            manifest.width,
+            manifest.height,
+            manifest.image_encoding,
+            with_robot,
+        )?;
+        Ok(writer.with_time_origin(manifest.time_origin_ns))
+    }
+
     /// Logs every message at `origin_ns` (nanoseconds since the Unix epoch, e.g. when the
     /// generation started) plus the step's simulated time, so viewers show a real date; the
     /// origin is recorded in the metadata (`time_origin_ns`), so simulated time stays

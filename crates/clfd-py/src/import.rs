@@ -30,25 +30,14 @@ fn create_image_dataset(
             "splits {splits:?} do not add up to {demos} demos"
         )));
     }
-    if !(fps > 0.0 && fps.is_finite()) {
-        return Err(invalid_input(format!("fps must be positive, got {fps}")));
-    }
     let encoding = if png {
         ImageEncoding::Png
     } else {
         ImageEncoding::Raw
     };
-    let manifest = Manifest::new(
-        cameras,
-        width,
-        height,
-        encoding,
-        fps,
-        demos,
-        [splits.0, splits.1, splits.2],
-        0,
-        &source,
-    );
+    let splits = [splits.0, splits.1, splits.2];
+    let manifest = Manifest::for_images(cameras, width, height, encoding, fps, splits, &source)
+        .map_err(Error::from)?;
     Dataset::create(&out, &manifest).map_err(Error::from)?;
     Ok(())
 }
@@ -59,11 +48,7 @@ fn create_image_dataset(
 pub struct ImageDemoWriter {
     writer: Option<DemoWriter>,
     index: usize,
-    cameras: Vec<String>,
-    width: u32,
-    height: u32,
-    encoding: ImageEncoding,
-    fps: f32,
+    manifest: Manifest,
 }
 
 #[pymethods]
@@ -71,55 +56,39 @@ impl ImageDemoWriter {
     /// Starts demo `index` of the data set at `out` (its manifest gives cameras and size).
     #[new]
     fn new(out: PathBuf, index: usize) -> PyResult<Self> {
-        let dataset_manifest = read_manifest(&out)?;
-        let path = Dataset::demo_path(&out, index);
-        let writer = DemoWriter::create(
-            &path,
-            &dataset_manifest.cameras,
-            dataset_manifest.width,
-            dataset_manifest.height,
-            dataset_manifest.image_encoding,
-            false,
-        )
-        .map_err(Error::from)?;
+        let manifest = Dataset::read_manifest(&out).map_err(Error::from)?;
+        let writer = DemoWriter::for_demo(&out, &manifest, index, false).map_err(Error::from)?;
         Ok(Self {
             writer: Some(writer),
             index,
-            cameras: dataset_manifest.cameras,
-            width: dataset_manifest.width,
-            height: dataset_manifest.height,
-            encoding: dataset_manifest.image_encoding,
-            fps: dataset_manifest.control_hz,
+            manifest,
         })
     }
 
     /// Appends one synchronized step: `C x H x W x 3` uint8 images in the manifest's camera
     /// order.
     fn write_step(&mut self, py: Python<'_>, images: PyReadonlyArray4<'_, u8>) -> PyResult<()> {
+        let m = &self.manifest;
         let shape = images.shape().to_vec();
-        let expected = [
-            self.cameras.len(),
-            self.height as usize,
-            self.width as usize,
-            3,
-        ];
+        let expected = [m.cameras.len(), m.height as usize, m.width as usize, 3];
         if shape != expected {
             return Err(invalid_input(format!(
                 "images: expected shape {expected:?} (cameras {:?}), got {shape:?}",
-                self.cameras
+                m.cameras
             )));
         }
         let pixels = images
             .as_slice()
             .map_err(|_| invalid_input("images: expected a C-contiguous uint8 array"))?;
-        let per_camera = self.height as usize * self.width as usize * 3;
-        let views: Vec<&[u8]> = pixels.chunks(per_camera).collect();
+        let views: Vec<&[u8]> = pixels
+            .chunks(m.height as usize * m.width as usize * 3)
+            .collect();
         let writer = self
             .writer
             .as_mut()
             .ok_or_else(|| invalid_input("the demo is already finished"))?;
         let step = writer.steps() as u32;
-        let time_ns = (f64::from(step) / f64::from(self.fps) * 1e9) as u64;
+        let time_ns = (f64::from(step) / f64::from(m.control_hz) * 1e9) as u64;
         py.detach(|| {
             writer.write_step(&StepRecord {
                 step,
@@ -145,35 +114,11 @@ impl ImageDemoWriter {
             .take()
             .ok_or_else(|| invalid_input("the demo is already finished"))?;
         let metadata = DemoMetadata {
-            format_version: clfd_data::FORMAT_VERSION,
-            index: self.index,
-            seed: 0,
             split: split.into(),
-            success: true,
-            cameras: self.cameras.clone(),
-            width: self.width,
-            height: self.height,
-            image_encoding: self.encoding,
-            steps: writer.steps(),
-            stage_boundary: None,
-            control_hz: self.fps,
-            has_robot_state: false,
-            software: format!("clfd {}", env!("CARGO_PKG_VERSION")),
-            time_origin_ns: 0,
+            ..DemoMetadata::new(&self.manifest, self.index, writer.steps())
         };
         Ok(writer.finish(&metadata).map_err(Error::from)?)
     }
-}
-
-fn read_manifest(dir: &std::path::Path) -> PyResult<Manifest> {
-    let path = dir.join("manifest.json");
-    let text = std::fs::read_to_string(&path).map_err(|e| {
-        Error::from(clfd_data::DataError::Io {
-            path: path.clone(),
-            source: e,
-        })
-    })?;
-    serde_json::from_str(&text).map_err(|e| invalid_input(format!("{}: {e}", path.display())))
 }
 
 pub fn register(m: &Bound<'_, PyModule>) -> PyResult<()> {

@@ -360,16 +360,8 @@ impl Run<'_> {
             .map(|c| renderer.camera_intrinsics(c, res, res))
             .collect::<Option<Vec<_>>>()
             .ok_or_else(|| SimError::Config("camera list changed".into()))?;
-        let mut writer = DemoWriter::create(
-            &Dataset::demo_path(&self.options.out, index),
-            cameras,
-            res,
-            res,
-            manifest.image_encoding,
-            true,
-        )?
-        .with_calibrations(calibrations)?
-        .with_time_origin(manifest.time_origin_ns);
+        let mut writer = DemoWriter::for_demo(&self.options.out, manifest, index, true)?
+            .with_calibrations(calibrations)?;
         let names: Vec<&str> = cameras.iter().map(String::as_str).collect();
         let summary = record_demo(world, seed, |world, state, action, phase| {
             let images = renderer.render(world, &names, res, res)?;
@@ -391,21 +383,11 @@ impl Run<'_> {
         }
         let steps = writer.steps();
         writer.finish(&DemoMetadata {
-            format_version: clfd_data::FORMAT_VERSION,
-            index,
             seed,
-            split: manifest.split_of(index).name().into(),
-            success: true,
-            cameras: cameras.clone(),
-            width: res,
-            height: res,
-            image_encoding: manifest.image_encoding,
-            steps,
             stage_boundary: summary.stage_boundary,
-            control_hz: manifest.control_hz,
             has_robot_state: true,
             software: format!("clfd-sim {}", env!("CARGO_PKG_VERSION")),
-            time_origin_ns: manifest.time_origin_ns,
+            ..DemoMetadata::new(manifest, index, steps)
         })?;
         let frames = steps * cameras.len();
         let total = self.frames.fetch_add(frames, Ordering::Relaxed) + frames;
