@@ -9,6 +9,9 @@ use clfd_data::Dataset;
 use clfd_sim::{generate, GenerateOptions};
 
 fn options(out: &std::path::Path, shard: (usize, usize)) -> GenerateOptions {
+    // Before any renderer (generate makes them): Mesa complains without a runtime directory.
+    static RUNTIME_DIR: std::sync::Once = std::sync::Once::new();
+    RUNTIME_DIR.call_once(clfd_sim::ensure_runtime_dir);
     GenerateOptions {
         out: out.into(),
         demos: 6,

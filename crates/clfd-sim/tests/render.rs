@@ -2,9 +2,18 @@
 
 use clfd_sim::{Action, Renderer, SceneConfig, SimError, World};
 
+/// A renderer made as the binaries and the Python module make one, after
+/// `ensure_runtime_dir`: without it Mesa printed its `XDG_RUNTIME_DIR` complaint twice for every
+/// renderer made here. Once, before any renderer: it sets an environment variable.
+fn renderer(world: &World) -> Result<Renderer, SimError> {
+    static RUNTIME_DIR: std::sync::Once = std::sync::Once::new();
+    RUNTIME_DIR.call_once(clfd_sim::ensure_runtime_dir);
+    Renderer::new(world)
+}
+
 fn world_and_renderer(config: SceneConfig) -> (World, Renderer) {
     let world = World::new(config).unwrap();
-    let renderer = Renderer::new(&world).expect("an adapter (apt install mesa-vulkan-drivers)");
+    let renderer = renderer(&world).expect("an adapter (apt install mesa-vulkan-drivers)");
     (world, renderer)
 }
 
@@ -140,7 +149,7 @@ fn no_adapter_names_the_backends_tried_and_what_to_install() {
     let mut config = SceneConfig::default();
     config.render.backends = Some("metal".into());
     let world = World::new(config).unwrap();
-    let err = Renderer::new(&world)
+    let err = renderer(&world)
         .err()
         .expect("no Metal adapter on Linux");
     let message = err.to_string();
