@@ -249,3 +249,33 @@ def test_an_unreadable_urdf_is_a_data_error_naming_it(tmp_path):
         data.generate(
             tmp_path / "x", demos=1, resolution=8, robot_urdf="/no-such-robot.urdf", progress=False
         )
+
+
+def test_a_corrupt_manifest_is_a_data_error_for_readers_and_writers_alike(tiny_demos, tmp_path):
+    # The image importer's writer read the manifest itself and called a corrupt one an
+    # InvalidInputError; every reader now calls it a DataError (still a ValueError as well).
+    copy = tmp_path / "copy"
+    shutil.copytree(tiny_demos, copy)
+    (copy / "manifest.json").write_text('{"format": "clfd-demos", "cameras": ')
+    for open_it in (
+        lambda: data.DemoStore(copy),
+        lambda: clfd._native.ImageDemoWriter(str(copy), 9),
+    ):
+        with pytest.raises(clfd.DataError, match="manifest.json") as caught:
+            open_it()
+        assert isinstance(caught.value, OSError) and isinstance(caught.value, ValueError)
+
+
+def test_generation_options_left_unset_take_the_rust_defaults():
+    defaults = data.generate_defaults()
+    assert defaults == {
+        "demos": 150, "resolution": 128, "seed": 0, "jobs": 0, "shard": (0, 1),
+        "splits": (100, 25, 25), "png": False, "progress": True,
+    }  # fmt: skip
+    help_text = subprocess.run(
+        [sys.executable, "-m", "clfd.cli", "gen-demos", "--help"],
+        capture_output=True,
+        text=True,
+        env={**os.environ, "COLUMNS": "200"},  # argparse wraps at the terminal's width
+    ).stdout
+    assert "(default: 150)" in help_text and "(default: 100/25/25)" in help_text

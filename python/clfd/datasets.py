@@ -27,6 +27,7 @@ import numpy as np
 import torch
 import torch.nn.functional as F
 
+from clfd import InvalidInputError
 from clfd.data import DemoStore
 
 __all__ = [
@@ -58,7 +59,7 @@ class FrameIndex:
         self.demos = [i for i, d in enumerate(demos) if split is None or d["split"] == split]
         if not self.demos:
             found = sorted({d["split"] for d in demos})
-            raise ValueError(f"{store.path}: no demos in split {split!r} (splits: {found})")
+            raise InvalidInputError(f"{store.path}: no demos in split {split!r} (splits: {found})")
         self.lengths = np.array([demos[i]["steps"] for i in self.demos], dtype=np.int64)
         self.offsets = np.concatenate([[0], np.cumsum(self.lengths)])
         self.demo_of = np.repeat(np.array(self.demos, dtype=np.int64), self.lengths)
@@ -105,7 +106,9 @@ class EpochPlan:
         replacement: every n consecutive epochs (1..n, n+1..2n, ...) see every step once.
         """
         if len(cameras) < 2:
-            raise ValueError(f"need at least 2 training cameras for pairs, got {list(cameras)}")
+            raise InvalidInputError(
+                f"need at least 2 training cameras for pairs, got {list(cameras)}"
+            )
         rng = np.random.default_rng([seed, epoch])
         ids = np.arange(len(frames))
         if frame_stride > 1:
@@ -126,7 +129,7 @@ class EpochPlan:
         elif negative == "window":
             gap_lo = np.full(n, max(1, negative_window), dtype=np.int64)
         else:
-            raise ValueError(f"negative must be 'random' or 'window', got {negative!r}")
+            raise InvalidInputError(f"negative must be 'random' or 'window', got {negative!r}")
         negative_step = _draw_far_step(rng, step, length, gap_lo)
         return EpochPlan(
             cameras=tuple(cameras),
@@ -187,11 +190,11 @@ class Preprocess:
 
     def __post_init__(self) -> None:
         if self.normalization not in NORMALIZATIONS:
-            raise ValueError(
+            raise InvalidInputError(
                 f"normalization must be one of {sorted(NORMALIZATIONS)}, got {self.normalization!r}"
             )
         if self.image_size < 16:
-            raise ValueError(f"image_size must be at least 16, got {self.image_size}")
+            raise InvalidInputError(f"image_size must be at least 16, got {self.image_size}")
 
     def __call__(self, frames: np.ndarray, seed: int | None = None) -> torch.Tensor:
         x = torch.from_numpy(frames).permute(0, 3, 1, 2).float().div_(255.0)
@@ -306,7 +309,7 @@ class SequencePlan:
         frames_per_sequence: int,
     ) -> SequencePlan:
         if sequences < 2 or frames_per_sequence < 2 or batches < 1:
-            raise ValueError(
+            raise InvalidInputError(
                 "TCC needs at least 2 sequences of at least 2 frames per batch and 1 batch, got "
                 f"{sequences} sequences of {frames_per_sequence} frames, {batches} batches"
             )
@@ -364,7 +367,9 @@ class SequenceBatches(torch.utils.data.Dataset):
 
     def __getitems__(self, indices: Sequence[int]) -> dict[str, torch.Tensor]:
         if len(indices) != 1:
-            raise ValueError(f"SequenceBatches reads one batch at a time, got {len(indices)}")
+            raise InvalidInputError(
+                f"SequenceBatches reads one batch at a time, got {len(indices)}"
+            )
         b = int(indices[0])
         p = self.plan
         s, t = p.step.shape[1:]

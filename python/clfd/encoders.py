@@ -18,6 +18,8 @@ import torch
 import torchvision
 from torch import nn
 
+from clfd import DataError, InvalidInputError
+
 __all__ = ["ENCODERS", "ProjectionHead", "SpatialSoftmax", "TCNEncoder", "build_encoder"]
 
 ENCODERS = ("resnet18", "tcn")
@@ -101,7 +103,7 @@ def _load_matching(module: nn.Module, state: dict[str, torch.Tensor], *, what: s
     matching = {k: v for k, v in state.items() if k in own and own[k].shape == v.shape}
     missing = [k for k in own if k not in matching and not k.endswith("num_batches_tracked")]
     if not matching or len(missing) > len(own) // 10:
-        raise ValueError(
+        raise DataError(
             f"the weights file is not a torchvision {what} state dict: {len(matching)} of "
             f"{len(own)} tensors match (first missing: {missing[:3]})"
         )
@@ -131,7 +133,8 @@ def build_encoder(
     """The encoder ``name`` (``resnet18`` or ``tcn``), from random init or a local weights file.
 
     Raises:
-        ValueError: an unknown name, or a weights file that does not fit the backbone.
+        InvalidInputError: an unknown name.
+        DataError: a weights file that is not a state dict or does not fit the backbone.
         FileNotFoundError: ``weights`` does not exist.
     """
     if name == "resnet18":
@@ -139,20 +142,20 @@ def build_encoder(
     elif name == "tcn":
         encoder = TCNEncoder(embedding_dim)
     else:
-        raise ValueError(f"unknown encoder {name!r}; choose from {', '.join(ENCODERS)}")
+        raise InvalidInputError(f"unknown encoder {name!r}; choose from {', '.join(ENCODERS)}")
     if weights:
         if not os.path.isfile(weights):
             raise FileNotFoundError(f"encoder weights {os.fspath(weights)!r} do not exist")
         try:
             state = torch.load(weights, map_location="cpu", weights_only=True)
         except Exception as e:  # a text file gave KeyError, a foreign pickle UnpicklingError
-            raise ValueError(
+            raise DataError(
                 f"encoder weights {os.fspath(weights)!r} are not a torch state dict file ({e!r})"
             ) from None
         if isinstance(state, dict) and "state_dict" in state:
             state = state["state_dict"]
         if not isinstance(state, dict):
-            raise ValueError(
+            raise DataError(
                 f"encoder weights {os.fspath(weights)!r} hold a {type(state).__name__}, "
                 "not a state dict"
             )

@@ -25,7 +25,7 @@ import numpy as np
 import torch
 from torch import nn
 
-from clfd import metrics
+from clfd import InvalidInputError, metrics
 from clfd.data import DemoStore
 from clfd.datasets import FrameIndex, Preprocess
 from clfd.plots import pyplot, save_curves
@@ -137,13 +137,13 @@ class StageSet:
         stages x the store's cameras.
 
         Raises:
-            ValueError: a demo without robot state (imported video has no stage labels), or
+            InvalidInputError: a demo without robot state (imported video has no stage labels), or
                 fewer frames of a stage than asked for.
         """
         cameras = tuple(store.cameras)
         groups = 2 * len(cameras)
         if test_images < groups or images - test_images < groups:
-            raise ValueError(
+            raise InvalidInputError(
                 f"need at least {groups} training and {groups} test images (2 stages x "
                 f"{len(cameras)} cameras), got {images - test_images} and {test_images}"
             )
@@ -151,7 +151,7 @@ class StageSet:
         infos = store.demos()
         no_state = [d["index"] for d in infos if not d["has_robot_state"]]
         if no_state:
-            raise ValueError(
+            raise InvalidInputError(
                 f"{store.path}: demos {no_state[:5]} have no robot state, hence no stage labels "
                 "(imported video?): stage classification needs simulated demos"
             )
@@ -167,7 +167,7 @@ class StageSet:
                         )
                     )
             if not rows:
-                raise ValueError(f"{store.path}: no {'/'.join(splits)} demos for stage rows")
+                raise InvalidInputError(f"{store.path}: no {'/'.join(splits)} demos for stage rows")
             pools[part] = np.concatenate(rows)
         chosen = {}
         for part, total in (("train", images - test_images), ("test", test_images)):
@@ -177,7 +177,7 @@ class StageSet:
                 n = total // groups + (1 if k < total % groups else 0)
                 candidates = pool[pool[:, 2] == label]
                 if len(candidates) == 0:
-                    raise ValueError(f"{store.path}: no {part} frames of stage {label}")
+                    raise InvalidInputError(f"{store.path}: no {part} frames of stage {label}")
                 pick = rng.choice(len(candidates), n, replace=n > len(candidates))
                 rows = candidates[pick]
                 out.append(np.stack([rows[:, 0], rows[:, 1], np.full(n, camera), rows[:, 2]], 1))
@@ -256,7 +256,7 @@ def stage_classification(
     groups with no camera (no unseen cameras) are left out."""
     unknown = sorted(set(seen) - set(stages.cameras))
     if unknown:
-        raise ValueError(f"seen cameras {unknown} are not in the data set {stages.cameras}")
+        raise InvalidInputError(f"seen cameras {unknown} are not in the data set {stages.cameras}")
     preprocess = preprocess_for(config, store)
     train_x = _embed_rows(encoder, preprocess, store, stages.train, stages.cameras)
     test_x = _embed_rows(encoder, preprocess, store, stages.test, stages.cameras)

@@ -18,6 +18,8 @@ import torch.distributed as dist
 import torch.nn.functional as F
 from torch import nn
 
+from clfd import InvalidInputError
+
 __all__ = ["CMCLoss", "nt_xent", "tcc_loss", "triplet_loss"]
 
 
@@ -47,7 +49,7 @@ def nt_xent(z_a: torch.Tensor, z_b: torch.Tensor, temperature: float = 0.5) -> t
     same step from two cameras); the other ``2(N-1)`` rows of the batch are its negatives.
     Cosine similarity, divided by ``temperature``; mean over all ``2N`` anchors."""
     if z_a.shape != z_b.shape or z_a.ndim != 2:
-        raise ValueError(f"nt_xent wants two N x D tensors, got {z_a.shape} and {z_b.shape}")
+        raise InvalidInputError(f"nt_xent wants two N x D tensors, got {z_a.shape} and {z_b.shape}")
     z = F.normalize(torch.cat([_gather_with_grad(z_a), _gather_with_grad(z_b)]).float(), dim=1)
     n = z.shape[0] // 2
     logits = z @ z.T / temperature
@@ -97,7 +99,7 @@ def tcc_loss(
     addition: ``sigma^2`` is floored at 1e-12 before the log (TCC takes the log as is).
     """
     if embeddings.ndim != 3 or times.shape != embeddings.shape[:2]:
-        raise ValueError(
+        raise InvalidInputError(
             f"tcc_loss wants S x T x D embeddings and S x T times, got "
             f"{tuple(embeddings.shape)} and {tuple(times.shape)}"
         )
@@ -105,7 +107,7 @@ def tcc_loss(
     t = _gather(times.float().to(x.device))
     s, _, d = x.shape
     if s < 2:
-        raise ValueError(f"tcc_loss needs at least 2 sequences to cycle between, got {s}")
+        raise InvalidInputError(f"tcc_loss needs at least 2 sequences to cycle between, got {s}")
     q, r = (i.to(x.device) for i in torch.where(~torch.eye(s, dtype=torch.bool)))
     u, v, tu = x[q], x[r], t[q]  # P x T x D, P x T x D, P x T
 
@@ -145,7 +147,9 @@ class CMCLoss(nn.Module):
     ) -> None:
         super().__init__()
         if num_steps < 2:
-            raise ValueError(f"CMC needs at least 2 steps in its memory bank, got {num_steps}")
+            raise InvalidInputError(
+                f"CMC needs at least 2 steps in its memory bank, got {num_steps}"
+            )
         self.negatives = min(negatives, num_steps - 1)
         self.temperature = temperature
         self.momentum = momentum
@@ -195,7 +199,7 @@ class CMCLoss(nn.Module):
             ]
         )
         if banks.shape != self.banks.shape:
-            raise ValueError(
+            raise InvalidInputError(
                 f"CMC banks hold {tuple(self.banks.shape)} entries, got {tuple(banks.shape)}"
             )
         self.banks.copy_(F.normalize(banks.float(), dim=-1).to(self.banks.device))

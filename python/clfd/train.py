@@ -116,27 +116,31 @@ class TrainConfig:
         }
         for name, allowed in choices.items():
             if getattr(self, name) not in allowed:
-                raise ValueError(
+                raise clfd.InvalidInputError(
                     f"{name} must be one of {', '.join(allowed)}, got {getattr(self, name)!r}"
                 )
         if not self.data:
-            raise ValueError("no data set: pass --data DIR (a directory clfd gen-demos wrote)")
+            raise clfd.InvalidInputError(
+                "no data set: pass --data DIR (a directory clfd gen-demos wrote)"
+            )
         for name in ("batch_size", "epochs", "eval_every", "embedding_dim", "frame_stride"):
             if getattr(self, name) < 1:
-                raise ValueError(f"{name} must be at least 1, got {getattr(self, name)}")
+                raise clfd.InvalidInputError(
+                    f"{name} must be at least 1, got {getattr(self, name)}"
+                )
         for name in ("lr", "temperature", "cmc_temperature", "tcc_temperature"):
             value = getattr(self, name)
             if not (value > 0 and math.isfinite(value)):  # temperature 0 gave a NaN loss
-                raise ValueError(f"{name} must be a positive number, got {value}")
+                raise clfd.InvalidInputError(f"{name} must be a positive number, got {value}")
         if self.tcc_frames < 2 or not (self.tcc_variance_lambda >= 0):
-            raise ValueError(
+            raise clfd.InvalidInputError(
                 "tcc_frames must be at least 2 and tcc_variance_lambda not negative; got "
                 f"{self.tcc_frames}, {self.tcc_variance_lambda}"
             )
         if not 0 <= self.cmc_momentum < 1:
-            raise ValueError(f"cmc_momentum must be in [0, 1), got {self.cmc_momentum}")
+            raise clfd.InvalidInputError(f"cmc_momentum must be in [0, 1), got {self.cmc_momentum}")
         if self.cmc_negatives < 1 or self.margin < 0 or self.image_size < 0:
-            raise ValueError(
+            raise clfd.InvalidInputError(
                 "cmc_negatives must be at least 1, margin and image_size not negative; got "
                 f"{self.cmc_negatives}, {self.margin}, {self.image_size}"
             )
@@ -165,12 +169,12 @@ def load_config(path: str | os.PathLike[str] | None, overrides: dict[str, Any]) 
 
             values = yaml.safe_load(text) or {}
         else:
-            raise ValueError(f"config {path}: use a .toml, .json or .yaml file")
+            raise clfd.InvalidInputError(f"config {path}: use a .toml, .json or .yaml file")
     values.update({k: v for k, v in overrides.items() if v is not None})
     known = {f.name for f in dataclasses.fields(TrainConfig)}
     unknown = sorted(set(values) - known)
     if unknown:
-        raise ValueError(f"unknown config keys: {', '.join(unknown)}")
+        raise clfd.InvalidInputError(f"unknown config keys: {', '.join(unknown)}")
     config = TrainConfig(**values)
     config.validate()
     return config
@@ -215,7 +219,7 @@ def _cpu_has_fast_bf16() -> bool:
 def resolve_device(config: TrainConfig) -> torch.device:
     if config.device == "cuda" or (config.device == "auto" and torch.cuda.is_available()):
         if not torch.cuda.is_available():
-            raise ValueError("device cuda was asked for, but torch sees no CUDA GPU")
+            raise clfd.InvalidInputError("device cuda was asked for, but torch sees no CUDA GPU")
         local_rank = int(os.environ.get("LOCAL_RANK", "0"))
         return torch.device("cuda", local_rank)
     return torch.device("cpu")
@@ -421,7 +425,10 @@ def _check_resumable(run_dir: pathlib.Path, config: TrainConfig) -> None:
     saved_path = run_dir / "config.json"
     if not saved_path.exists():
         return
-    saved = json.loads(saved_path.read_text())
+    try:
+        saved = json.loads(saved_path.read_text())
+    except json.JSONDecodeError as e:
+        raise clfd.DataError(f"{saved_path} is unreadable ({e})") from None
     mine = dataclasses.asdict(config)
     # A setting added after the run was made is absent from its config.json: it ran with the
     # default (so a run from before TCC's settings existed still resumes).
@@ -433,7 +440,7 @@ def _check_resumable(run_dir: pathlib.Path, config: TrainConfig) -> None:
     }
     if changed:
         detail = ", ".join(f"{k}: {a!r} -> {b!r}" for k, (a, b) in changed.items())
-        raise ValueError(
+        raise clfd.DataError(
             f"{run_dir} holds a run with other settings ({detail}); use another --out "
             "or delete the directory"
         )
@@ -451,7 +458,7 @@ def train(config: TrainConfig) -> TrainResult:
     eval_cameras = list(config.eval_cameras or cameras)
     missing = sorted(set(cameras + eval_cameras) - set(store.cameras))
     if missing:
-        raise ValueError(
+        raise clfd.InvalidInputError(
             f"{config.data} has no camera {', '.join(missing)} (it has {', '.join(store.cameras)})"
         )
 
@@ -465,7 +472,7 @@ def train(config: TrainConfig) -> TrainResult:
     eval_preprocess = Preprocess(config.image_size or store.width, config.normalization)
     first_plan = _epoch_plan(config, frames, cameras, 1).shard(rank, world, config.batch_size)
     if len(first_plan) < config.batch_size:
-        raise ValueError(
+        raise clfd.InvalidInputError(
             f"the training split has {len(first_plan)} samples per epoch at frame stride "
             f"{config.frame_stride}, fewer than one batch of {config.batch_size} (x{world} "
             "processes): lower --batch-size"
@@ -615,7 +622,7 @@ def train(config: TrainConfig) -> TrainResult:
             )
             batch_list = batches(dataset, config.batch_size)
         if not batch_list:
-            raise ValueError(
+            raise clfd.InvalidInputError(
                 f"the training split has {len(plan)} samples per epoch, fewer than one batch "
                 f"of {config.batch_size} (x{world} processes): lower --batch-size"
             )
@@ -809,7 +816,9 @@ def embed_split(
     cameras = list(cameras or store.cameras)
     missing = sorted(set(cameras) - set(store.cameras))
     if missing:
-        raise ValueError(f"{data} has no camera {', '.join(missing)} (it has {store.cameras})")
+        raise clfd.InvalidInputError(
+            f"{data} has no camera {', '.join(missing)} (it has {store.cameras})"
+        )
     demos = FrameIndex(store, split).demos
     preprocess = Preprocess(config.image_size or store.width, config.normalization)
     per_demo = embed_frames(

@@ -35,7 +35,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from clfd import DataError, _native
+from clfd import DataError, InvalidInputError, _native
 
 __all__ = ["LAYOUTS", "Recording", "find_sequences", "import_videos"]
 
@@ -97,7 +97,7 @@ def find_sequences(src: pathlib.Path, layout: str) -> list[Recording]:
             if views:
                 sequences.append(Recording(seq.name, views))
     else:
-        raise ValueError(f"layout must be one of {', '.join(LAYOUTS)}, got {layout!r}")
+        raise InvalidInputError(f"layout must be one of {', '.join(LAYOUTS)}, got {layout!r}")
     if not sequences:
         hint = {
             "pouring": "videos/<train|val|test>/<sequence>_view<i>.mov files",
@@ -227,7 +227,7 @@ def import_videos(
 
     src, out = pathlib.Path(src), pathlib.Path(out)
     if not 1 <= resolution <= 4096:
-        raise ValueError(f"resolution must be in 1..4096, got {resolution}")
+        raise InvalidInputError(f"resolution must be in 1..4096, got {resolution}")
     sequences = find_sequences(src, layout)
     _assign_splits(sequences, splits, seed)
     order = {"train": 0, "val": 1, "test": 2}

@@ -1,7 +1,9 @@
 //! The exception hierarchy and the one mapping from Rust errors to Python exceptions.
 //!
-//! `ClfdError` is the root; `InvalidInputError` is also a `ValueError` and `DataError` also an
-//! `OSError`, so callers can catch either the library's or Python's usual class. The classes
+//! `ClfdError` is the root; `InvalidInputError` is also a `ValueError`, and `DataError` also an
+//! `OSError` and a `ValueError` (as `io.UnsupportedOperation` is both), so callers can catch
+//! the library's class or Python's usual ones: code that caught the `ValueError`s the Python
+//! layer raised for corrupt files before it raised `DataError` still catches them. The classes
 //! are made with `type(...)` at import because pyo3's `create_exception!` takes one base.
 
 use pyo3::exceptions::{PyException, PyOSError, PyValueError};
@@ -46,7 +48,11 @@ pub(crate) fn register(m: &Bound<'_, PyModule>) -> PyResult<()> {
         py,
         "DataError",
         "A file is missing, truncated or corrupt; the message names it.",
-        vec![root.clone(), py.get_type::<PyOSError>()],
+        vec![
+            root.clone(),
+            py.get_type::<PyOSError>(),
+            py.get_type::<PyValueError>(),
+        ],
     )?;
     m.add("ClfdError", &root)?;
     m.add("InvalidInputError", &invalid)?;
@@ -69,7 +75,7 @@ pub(crate) fn invalid_input(message: impl Into<String>) -> PyErr {
     Python::attach(|py| raise(py, &INVALID_INPUT_ERROR, message.into()))
 }
 
-/// A corrupt or missing file: becomes `clfd.DataError` (an `OSError`).
+/// A corrupt or missing file: becomes `clfd.DataError` (an `OSError` and a `ValueError`).
 pub(crate) fn data_error(message: impl Into<String>) -> PyErr {
     Python::attach(|py| raise(py, &DATA_ERROR, message.into()))
 }
