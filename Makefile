@@ -18,6 +18,7 @@ demo: build
 
 test: build lint
 	cargo test --workspace --release
+	$(PY) -m mypy.stubtest clfd._native
 	$(PY) -m pytest
 	$(MAKE) wheel-check
 

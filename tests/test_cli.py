@@ -5,6 +5,8 @@ import json
 import subprocess
 import sys
 
+import clfd
+
 
 def _clfd(*args: str) -> subprocess.CompletedProcess:
     return subprocess.run(
@@ -23,6 +25,8 @@ def test_info_check_and_help(tiny_demos):
     assert same.stdout == check.stdout == f"{tiny_demos}: 3 demo files, 0 problem(s)\n"
     help_text = _clfd("reproduce", "--help").stdout
     assert "quick" in help_text and "paper" in help_text and "--data" in help_text
+    version = _clfd("--version")
+    assert version.returncode == 0 and version.stdout == f"clfd {clfd.__version__}\n"
 
 
 def test_train_from_a_config_file_with_command_line_overrides(tiny_demos, tmp_path):

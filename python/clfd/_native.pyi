@@ -5,12 +5,13 @@ releases the GIL while it works. Anything else is refused with ``InvalidInputErr
 wrappers in ``clfd.metrics`` convert first.
 """
 
-from typing import Final, TypedDict, final, type_check_only
+from typing import Final, Self, TypedDict, final, type_check_only
 
 import numpy as np
 import numpy.typing as npt
 
 __all__ = [
+    "__version__",
     "ClfdError",
     "DataError",
     "DemoStore",
@@ -23,6 +24,7 @@ __all__ = [
     "ImageDemoWriter",
     "Sim",
     "create_image_dataset",
+    "render_throughput",
     "alignment_error",
     "alignment_error_set",
     "cosine_similarity",
@@ -48,13 +50,121 @@ class InvalidInputError(ClfdError, ValueError):
     """An argument has the wrong shape, type or value; the message names it."""
 
 @final
-class DataError(ClfdError, OSError):
+class DataError(ClfdError, OSError, ValueError):
     """A file is missing, truncated or corrupt; the message names it."""
 
-F32Matrix = npt.NDArray[np.float32]
+_F32Matrix = npt.NDArray[np.float32]
+
+# The dict-shaped results, for type checkers only (plain dicts at run time).
+
+@type_check_only
+class DemoInfo(TypedDict):
+    """One completed demo, as ``DemoStore.demos()`` lists it."""
+
+    index: int
+    split: str
+    seed: int
+    steps: int
+    success: bool
+    stage_boundary: int | None
+    has_robot_state: bool
+
+@type_check_only
+class DemoStates(TypedDict):
+    """A demo's per-step arrays (``L`` steps), as ``DemoStore.states()`` returns them."""
+
+    joint_positions: npt.NDArray[np.float32]
+    joint_velocities: npt.NDArray[np.float32]
+    finger_positions: npt.NDArray[np.float32]
+    tcp_position: npt.NDArray[np.float32]
+    box_position: npt.NDArray[np.float32]
+    box_rotation: npt.NDArray[np.float32]
+    goal_position: npt.NDArray[np.float32]
+    action: npt.NDArray[np.float32]
+    gripper_command: npt.NDArray[np.float32]
+    stage: npt.NDArray[np.uint8]
+    success: npt.NDArray[np.bool_]
+    grasped: npt.NDArray[np.bool_]
+    picked: npt.NDArray[np.bool_]
+    phase: npt.NDArray[np.int8]
+
+@type_check_only
+class GenerateReport(TypedDict):
+    """What a ``generate_demos`` run did."""
+
+    written: int
+    skipped: int
+    failed_seeds: list[int]
+    given_up: list[int]
+    frames: int
+    seconds: float
+
+@type_check_only
+class GenerateDefaults(TypedDict):
+    """The generation options ``generate_demos`` uses for those left ``None``."""
+
+    demos: int
+    resolution: int
+    seed: int
+    jobs: int
+    shard: tuple[int, int]
+    splits: tuple[int, int, int]
+    png: bool
+    progress: bool
+
+@type_check_only
+class RobotInfo(TypedDict):
+    """A robot as a data set's manifest records it."""
+
+    name: str
+    urdf: str | None
+    urdf_sha256: str
+
+@type_check_only
+class SimState(TypedDict):
+    """The world after a step or reset; poses ``[x, y, z]``, quaternions ``[x, y, z, w]``."""
+
+    step: int
+    time: float
+    joint_positions: npt.NDArray[np.float32]
+    joint_velocities: npt.NDArray[np.float32]
+    finger_positions: npt.NDArray[np.float32]
+    gripper_command: float
+    grasped: bool
+    picked: bool
+    tcp_position: npt.NDArray[np.float32]
+    tcp_rotation: npt.NDArray[np.float32]
+    box_position: npt.NDArray[np.float32]
+    box_rotation: npt.NDArray[np.float32]
+    goal_position: npt.NDArray[np.float32]
+    stage: int
+    success: bool
+
+@type_check_only
+class CameraInfo(TypedDict):
+    """A default camera, as ``render_throughput`` describes it."""
+
+    name: str
+    mount: str
+    eye: list[float]
+    target: list[float]
+    up: list[float]
+    fov_y: float
+    near: float
+    far: float
+
+@type_check_only
+class RenderThroughput(TypedDict):
+    """What ``render_throughput`` measured."""
+
+    physics_steps_per_s: float
+    observations_per_s: float
+    adapter: str
+    triangles_per_view: int
+    cameras: list[CameraInfo]
 
 def nearest_neighbours(
-    query: F32Matrix, reference: F32Matrix, *, isa: str | None = None
+    query: _F32Matrix, reference: _F32Matrix, *, isa: str | None = None
 ) -> tuple[npt.NDArray[np.int64], npt.NDArray[np.float32]]:
     """Nearest row of ``reference`` (Euclidean) for every row of ``query``.
 
@@ -70,7 +180,7 @@ def nearest_neighbours(
     """
 
 def k_nearest_neighbours(
-    query: F32Matrix, reference: F32Matrix, k: int, *, isa: str | None = None
+    query: _F32Matrix, reference: _F32Matrix, k: int, *, isa: str | None = None
 ) -> tuple[npt.NDArray[np.int64], npt.NDArray[np.float32]]:
     """The ``k`` nearest rows of ``reference`` for every row of ``query``, nearest first, as
     ``nearest_neighbours`` ranks them.
@@ -82,7 +192,7 @@ def k_nearest_neighbours(
         InvalidInputError: ``k < 1``, or as ``nearest_neighbours``.
     """
 
-def kendall_tau(query: F32Matrix, reference: F32Matrix) -> float:
+def kendall_tau(query: _F32Matrix, reference: _F32Matrix) -> float:
     """Kendall's tau-b of the frame order of ``query`` against the order of its nearest
     neighbours in ``reference`` (TCC's definition); NaN where undefined.
 
@@ -91,7 +201,7 @@ def kendall_tau(query: F32Matrix, reference: F32Matrix) -> float:
     """
 
 def kendall_tau_pairs(
-    sequences: list[F32Matrix], pairs: list[tuple[int, int]]
+    sequences: list[_F32Matrix], pairs: list[tuple[int, int]]
 ) -> npt.NDArray[np.float64]:
     """``kendall_tau(sequences[q], sequences[r])`` for every ``(q, r)`` of ``pairs``.
 
@@ -100,14 +210,14 @@ def kendall_tau_pairs(
             any array as in ``nearest_neighbours``.
     """
 
-def alignment_error(a: F32Matrix, b: F32Matrix) -> float:
+def alignment_error(a: _F32Matrix, b: _F32Matrix) -> float:
     """Alignment error AE(a, b) in percent (TCN definition), ``a`` and ``b`` of equal length.
 
     Raises:
         InvalidInputError: as ``nearest_neighbours``, or the lengths differ.
     """
 
-def alignment_error_set(demos: list[list[F32Matrix]]) -> tuple[float, npt.NDArray[np.float64]]:
+def alignment_error_set(demos: list[list[_F32Matrix]]) -> tuple[float, npt.NDArray[np.float64]]:
     """Mean alignment error (percent) over every ordered pair of distinct views of every demo.
 
     Returns:
@@ -118,7 +228,7 @@ def alignment_error_set(demos: list[list[F32Matrix]]) -> tuple[float, npt.NDArra
             different lengths, or any array as in ``nearest_neighbours``.
     """
 
-def cosine_similarity(a: F32Matrix, b: F32Matrix, *, isa: str | None = None) -> F32Matrix:
+def cosine_similarity(a: _F32Matrix, b: _F32Matrix, *, isa: str | None = None) -> _F32Matrix:
     """``len(a) x len(b)`` cosine similarities; all-zero rows have similarity 0.
 
     ``isa`` as in ``nearest_neighbours``.
@@ -146,7 +256,7 @@ class DemoStore:
         DataError: a corrupt manifest or demo file (the message names it).
     """
 
-    def __init__(self, path: str) -> None: ...
+    def __new__(cls, path: str) -> Self: ...
     @property
     def path(self) -> str: ...
     @property
@@ -157,7 +267,7 @@ class DemoStore:
     def height(self) -> int: ...
     def manifest_json(self) -> str: ...
     def __len__(self) -> int: ...
-    def demos(self) -> list[dict[str, object]]:
+    def demos(self) -> list[DemoInfo]:
         """index, split, seed, steps, success, stage_boundary, has_robot_state per demo."""
     def read_frame(self, demo: int, step: int, camera: str) -> npt.NDArray[np.uint8]:
         """H x W x 3 image; ``demo`` is a position in ``demos()``.
@@ -169,7 +279,7 @@ class DemoStore:
         self, demos: list[int], steps: list[int], cameras: list[str]
     ) -> npt.NDArray[np.uint8]:
         """B x H x W x 3 images, read in parallel with the GIL released."""
-    def states(self, demo: int) -> dict[str, npt.NDArray[np.generic]]:
+    def states(self, demo: int) -> DemoStates:
         """Per-step arrays: joint_positions (L x 7), joint_velocities, finger_positions,
         tcp_position, box_position, box_rotation, goal_position, action (L x 8),
         gripper_command, stage (0 pick / 1 place), success, grasped, picked (the box held 2 cm
@@ -195,24 +305,11 @@ def generate_demos(
     robot_urdf: str | None = None,
     search: list[str] = ...,
     progress: bool | None = None,
-) -> dict[str, object]:
+) -> GenerateReport:
     """Generates (or resumes) a data set; returns the run's report. ``robot_urdf`` (``auto``,
     ``bundled`` or a path) is resolved as :func:`resolve_robot_urdf` resolves it with
     ``search``; the robot, the scene and the log time origin go into the manifest. An option
     left ``None`` takes the Rust default (:func:`generate_defaults`)."""
-
-@type_check_only
-class GenerateDefaults(TypedDict):
-    """The generation options ``generate_demos`` uses for those left ``None``."""
-
-    demos: int
-    resolution: int
-    seed: int
-    jobs: int
-    shard: tuple[int, int]
-    splits: tuple[int, int, int]
-    png: bool
-    progress: bool
 
 def generate_defaults() -> GenerateDefaults:
     """The defaults of the generation options (Rust's ``GenerateOptions::default()``): demos,
@@ -230,7 +327,7 @@ def resolve_robot_urdf(
         DataError: the config cannot be read.
     """
 
-def robot_info(urdf: str | None = None) -> dict[str, str | None]:
+def robot_info(urdf: str | None = None) -> RobotInfo:
     """``{"name", "urdf", "urdf_sha256"}`` of a URDF (``urdf`` absolute; ``None`` for the
     bundled Panda), as a data set's manifest records its robot.
 
@@ -250,17 +347,17 @@ class Sim:
         DataError / FileNotFoundError: an unreadable config or URDF.
     """
 
-    def __init__(
-        self,
+    def __new__(
+        cls,
         *,
         config: str | None = None,
         robot_urdf: str | None = None,
         seed: int = 0,
         scene_json: str | None = None,
-    ) -> None: ...
-    def reset(self, seed: int) -> dict[str, object]:
+    ) -> Self: ...
+    def reset(self, seed: int) -> SimState:
         """Randomized box and goal of ``seed``; returns the state (as ``step``)."""
-    def step(self, action: npt.NDArray[np.float32]) -> dict[str, object]:
+    def step(self, action: npt.NDArray[np.float32]) -> SimState:
         """8 values (7 joint velocities in rad/s, gripper in [-1, 1]) for one control period.
 
         Returns step, time, joint_positions, joint_velocities, finger_positions,
@@ -280,10 +377,10 @@ class Sim:
         Raises:
             InvalidInputError: not 5 float32 values, or NaN/inf.
         """
-    def state(self) -> dict[str, object]: ...
+    def state(self) -> SimState: ...
     def snapshot(self) -> bytes:
         """The exact world state, for ``restore``."""
-    def restore(self, snapshot: bytes) -> dict[str, object]: ...
+    def restore(self, snapshot: bytes) -> SimState: ...
     def render(self, cameras: list[str], resolution: int) -> npt.NDArray[np.uint8]:
         """``C x H x W x 3`` images.
 
@@ -322,7 +419,7 @@ class ImageDemoWriter:
     """One image-only demo of the data set at ``out``, written step by step; invisible to
     readers until ``finish``."""
 
-    def __init__(self, out: str, index: int) -> None: ...
+    def __new__(cls, out: str, index: int) -> Self: ...
     def write_step(self, images: npt.NDArray[np.uint8]) -> None:
         """``C x H x W x 3`` images in the manifest's camera order.
 
@@ -332,3 +429,12 @@ class ImageDemoWriter:
     def steps(self) -> int: ...
     def finish(self, split: str) -> str:
         """Writes the metadata, syncs, renames into place; returns the file's path."""
+
+def render_throughput(resolution: int = 128, seconds: float = 3.0) -> RenderThroughput:
+    """Measures the simulator: physics-only control steps/s and five-view observations/s at
+    ``resolution`` (pipelined), with the adapter and triangle count used and the default
+    cameras.
+
+    Raises:
+        ClfdError: no graphics adapter.
+    """

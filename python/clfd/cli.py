@@ -178,6 +178,7 @@ def main(argv: list[str] | None = None) -> int:
     _log_to_stderr()
 
     parser = argparse.ArgumentParser(prog="clfd", description=__doc__)
+    parser.add_argument("--version", action="version", version=f"clfd {clfd.__version__}")
     commands = parser.add_subparsers(dest="command", required=True)
     commands.add_parser("info", help=info.__doc__)
     demo_parser = commands.add_parser("demo", help=demo.__doc__)
