@@ -149,9 +149,7 @@ fn no_adapter_names_the_backends_tried_and_what_to_install() {
     let mut config = SceneConfig::default();
     config.render.backends = Some("metal".into());
     let world = World::new(config).unwrap();
-    let err = renderer(&world)
-        .err()
-        .expect("no Metal adapter on Linux");
+    let err = renderer(&world).err().expect("no Metal adapter on Linux");
     let message = err.to_string();
     assert!(matches!(err, SimError::NoAdapter { .. }), "{message}");
     assert!(
