@@ -20,6 +20,7 @@ demo: build
 # the run: by default pytest keeps the last three runs in /tmp, which once filled a disk.
 test: build lint
 	cargo test --workspace --release
+	$(PY) -m mypy.stubtest clfd._native
 	tmp=$$(mktemp -d) && { $(PY) -m pytest --basetemp=$$tmp; status=$$?; rm -rf $$tmp; exit $$status; }
 	$(MAKE) wheel-check
 

@@ -5,22 +5,23 @@
 
 use std::path::PathBuf;
 
-use clfd_data::{Dataset, ImageEncoding};
-use clfd_sim::{generate, GenerateOptions, SceneConfig};
+use clfd_data::Dataset;
+use clfd_sim::{generate, GenerateOptions};
 
 fn options(out: &std::path::Path, shard: (usize, usize)) -> GenerateOptions {
+    // Before any renderer (generate makes them): Mesa complains without a runtime directory.
+    static RUNTIME_DIR: std::sync::Once = std::sync::Once::new();
+    RUNTIME_DIR.call_once(clfd_sim::ensure_runtime_dir);
     GenerateOptions {
         out: out.into(),
         demos: 6,
         resolution: 16,
         cameras: vec!["front".into()],
-        seed: 0,
         jobs: 1,
         shard,
-        encoding: ImageEncoding::Raw,
         splits: [4, 1, 1],
-        scene: SceneConfig::default(),
         progress: false,
+        ..Default::default()
     }
 }
 
