@@ -67,7 +67,7 @@ import numpy as np
 import torch
 from gymnasium import spaces
 
-from clfd import _native, data
+from clfd import DataError, InvalidInputError, _native, data
 from clfd.data import DemoStore
 from clfd.datasets import FrameIndex, Preprocess
 
@@ -129,7 +129,7 @@ class _Encoder:
 
         self.model, self.config = load_checkpoint(checkpoint, device)
         if self.config.embedding_dim != embedding_dim:
-            raise ValueError(
+            raise InvalidInputError(
                 f"encoder {os.fspath(checkpoint)} gives {self.config.embedding_dim}-d "
                 f"embeddings but the environment expects embedding_dim={embedding_dim}"
             )
@@ -168,7 +168,7 @@ def stage_success(stage: str, state: dict[str, Any]) -> bool:
         return bool(state["picked"])
     if stage == "place":
         return bool(state["success"])
-    raise ValueError(f"stage must be one of {', '.join(STAGES)}, got {stage!r}")
+    raise InvalidInputError(f"stage must be one of {', '.join(STAGES)}, got {stage!r}")
 
 
 def episode_steps(store: DemoStore, stage: str, factor: float = 1.5) -> int:
@@ -181,7 +181,7 @@ def episode_steps(store: DemoStore, stage: str, factor: float = 1.5) -> int:
         for start, goal in [goal_frames(store, demo, stage)]
     ]
     if not lengths:
-        raise ValueError(f"{store.path}: no demos with robot state to take the episode length from")
+        raise DataError(f"{store.path}: no demos with robot state to take the episode length from")
     return math.ceil(factor * max(lengths))
 
 
@@ -238,7 +238,7 @@ def dataset_robot(
     SHA-256), so a wrong robot is an error up front instead of a replay mismatch later.
 
     Raises:
-        ValueError: the recorded URDF is gone, or the asked-for robot is another one.
+        DataError: the recorded URDF is gone, or the asked-for robot is another one.
     """
     recorded = data.manifest(store).get("robot")
     if robot_urdf == "auto":
@@ -246,7 +246,7 @@ def dataset_robot(
             return data.resolve_robot("auto")
         urdf = recorded["urdf"]
         if urdf is not None and not pathlib.Path(urdf).is_file():
-            raise ValueError(
+            raise DataError(
                 f"{store.path} was made with robot {recorded['name']} from {urdf}, which is not "
                 "there any more: pass robot_urdf (--robot-urdf) a copy of that URDF"
             )
@@ -257,7 +257,7 @@ def dataset_robot(
         if asked["urdf_sha256"] != recorded["urdf_sha256"]:
             made = recorded["urdf"] or "the bundled low-poly Panda"
             given = asked["urdf"] or "the bundled low-poly Panda"
-            raise ValueError(
+            raise DataError(
                 f"{store.path} was made with robot {recorded['name']} ({made}, sha256 "
                 f"{recorded['urdf_sha256'][:12]}), not {asked['name']} ({given}, sha256 "
                 f"{asked['urdf_sha256'][:12]}): leave robot_urdf at 'auto' to use the data "
@@ -298,33 +298,33 @@ class PandaPickPlaceEnv(gym.Env):
         render_mode: str | None = None,
     ) -> None:
         if stage not in STAGES:
-            raise ValueError(f"stage must be one of {', '.join(STAGES)}, got {stage!r}")
+            raise InvalidInputError(f"stage must be one of {', '.join(STAGES)}, got {stage!r}")
         if goal not in GOALS:
-            raise ValueError(f"goal must be one of {', '.join(GOALS)}, got {goal!r}")
+            raise InvalidInputError(f"goal must be one of {', '.join(GOALS)}, got {goal!r}")
         if reward not in ("dense", "sparse"):
-            raise ValueError(f"reward must be dense or sparse, got {reward!r}")
+            raise InvalidInputError(f"reward must be dense or sparse, got {reward!r}")
         if actions not in ACTIONS:
-            raise ValueError(f"actions must be one of {', '.join(ACTIONS)}, got {actions!r}")
+            raise InvalidInputError(f"actions must be one of {', '.join(ACTIONS)}, got {actions!r}")
         if scenes not in SCENES:
-            raise ValueError(f"scenes must be one of {', '.join(SCENES)}, got {scenes!r}")
+            raise InvalidInputError(f"scenes must be one of {', '.join(SCENES)}, got {scenes!r}")
         if seeds is not None and (scenes != "scripted" or not len(seeds)):
-            raise ValueError("seeds needs scenes='scripted' and at least one seed")
+            raise InvalidInputError("seeds needs scenes='scripted' and at least one seed")
         if max_steps is not None and max_steps < 1:
-            raise ValueError(
+            raise InvalidInputError(
                 f"max_steps must be at least 1 (or None: from the demos), got {max_steps}"
             )
         if goal == "embedding" and encoder is None:
-            raise ValueError("goal='embedding' needs an encoder checkpoint (encoder=PATH)")
+            raise InvalidInputError("goal='embedding' needs an encoder checkpoint (encoder=PATH)")
         self.store = DemoStore(os.fspath(demos))
         if camera not in self.store.cameras:
-            raise ValueError(
+            raise InvalidInputError(
                 f"camera {camera!r} is not in {demos} (it has {', '.join(self.store.cameras)})"
             )
         infos = self._infos = self.store.demos()
         self.goal_demos = FrameIndex(self.store, goal_split).demos
         no_state = [infos[d]["index"] for d in self.goal_demos if not infos[d]["has_robot_state"]]
         if no_state:
-            raise ValueError(
+            raise DataError(
                 f"{demos}: demos {no_state[:5]} have no robot state (imported video?): the "
                 "environment needs simulated demos to reset to"
             )
@@ -391,7 +391,7 @@ class PandaPickPlaceEnv(gym.Env):
         start, goal = goal_frames(self.store, demo, self.stage)
         state = self.sim.reset(int(info["seed"]))
         if np.abs(state["box_position"] - states["box_position"][0]).max() > 1e-4:
-            raise ValueError(
+            raise DataError(
                 f"{self.store.path}: demo {info['index']}'s box starts at "
                 f"{states['box_position'][0]} but seed {info['seed']} puts it at "
                 f"{state['box_position']} here: the data set was made with another scene or "
@@ -405,7 +405,7 @@ class PandaPickPlaceEnv(gym.Env):
                 state = self.sim.step(np.ascontiguousarray(action, dtype=np.float32))
             drift = np.abs(state["joint_positions"] - states["joint_positions"][start]).max()
             if drift > 1e-3 or not state["grasped"]:
-                raise ValueError(
+                raise DataError(
                     f"{self.store.path}: replaying demo {info['index']} to its stage boundary "
                     f"ends {drift:.4f} rad from the recorded state (grasped: "
                     f"{state['grasped']}): the data set was made with another scene or robot"
@@ -454,7 +454,9 @@ class PandaPickPlaceEnv(gym.Env):
         if "demo" in options:
             demo = int(options["demo"])
             if demo not in self.goal_demos:
-                raise ValueError(f"demo {demo} is not one of the goal demos {self.goal_demos}")
+                raise InvalidInputError(
+                    f"demo {demo} is not one of the goal demos {self.goal_demos}"
+                )
             key = ("demo", demo)
         elif "seed" in options:
             key = ("seed", int(options["seed"]))
@@ -476,7 +478,7 @@ class PandaPickPlaceEnv(gym.Env):
             else:
                 found = self.scripted_scene(key[1])
                 if found is None:
-                    raise ValueError(
+                    raise InvalidInputError(
                         f"the scripted demonstrator fails the {self.stage} stage with seed "
                         f"{key[1]}: no goal to make from it"
                     )
@@ -546,9 +548,11 @@ class PandaPickPlaceEnv(gym.Env):
         """Checks and scales one action and steps the physics with it."""
         action = np.asarray(action, dtype=np.float32)
         if action.shape != (self.action_dim,):
-            raise ValueError(f"action must have shape ({self.action_dim},), got {action.shape}")
+            raise InvalidInputError(
+                f"action must have shape ({self.action_dim},), got {action.shape}"
+            )
         if not np.isfinite(action).all():
-            raise ValueError(f"action has NaN or inf values: {action}")
+            raise InvalidInputError(f"action has NaN or inf values: {action}")
         action = np.clip(action, -1.0, 1.0)
         if self.actions == "joint":
             command = np.empty(8, np.float32)
@@ -681,7 +685,7 @@ def make_vector_env(demos: str | os.PathLike[str], num_envs: int, **kwargs: Any)
     """``num_envs`` environments stepped together; their images are encoded in one batch.
     Also ``gym.make_vec(ENV_ID, num_envs, vectorization_mode="vector_entry_point", ...)``."""
     if num_envs < 1:
-        raise ValueError(f"num_envs must be at least 1, got {num_envs}")
+        raise InvalidInputError(f"num_envs must be at least 1, got {num_envs}")
     return VectorPandaEnv([PandaPickPlaceEnv(demos, **kwargs) for _ in range(num_envs)])
 
 
@@ -720,7 +724,7 @@ class VectorPandaEnv(gym.vector.VectorEnv):
             else list(seed)
         )
         if len(seeds) != self.num_envs:
-            raise ValueError(f"seed must be an int or {self.num_envs} seeds, got {seed!r}")
+            raise InvalidInputError(f"seed must be an int or {self.num_envs} seeds, got {seed!r}")
         infos: dict[str, Any] = {}
         observations = []
         for i, (env, env_seed) in enumerate(zip(self.envs, seeds, strict=True)):
@@ -735,7 +739,7 @@ class VectorPandaEnv(gym.vector.VectorEnv):
         actions = np.asarray(actions, dtype=np.float32)
         expected = (self.num_envs, *self.single_action_space.shape)
         if actions.shape != expected:
-            raise ValueError(f"actions must have shape {expected}, got {actions.shape}")
+            raise InvalidInputError(f"actions must have shape {expected}, got {actions.shape}")
         # Physics and rendering of the envs on all cores (the simulator lets go of the GIL),
         # then one batched encoder call.
         list(self._pool.map(lambda env, a: env._advance(a), self.envs, actions))

@@ -41,6 +41,7 @@ from typing import Any
 
 import numpy as np
 
+from clfd import DataError, InvalidInputError
 from clfd.board import sb3_logger
 
 __all__ = ["RLConfig", "evaluate_policy", "train_agent"]
@@ -86,18 +87,20 @@ class RLConfig:
     def validate(self) -> None:
         """Raises ValueError for settings no run can have, before anything is written."""
         if self.scenes not in ("scripted", "demos"):
-            raise ValueError(f"scenes must be scripted or demos, got {self.scenes!r}")
+            raise InvalidInputError(f"scenes must be scripted or demos, got {self.scenes!r}")
         if self.episodes < 1:
-            raise ValueError(f"episodes must be at least 1, got {self.episodes}")
+            raise InvalidInputError(f"episodes must be at least 1, got {self.episodes}")
         if self.max_steps < 0:
-            raise ValueError(f"max_steps must be 0 (from the demos) or more, got {self.max_steps}")
+            raise InvalidInputError(
+                f"max_steps must be 0 (from the demos) or more, got {self.max_steps}"
+            )
         if self.eval_episodes < 0 or self.demo_episodes < 0:
-            raise ValueError(
+            raise InvalidInputError(
                 f"eval_episodes and demo_episodes cannot be negative, got {self.eval_episodes} "
                 f"and {self.demo_episodes}"
             )
         if self.demo_cloning < 0 or (self.demo_cloning and not self.demo_episodes):
-            raise ValueError(
+            raise InvalidInputError(
                 f"demo_cloning (got {self.demo_cloning}) must be 0, or positive with "
                 "demo_episodes > 0 (it clones the demo transitions)"
             )
@@ -105,7 +108,7 @@ class RLConfig:
             min(self.checkpoint_every, self.batch_size, self.train_every, self.hidden, self.envs)
             < 1
         ):
-            raise ValueError(
+            raise InvalidInputError(
                 "checkpoint_every, batch_size, train_every, hidden and envs must be at least 1"
             )
 
@@ -135,7 +138,7 @@ def _check_resumable(run_dir: pathlib.Path, config: RLConfig) -> None:
         changed["episodes"] = (saved.get("episodes"), config.episodes)
     if changed:
         detail = ", ".join(f"{k}: {a!r} -> {b!r}" for k, (a, b) in changed.items())
-        raise ValueError(
+        raise DataError(
             f"{run_dir} holds a run with other settings ({detail}); use another --out "
             "or delete the directory"
         )
@@ -324,7 +327,7 @@ def add_demo_episodes(
         k += 1
         try:
             recorded.append(demo_transitions(env, options, noise=noisy, rng=rng))
-        except ValueError:
+        except InvalidInputError:
             if scripted:  # the script fails this seed's stage: no demo to learn from
                 continue
             raise
