@@ -225,57 +225,67 @@ impl Dataset {
         let manifest = &manifest;
         std::fs::create_dir_all(dir).map_err(|e| DataError::io(dir, e))?;
         let path = dir.join(MANIFEST);
-        if path.exists() {
-            let existing = Self::read_manifest(dir)?;
-            let same = Manifest {
-                software: existing.software.clone(),
-                time_origin_ns: existing.time_origin_ns,
-                robot: existing.robot.as_ref().and(manifest.robot.clone()),
-                scene: existing.scene.as_ref().and(manifest.scene.clone()),
-                ..manifest.clone()
-            };
-            if existing != same {
-                let (old, new) = (
-                    serde_json::to_value(&existing).unwrap_or_default(),
-                    serde_json::to_value(&same).unwrap_or_default(),
-                );
-                let changed: Vec<String> = [
-                    "cameras",
-                    "width",
-                    "height",
-                    "image_encoding",
-                    "control_hz",
-                    "demos",
-                    "splits",
-                    "seed",
-                    "source",
-                    "format_version",
-                    "robot",
-                    "scene",
-                ]
-                .iter()
-                .filter(|k| old.get(**k) != new.get(**k))
-                .map(|k| match *k {
-                    "scene" => "scene config differs".to_owned(),
-                    _ => format!("{k}: {} -> {}", old[*k], new[*k]),
-                })
-                .collect();
-                return Err(DataError::Manifest {
-                    path,
-                    reason: format!(
-                        "exists with other settings ({}); use another --out or the same settings",
-                        changed.join(", ")
-                    ),
-                });
+        if !path.exists() {
+            // Published with a hard link, which fails if the name exists: of two writers
+            // starting on one directory (shards, a duplicate run) exactly one creates it and
+            // the other compares against it, and no reader ever sees a half-written file.
+            let text = serde_json::to_string_pretty(manifest)
+                .map_err(|e| DataError::InvalidInput(e.to_string()))?;
+            static WRITERS: std::sync::atomic::AtomicU64 = std::sync::atomic::AtomicU64::new(0);
+            let n = WRITERS.fetch_add(1, std::sync::atomic::Ordering::Relaxed);
+            let tmp = dir.join(format!("{MANIFEST}.{}-{n}.partial", std::process::id()));
+            std::fs::write(&tmp, text).map_err(|e| DataError::io(&tmp, e))?;
+            let published = std::fs::hard_link(&tmp, &path);
+            let _ = std::fs::remove_file(&tmp);
+            match published {
+                Ok(()) => return Ok(manifest.clone()),
+                Err(e) if e.kind() == std::io::ErrorKind::AlreadyExists => {}
+                Err(e) => return Err(DataError::io(&path, e)),
             }
-            return Ok(existing);
         }
-        let text = serde_json::to_string_pretty(manifest)
-            .map_err(|e| DataError::InvalidInput(e.to_string()))?;
-        let tmp = dir.join("manifest.json.partial");
-        std::fs::write(&tmp, text).map_err(|e| DataError::io(&tmp, e))?;
-        std::fs::rename(&tmp, &path).map_err(|e| DataError::io(&path, e))?;
-        Ok(manifest.clone())
+        let existing = Self::read_manifest(dir)?;
+        let same = Manifest {
+            software: existing.software.clone(),
+            time_origin_ns: existing.time_origin_ns,
+            robot: existing.robot.as_ref().and(manifest.robot.clone()),
+            scene: existing.scene.as_ref().and(manifest.scene.clone()),
+            ..manifest.clone()
+        };
+        if existing != same {
+            let (old, new) = (
+                serde_json::to_value(&existing).unwrap_or_default(),
+                serde_json::to_value(&same).unwrap_or_default(),
+            );
+            let changed: Vec<String> = [
+                "cameras",
+                "width",
+                "height",
+                "image_encoding",
+                "control_hz",
+                "demos",
+                "splits",
+                "seed",
+                "source",
+                "format_version",
+                "robot",
+                "scene",
+            ]
+            .iter()
+            .filter(|k| old.get(**k) != new.get(**k))
+            .map(|k| match *k {
+                "scene" => "scene config differs".to_owned(),
+                _ => format!("{k}: {} -> {}", old[*k], new[*k]),
+            })
+            .collect();
+            return Err(DataError::Manifest {
+                path,
+                reason: format!(
+                    "exists with other settings ({}); use another --out or the same settings",
+                    changed.join(", ")
+                ),
+            });
+        }
+        Ok(existing)
     }
 
     /// The manifest of the data set in `dir`, checked: a missing one is an I/O error, an
