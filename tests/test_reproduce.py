@@ -16,6 +16,7 @@ from clfd.reproduce import (
     estimate_training_seconds,
     reproduce,
 )
+from clfd.train import METHODS
 
 PNG_MAGIC = b"\x89PNG\r\n\x1a\n"
 
@@ -89,6 +90,8 @@ def _table_rows(report: str, header_start: str) -> list[list[str]]:
 def test_reproduce_runs_the_whole_chain_and_resumes(tiny_demos, tmp_path):
     profile = dataclasses.replace(
         PROFILES["quick"],
+        methods=METHODS,  # quick leaves TCC and the suite out; the chain must carry them
+        suite=True,
         epochs=1,
         batch_size=16,
         frame_stride=3,

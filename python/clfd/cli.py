@@ -30,17 +30,7 @@ def demo(out: str) -> int:
 
     info()
     print(f"\nrunning the quick reproduction into {out} (resumable; see its report.md)\n")
-    return reproduce.run(
-        argparse.Namespace(
-            profile="quick",
-            out=out,
-            data=None,
-            seeds=None,
-            epochs=None,
-            no_progress=False,
-            no_estimate=False,
-        )
-    )
+    return reproduce.main(["--profile", "quick", "--out", out])
 
 
 def gen_demos(args: argparse.Namespace) -> int:

@@ -115,7 +115,10 @@ PROFILES = {
         splits=(6, 2, 2),
         resolution=64,
         image_sizes={"resnet18": 0, "tcn": 0},
-        methods=METHODS,
+        # The paper's three methods: TCC and the temporal suite would take make demo past its
+        # 15 minutes (4 more training runs, 16 suite runs); `--methods` and `clfd suite` add them.
+        methods=("clfd", "tcn", "cmc"),
+        suite=False,
         encoders=("resnet18", "tcn"),
         seeds=(0, 1),
         epochs=4,
@@ -950,6 +953,17 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--data", default=None, help="use this data set instead of generating")
     parser.add_argument("--seeds", default=None, help="comma-separated, overrides the profile")
     parser.add_argument("--epochs", type=int, default=None, help="overrides the profile")
+    parser.add_argument(
+        "--methods",
+        default=None,
+        help=f"comma-separated, of {','.join(METHODS)}; overrides the profile",
+    )
+    parser.add_argument(
+        "--suite",
+        action=argparse.BooleanOptionalAction,
+        default=None,
+        help="run the temporal evaluation suite on every run (default: the profile's; quick: no)",
+    )
     parser.add_argument("--no-progress", action="store_true")
     parser.add_argument(
         "--no-estimate", action="store_true", help="skip the timed estimate of training time"
@@ -962,6 +976,16 @@ def run(args: argparse.Namespace) -> int:
         profile = dataclasses.replace(profile, seeds=tuple(int(s) for s in args.seeds.split(",")))
     if args.epochs:
         profile = dataclasses.replace(profile, epochs=args.epochs)
+    if args.methods:
+        methods = tuple(m.strip() for m in args.methods.split(","))
+        unknown = sorted(set(methods) - set(METHODS))
+        if unknown:
+            raise clfd.InvalidInputError(
+                f"--methods: unknown {unknown}; choose from {list(METHODS)}"
+            )
+        profile = dataclasses.replace(profile, methods=methods)
+    if args.suite is not None:
+        profile = dataclasses.replace(profile, suite=args.suite)
     out = args.out or f"reports/{profile.name}"
     started = time.perf_counter()
     if not args.no_estimate:
