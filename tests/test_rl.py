@@ -6,6 +6,7 @@ import csv
 import dataclasses
 import json
 import math
+import tempfile
 
 import gymnasium as gym
 import numpy as np
@@ -521,6 +522,26 @@ def test_rl_with_several_envs_learns_from_all_of_them(small_demos, tmp_path):
     assert len({r["scene_seed"] for r in rows}) == 4
     with pytest.raises(ValueError, match="envs must be at least 1"):
         train_agent(dataclasses.replace(config, envs=0))
+
+
+def test_rl_without_tensorboard_leaves_no_sb3_folder_in_tmp(small_demos, tmp_path, monkeypatch):
+    """SB3's default logger made a /tmp/SB3-<date> folder per run when TensorBoard was off."""
+    system_tmp = tmp_path / "system-tmp"
+    system_tmp.mkdir()
+    monkeypatch.setattr(tempfile, "tempdir", str(system_tmp))
+    config = RLConfig(
+        data=small_demos,
+        goal="box",
+        robot_urdf="",
+        out=str(tmp_path / "run"),
+        episodes=1,
+        max_steps=4,
+        eval_episodes=1,
+        progress=False,
+        tensorboard=False,
+    )
+    train_agent(config)
+    assert [p.name for p in system_tmp.iterdir()] == []
 
 
 def test_frozen_encoder_graph_gives_the_eager_embeddings(small_demos, encoder):

@@ -129,15 +129,16 @@ def val_projection(encoder, store, preprocess, cameras: list[str], *, bf16: bool
 
 def sb3_logger(run_dir: pathlib.Path, enabled: bool = True):
     """stable-baselines3's logger writing TensorBoard events to ``<run_dir>/tensorboard``
-    (``rollout/ep_rew_mean``, ``rollout/success_rate``, ``train/actor_loss``, ...), or ``None``
-    when off or when tensorboard is missing (one log line)."""
-    if not enabled:
-        return None
-    try:
-        import tensorboard  # noqa: F401
-    except ImportError as e:
-        log.warning("TensorBoard logs are off: %s (pip install tensorboard)", e)
-        return None
-    from stable_baselines3.common.logger import configure
+    (``rollout/ep_rew_mean``, ``rollout/success_rate``, ``train/actor_loss``, ...), or one that
+    writes nothing when off or when tensorboard is missing (one log line). Never SB3's own
+    default: that makes a ``/tmp/SB3-<date>`` folder per run, left behind."""
+    from stable_baselines3.common.logger import Logger, configure
 
-    return configure(str(run_dir / "tensorboard"), ["tensorboard"])
+    if enabled:
+        try:
+            import tensorboard  # noqa: F401
+        except ImportError as e:
+            log.warning("TensorBoard logs are off: %s (pip install tensorboard)", e)
+        else:
+            return configure(str(run_dir / "tensorboard"), ["tensorboard"])
+    return Logger(folder=None, output_formats=[])

@@ -551,8 +551,7 @@ def _train_agent(config: RLConfig) -> dict[str, Any]:
             os.replace(tmp, run_dir / "demos.npz")
     remaining = config.episodes - len(log.rows)
     board = sb3_logger(run_dir, config.tensorboard)
-    if board is not None:
-        model.set_logger(board)
+    model.set_logger(board)
     if remaining > 0:
         model.learn(
             total_timesteps=(remaining + config.envs) * single.max_steps,
@@ -563,8 +562,7 @@ def _train_agent(config: RLConfig) -> dict[str, Any]:
         log.save()
     # else: killed after its last checkpoint, which holds every episode: nothing to redo (the
     # logger, never started, used to fail here on every rerun).
-    if board is not None:
-        board.close()
+    board.close()
     model.save(run_dir / "policy.zip")
     train_seconds = time.perf_counter() - started
 
