@@ -340,6 +340,21 @@ def test_demo_transitions_through_the_envs_own_actions_do_the_stage(small_demos,
             )
 
 
+def test_end_effector_replay_carries_the_box_and_tolerates_noise_on_the_real_panda(tiny_demos):
+    """With the real Panda (the default robot) the closed-loop replay swung the arm by 10 cm
+    while carrying the box and dropped it in 9 of 10 place scenes, and action noise of 0.1
+    broke 8 of 10 picks: end-effector commands measured from the lagging arm were added to the
+    motors' targets, which run ahead of it, so every closed loop integrated twice. They are now
+    position control (the motors' targets become the IK solution), and place keeps the hand's
+    heading instead of turning to the box it holds."""
+    rng = np.random.default_rng(0)
+    for stage, noise in (("pick", 0.1), ("place", 0.0)):
+        env = PandaPickPlaceEnv(tiny_demos, goal="box", stage=stage, scenes="scripted")
+        for k in range(3):
+            transitions = demo_transitions(env, {"seed": EVAL_SEEDS + k}, noise=noise, rng=rng)
+            assert transitions[-1][4]["is_success"], (stage, k)
+
+
 def test_rl_refuses_no_episodes_and_a_run_directory_with_other_settings(small_demos, tmp_path):
     for episodes in (0, -3):
         with pytest.raises(ValueError, match="episodes must be at least 1"):

@@ -661,8 +661,10 @@ def demo_transitions(
             motion = tcp[row] - tcp[row - 1] + 0.5 * (tcp[row - 1] - s["tcp_position"])
             action[:3] = motion / env.ee_step
             if env.yaw:
+                # Pick: turn to the box. Place: keep the heading; the held box turns with the
+                # hand, so turning to it never ends (the hand spun while carrying it).
                 turn = _quarter(_yaw(s["box_rotation"]) - _yaw(s["tcp_rotation"]))
-                action[3] = turn / env.yaw_step
+                action[3] = turn / env.yaw_step if env.stage == "pick" else 0.0
         action[-1] = states["action"][row][7]
         expert = np.clip(action, -1.0, 1.0)
         action = expert

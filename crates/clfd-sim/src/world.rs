@@ -679,8 +679,14 @@ impl World {
     /// (metres, world frame) in one control period with the hand pointing straight down,
     /// turned by `yaw` (radians) about the world's vertical from its current heading, and
     /// command the gripper with `gripper` (as [`Action::gripper`]). Turned into joint motion
-    /// by [`World::joint_velocities_towards`]; a target out of reach moves as far as the
-    /// joints allow.
+    /// by inverse kinematics from the arm's measured pose, as position control: the joint
+    /// targets the motors hold become the solution, whatever they were (so a command of zero
+    /// holds the arm where it is); a target out of reach moves as far as the joints allow.
+    ///
+    /// Not [`World::joint_velocities_towards`], which adds its correction to the motors'
+    /// targets: those run ahead of a lagging arm, and a displacement measured from the arm
+    /// integrated on top of them made every closed loop oscillate (the arm swinging ±10 cm
+    /// while carrying the box, #14).
     pub fn end_effector_action(&self, displacement: [f32; 3], yaw: f32, gripper: f32) -> Action {
         let tcp = self.tcp_pose();
         // The hand points down as Rz(heading) * Rx(pi), so its x axis is the heading.
@@ -689,8 +695,22 @@ impl World {
         let rotation = Rotation::from_rotation_z(heading + yaw)
             * Rotation::from_rotation_x(std::f32::consts::PI);
         let target = Pose::from_parts(tcp.translation + Vector::from_array(displacement), rotation);
+        let tcp_offset = self.config.robot.tcp_offset;
+        let target_hand = target * Pose::from_translation(Vector::new(0.0, 0.0, -tcp_offset));
+        let correction = self.inverse_kinematics(&target_hand, IK_ITERATIONS);
+        let measured = self.state().joint_positions;
+        let period = 1.0 / self.config.physics.control_hz;
+        let limits = self.robot.velocity_limits;
+        let mut velocities = [0.0; ARM_JOINTS];
+        let mut scale: f32 = 1.0;
+        for j in 0..ARM_JOINTS {
+            let goal =
+                (measured[j] + correction[j]).clamp(self.robot.lower[j], self.robot.upper[j]);
+            velocities[j] = (goal - self.dynamic.arm_targets[j]) / period;
+            scale = scale.max(velocities[j].abs() / limits[j]);
+        }
         Action {
-            joint_velocities: self.joint_velocities_towards(&target),
+            joint_velocities: velocities.map(|v| v / scale),
             gripper,
         }
     }
