@@ -6,7 +6,7 @@ Wilson intervals, success-against-env-steps curves (PNG), and a probe of how wel
 encoder's embeddings locate the box (what an embedding-rewarded agent must find).
 
     python -m clfd.bench.rl                               # everything: hours on 2 cores
-    python -m clfd.bench.rl --stages pick --seeds 2 --settings demos   # what the README shows
+    python -m clfd.bench.rl --agents oracle --settings demos --eval-episodes 30   # the README's
     python -m clfd.bench.rl --agents oracle --settings paper,demos --seeds 3
 
 Without ``--data`` a data set is generated into ``data/bench-rl`` (30 demos, 64 px,
@@ -143,7 +143,7 @@ def main(argv: list[str] | None = None) -> dict[str, Any]:
     parser.add_argument("--eval-episodes", type=int, default=50, help="held-out scenes")
     parser.add_argument("--scenes", default="scripted", choices=["scripted", "demos"])
     parser.add_argument("--actions", default="end_effector", choices=["end_effector", "joint"])
-    parser.add_argument("--demo-episodes", type=int, default=40)
+    parser.add_argument("--demo-episodes", type=int, default=100)
     parser.add_argument("--demo-cloning", type=float, default=1.0)
     parser.add_argument("--encoder", action="append", default=[], help="METHOD=CHECKPOINT")
     parser.add_argument("--encoder-epochs", type=int, default=10)
