@@ -104,21 +104,18 @@ class TrainBoard:
             self.writer.close()
 
 
-def val_projection(encoder, store, preprocess, cameras: list[str], *, bf16: bool = False):
+def val_projection(encoder, store, cameras: list[str]):
     """The ``projection`` of :class:`TrainBoard` for a training run: the first validation
-    demo seen from ``cameras``, embedded by ``encoder`` (its train/eval mode is kept)."""
+    demo seen from ``cameras``, embedded by ``encoder`` (a :class:`clfd.embed.Encoder` of the
+    network in training)."""
     from clfd.datasets import FrameIndex
-    from clfd.train import embed_frames
 
     demos = FrameIndex(store, "val").demos
 
     def project() -> tuple[np.ndarray, list[str], np.ndarray]:
         demo = demos[0]
         steps = store.demos()[demo]["steps"]
-        was_training = encoder.training
-        encoder.eval()
-        embedded = embed_frames(encoder, store, preprocess, [demo], cameras, bf16=bf16)[0]
-        encoder.train(was_training)
+        embedded = encoder.embed_demos(store, [demo], cameras)[0]
         frames = np.stack(
             [store.read_batch([demo] * steps, list(range(steps)), [c] * steps) for c in cameras]
         )

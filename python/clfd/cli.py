@@ -89,7 +89,7 @@ def _ints(flag: str, text: str, count: int, form: str) -> tuple[int, ...]:
 
 def embed(args: argparse.Namespace) -> int:
     """Writes the embeddings of every frame of every camera of a split (.npz)."""
-    from clfd.train import embed_split
+    from clfd.embed import embed_split
 
     out = args.out or f"{args.checkpoint.rsplit('.', 1)[0]}-{args.split}-embeddings.npz"
     split = None if args.split == "all" else args.split
@@ -109,8 +109,8 @@ def evaluate(args: argparse.Namespace) -> int:
 
     from clfd import suite
     from clfd.data import DemoStore
-    from clfd.evaluate import mean_interval, split_alignment_error
-    from clfd.train import load_checkpoint
+    from clfd.embed import Encoder
+    from clfd.evaluate import alignment_error, mean_interval
 
     store = DemoStore(args.data)
     seen = args.seen.split(",") if args.seen else list(store.cameras[:3])
@@ -122,14 +122,17 @@ def evaluate(args: argparse.Namespace) -> int:
         ) from None
     runs, errors = [], []
     for checkpoint in args.checkpoint:
-        encoder, config = load_checkpoint(checkpoint)
-        error = split_alignment_error(encoder, config, store, seen)["normalised"]
+        encoder = Encoder.load(checkpoint)
+        config = encoder.config
+        error = alignment_error(encoder, store, seen)["normalised"]
         errors.append(error)
         print(
             f"{checkpoint}: test alignment error {error:.2f} % ({config.method}/{config.encoder})"
         )
         if args.suite:
-            result = suite.run_suite(encoder, config, store, seen=seen, seeds=seeds, progress=True)
+            result = suite.run_suite(
+                encoder.model, config, store, seen=seen, seeds=seeds, progress=True
+            )
             result["checkpoint"] = checkpoint
             result["method"] = config.method
             runs.append(result)

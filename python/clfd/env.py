@@ -58,18 +58,17 @@ import json
 import math
 import os
 import pathlib
-import warnings
 from collections.abc import Sequence
 from typing import Any
 
 import gymnasium as gym
 import numpy as np
-import torch
 from gymnasium import spaces
 
 from clfd import DataError, InvalidInputError, _native, data
 from clfd.data import DemoStore
-from clfd.datasets import FrameIndex, Preprocess
+from clfd.datasets import FrameIndex
+from clfd.embed import Encoder
 
 __all__ = [
     "ACTIONS",
@@ -105,59 +104,17 @@ WORKSPACE_LOW = np.array([0.25, -0.38, 0.005])
 WORKSPACE_HIGH = np.array([0.78, 0.38, 0.5])
 
 
-class _Encoder:
-    """A trained encoder as the environment uses it: frames in, float32 embeddings out.
-
-    With ``optimize`` each input shape gets a frozen TorchScript graph made for inference
-    (batch norm folded into the convolutions, constants propagated: ``torch.jit.freeze`` +
-    ``optimize_for_inference``) on its first call; the embeddings equal eager mode's to float
-    rounding (a test checks it). Off by default: ``python -m clfd.bench.env`` measured no gain
-    over eager inference mode at 64 px with 1 thread, and a collapse with 2 threads on a busy
-    machine. What matters is the thread count: 1 torch thread (``clfd rl`` sets it). bf16
-    autocast is not used: on the Sapphire Rapids Xeon (AMX) it gave the TCN encoder at 64 px no
-    gain for one image (10.2 ms) and 1.4x for four, while rounding the embeddings by 0.01, a
-    seventh of what five control steps move them."""
-
-    def __init__(
-        self,
-        checkpoint: str | os.PathLike[str],
-        embedding_dim: int,
-        device: str,
-        optimize: bool = False,
-    ):
-        from clfd.train import load_checkpoint
-
-        self.model, self.config = load_checkpoint(checkpoint, device)
-        if self.config.embedding_dim != embedding_dim:
-            raise InvalidInputError(
-                f"encoder {os.fspath(checkpoint)} gives {self.config.embedding_dim}-d "
-                f"embeddings but the environment expects embedding_dim={embedding_dim}"
-            )
-        self.device = device
-        self.optimize = optimize
-        self.preprocess: Preprocess | None = None
-        self._graphs: dict[tuple[int, ...], Any] = {}
-
-    def _graph(self, x: torch.Tensor) -> Any:
-        key = tuple(x.shape)
-        if key not in self._graphs:
-            with torch.no_grad(), warnings.catch_warnings():
-                warnings.simplefilter("ignore", FutureWarning)  # TorchScript is "deprecated"
-                traced = torch.jit.trace(self.model, x, check_trace=False)
-                self._graphs[key] = torch.jit.optimize_for_inference(torch.jit.freeze(traced))
-        return self._graphs[key]
-
-    def __call__(self, frames: np.ndarray) -> np.ndarray:
-        if self.preprocess is None:
-            self.preprocess = Preprocess(
-                self.config.image_size or frames.shape[1], self.config.normalization
-            )
-        x = self.preprocess(frames).to(self.device)
-        if self.optimize:
-            with torch.no_grad():
-                return self._graph(x)(x).float().cpu().numpy()
-        with torch.inference_mode():
-            return self.model(x).float().cpu().numpy()
+def _load_encoder(checkpoint: str | os.PathLike[str], embedding_dim: int, device: str) -> Encoder:
+    """The encoder of ``checkpoint``, checked to give ``embedding_dim``-d embeddings. The
+    environment encodes at 1 torch thread (``clfd rl`` sets it) in eager inference mode:
+    see :class:`clfd.embed.Encoder` for what was measured against a frozen graph and bf16."""
+    encoder = Encoder.load(checkpoint, device)
+    if encoder.embedding_dim != embedding_dim:
+        raise InvalidInputError(
+            f"encoder {os.fspath(checkpoint)} gives {encoder.embedding_dim}-d "
+            f"embeddings but the environment expects embedding_dim={embedding_dim}"
+        )
+    return encoder
 
 
 def stage_success(stage: str, state: dict[str, Any]) -> bool:
@@ -346,7 +303,11 @@ class PandaPickPlaceEnv(gym.Env):
             seed=0,
         )
         _, _, self.velocity_limits = self.sim.joint_limits()
-        self.encoder = _Encoder(encoder, embedding_dim, device) if goal == "embedding" else None
+        self.encoder = (
+            _load_encoder(encoder, embedding_dim, device)  # type: ignore[arg-type]
+            if goal == "embedding"
+            else None
+        )
         # (scene, desired goal) per demo index or scripted seed; fresh random seeds are not kept.
         self._scenes: dict[tuple[str, int], tuple[Scene, np.ndarray]] = {}
         self.scene: Scene | None = None

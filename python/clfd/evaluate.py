@@ -2,9 +2,10 @@
 embeddings (the paper's Table 2), the statistics the report's verdicts rest on, and the
 pictures of the report.
 
-    >>> encoder, config = load_checkpoint("runs/clfd-resnet18-s0/best.pt")
-    >>> split_alignment_error(encoder, config, store, ["front", "top", "overhead"])
+    >>> encoder = Encoder.load("runs/clfd-resnet18-s0/best.pt")
+    >>> alignment_error(encoder, store, ["front", "top", "overhead"])
     {'normalised': 12.1, 'raw': 13.0}
+    >>> model, config = encoder.model, encoder.config
     >>> stages = StageSet.draw(store, images=4000, test_images=200, seed=0)
     >>> stage_classification(encoder, config, store, stages, seen=["front", "top", "overhead"])
 
@@ -26,13 +27,16 @@ import torch
 from torch import nn
 
 from clfd import InvalidInputError, metrics
+from clfd.config import TrainConfig
 from clfd.data import DemoStore
 from clfd.datasets import FrameIndex, Preprocess
+from clfd.embed import Encoder, preprocess
 from clfd.plots import pyplot, save_curves
-from clfd.train import TrainConfig, alignment_errors, embed_frames
 
 __all__ = [
     "STAGE_GROUPS",
+    "alignment_error",
+    "alignment_errors",
     "StageSet",
     "classify",
     "compare",
@@ -43,6 +47,7 @@ __all__ = [
     "preprocess_for",
     "stage_classification",
     "split_alignment_error",
+    "unit_rows",
     "wilson_interval",
 ]
 
@@ -56,8 +61,36 @@ STAGE_GROUPS = {
 
 
 def preprocess_for(config: TrainConfig, store: DemoStore) -> Preprocess:
-    """The evaluation preprocessing of a trained encoder (its input size, no augmentation)."""
-    return Preprocess(config.image_size or store.width, config.normalization)
+    """The evaluation preprocessing of a trained encoder for ``store``'s frames (its input
+    size, no augmentation): :func:`clfd.embed.preprocess`."""
+    return preprocess(config, store.width)
+
+
+def unit_rows(embeddings: list[list[np.ndarray]]) -> list[list[np.ndarray]]:
+    """The same nested embeddings, each row L2-normalised (zero rows stay zero)."""
+    return [
+        [v / np.maximum(np.linalg.norm(v, axis=1, keepdims=True), 1e-12) for v in views]
+        for views in embeddings
+    ]
+
+
+def alignment_errors(embeddings: list[list[np.ndarray]]) -> dict[str, float]:
+    """Alignment error (percent) over every ordered camera pair of every demo, in the two
+    geometries: ``normalised`` (the rule for every method: nearest neighbours of L2-normalised
+    embeddings, i.e. by cosine similarity, the geometry all three losses train in) and ``raw``."""
+    return {
+        "normalised": float(metrics.alignment_error_set(unit_rows(embeddings))),
+        "raw": float(metrics.alignment_error_set(embeddings)),
+    }
+
+
+def alignment_error(
+    encoder: Encoder, store: DemoStore, cameras: Sequence[str], split: str = "test"
+) -> dict[str, float]:
+    """:func:`alignment_errors` over every ordered pair of ``cameras`` of every demo of
+    ``split``: the test figure, and the validation error training logs every epoch."""
+    demos = FrameIndex(store, split).demos
+    return alignment_errors(encoder.embed_demos(store, demos, cameras))
 
 
 def split_alignment_error(
@@ -67,12 +100,9 @@ def split_alignment_error(
     cameras: Sequence[str],
     split: str = "test",
 ) -> dict[str, float]:
-    """Alignment error (percent) over every ordered pair of ``cameras`` of every demo of
-    ``split``, on normalised embeddings (the rule) and raw ones: see
-    :func:`clfd.train.alignment_errors`."""
-    demos = FrameIndex(store, split).demos
-    embeddings = embed_frames(encoder, store, preprocess_for(config, store), demos, cameras)
-    return alignment_errors(embeddings)
+    """:func:`alignment_error` of a network and the config it was trained with (as
+    :func:`clfd.embed.load_checkpoint` gives them)."""
+    return alignment_error(Encoder(encoder, config), store, cameras, split)
 
 
 # ----------------------------------------------------------------------------------------------
@@ -186,23 +216,12 @@ class StageSet:
 
 
 def _embed_rows(
-    encoder: nn.Module,
-    preprocess: Preprocess,
-    store: DemoStore,
-    rows: np.ndarray,
-    cameras: Sequence[str],
-    batch_size: int = 128,
+    encoder: Encoder, store: DemoStore, rows: np.ndarray, cameras: Sequence[str]
 ) -> np.ndarray:
-    device = next(encoder.parameters()).device
-    out = []
-    with torch.inference_mode():
-        for start in range(0, len(rows), batch_size):
-            part = rows[start : start + batch_size]
-            frames = store.read_batch(
-                part[:, 0].tolist(), part[:, 1].tolist(), [cameras[c] for c in part[:, 2]]
-            )
-            out.append(encoder(preprocess(frames).to(device)).float().cpu().numpy())
-    return np.concatenate(out)
+    """The embeddings of :class:`StageSet` rows (demo, step, camera index, label)."""
+    return encoder.embed_rows(
+        store, rows[:, 0].tolist(), rows[:, 1].tolist(), [cameras[c] for c in rows[:, 2]]
+    )
 
 
 def classify(
@@ -257,9 +276,9 @@ def stage_classification(
     unknown = sorted(set(seen) - set(stages.cameras))
     if unknown:
         raise InvalidInputError(f"seen cameras {unknown} are not in the data set {stages.cameras}")
-    preprocess = preprocess_for(config, store)
-    train_x = _embed_rows(encoder, preprocess, store, stages.train, stages.cameras)
-    test_x = _embed_rows(encoder, preprocess, store, stages.test, stages.cameras)
+    inference = Encoder(encoder, config)
+    train_x = _embed_rows(inference, store, stages.train, stages.cameras)
+    test_x = _embed_rows(inference, store, stages.test, stages.cameras)
     seen_idx = [stages.cameras.index(c) for c in seen]
     cameras = {
         "seen": (np.isin(stages.train[:, 2], seen_idx), np.isin(stages.test[:, 2], seen_idx)),

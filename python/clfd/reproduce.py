@@ -30,6 +30,8 @@ import torch
 
 import clfd
 from clfd import data, metrics, suite
+from clfd.config import METHODS, TrainConfig
+from clfd.embed import Encoder, load_checkpoint
 from clfd.encoders import ProjectionHead, build_encoder
 from clfd.evaluate import (
     STAGE_GROUPS,
@@ -39,18 +41,13 @@ from clfd.evaluate import (
     plot_alignment_curves,
     plot_embedding_projection,
     plot_nearest_neighbours,
-    preprocess_for,
     split_alignment_error,
     stage_classification,
     wilson_interval,
 )
 from clfd.rl import RLConfig, plot_rewards, train_agent
 from clfd.train import (
-    METHODS,
     Trainable,
-    TrainConfig,
-    embed_frames,
-    load_checkpoint,
     prepare_for_training,
     resolve_bf16,
     resolve_device,
@@ -511,8 +508,8 @@ def _figures(
     for method, encoder, seed in runs:
         if seed != profile.seeds[0]:
             continue
-        model, config = load_checkpoint(out / "runs" / _run_name(method, encoder, seed) / "best.pt")
-        views = embed_frames(model, store, preprocess_for(config, store), [test_demo], seen)[0]
+        trained = Encoder.load(out / "runs" / _run_name(method, encoder, seed) / "best.pt")
+        views = trained.embed_demos(store, [test_demo], seen)[0]
         embeddings[f"{method} / {encoder}"] = views
     plot_embedding_projection(embeddings, seen, out / "embeddings-pca.png", "pca")
     figures["PCA of one test demo's embeddings (colour: time, marker: camera)"] = (

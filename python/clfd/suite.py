@@ -52,10 +52,11 @@ from torch import nn
 
 import clfd
 from clfd import metrics
+from clfd.config import TrainConfig
 from clfd.data import DemoStore
 from clfd.datasets import FrameIndex
-from clfd.evaluate import classify, mean_interval, preprocess_for
-from clfd.train import TrainConfig, embed_frames, unit_rows
+from clfd.embed import Encoder, load_checkpoint
+from clfd.evaluate import classify, mean_interval, unit_rows
 
 __all__ = [
     "LABEL_FRACTIONS",
@@ -312,11 +313,9 @@ def run_suite(
     seen_idx = [cameras.index(c) for c in seen]
     unseen_idx = [i for i in range(len(cameras)) if i not in seen_idx]
     group_cams = {"seen": seen_idx, "unseen": unseen_idx}
-    preprocess = preprocess_for(config, store)
+    inference = Encoder(encoder, config)
     test_demos = FrameIndex(store, "test").demos
-    test = unit_rows(
-        embed_frames(encoder, store, preprocess, test_demos, cameras, progress=progress)
-    )
+    test = unit_rows(inference.embed_demos(store, test_demos, cameras, progress=progress))
     result: dict[str, Any] = {
         "seen": list(seen),
         "unseen": [cameras[i] for i in unseen_idx],
@@ -354,9 +353,7 @@ def run_suite(
         result["skipped"].append(f"phase classification, progression and retrieval: {phases}")
         return result
     train_phases, test_phases = phases[: len(train_demos)], phases[len(train_demos) :]
-    train = unit_rows(
-        embed_frames(encoder, store, preprocess, train_demos, cameras, progress=progress)
-    )
+    train = unit_rows(inference.embed_demos(store, train_demos, cameras, progress=progress))
     targets = {
         "within_phase": (
             [phase_progress(p) for p in train_phases],
@@ -564,8 +561,6 @@ def evaluate_runs(
     """The suite of every ``(method, encoder, seed)`` run under ``out/runs/<name>/best.pt``,
     grouped by ``method/encoder``; each cached in ``out/eval/suite-<name>.json`` and reused
     while it is newer than its checkpoint (the report's step 3 calls this)."""
-    from clfd.train import load_checkpoint
-
     grouped: dict[str, list[dict[str, Any]]] = {}
     for method, encoder_name, seed in runs:
         name = f"{method}-{encoder_name}-s{seed}"

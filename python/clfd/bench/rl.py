@@ -73,18 +73,17 @@ def box_probe(checkpoint: str, data_path: pathlib.Path, camera: str, untrained: 
     (seed 0), the baseline that training should beat."""
     import torch
 
+    from clfd.embed import Encoder
     from clfd.encoders import build_encoder
-    from clfd.evaluate import preprocess_for
-    from clfd.train import embed_frames, load_checkpoint
 
     store = data.DemoStore(str(data_path))
-    model, config = load_checkpoint(checkpoint, "cpu")
+    encoder = Encoder.load(checkpoint, "cpu")
     if untrained:
         torch.manual_seed(0)
-        model = build_encoder(config.encoder, embedding_dim=config.embedding_dim).eval()
+        model = build_encoder(encoder.config.encoder, embedding_dim=encoder.embedding_dim)
+        encoder = Encoder(model.eval(), encoder.config)
     demos = [d for d, info in enumerate(store.demos()) if info["has_robot_state"]]
-    with torch.inference_mode():
-        views = embed_frames(model, store, preprocess_for(config, store), demos, [camera])
+    views = encoder.embed_demos(store, demos, [camera])
     features, targets, train = [], [], []
     for d, per_camera in zip(demos, views, strict=True):
         states = store.states(d)

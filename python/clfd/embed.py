@@ -1,0 +1,315 @@
+"""Trained encoders at inference: a checkpoint in, an :class:`Encoder` (frames in, embeddings
+out) that validation during training, evaluation, the temporal suite, the environment and
+``clfd embed`` all use.
+
+    >>> encoder = Encoder.load("runs/clfd-resnet18-s0/best.pt")
+    >>> encoder(store.read_batch([0, 0], [0, 1], ["front", "top"])).shape
+    (2, 32)
+    >>> per_demo = encoder.embed_demos(store, [0, 1], ["front", "top"])  # [demo][camera]: L x D
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import os
+import pathlib
+import pickle
+import warnings
+from collections.abc import Sequence
+from typing import Any
+
+import numpy as np
+import torch
+from torch import nn
+from tqdm import tqdm
+
+import clfd
+from clfd.config import TrainConfig
+from clfd.data import DemoStore
+from clfd.datasets import FrameIndex, Preprocess
+from clfd.encoders import build_encoder
+
+__all__ = ["Encoder", "embed_split", "load_checkpoint", "preprocess"]
+
+
+def preprocess(config: TrainConfig, width: int) -> Preprocess:
+    """The inference preprocessing of an encoder trained with ``config`` (its input size, no
+    augmentation) for frames ``width`` pixels wide; a config from before clfd recorded the
+    image size (0) means the frames' own."""
+    return Preprocess(config.image_size or width, config.normalization)
+
+
+def read_checkpoint(path: str | os.PathLike[str]) -> dict[str, Any]:
+    """A checkpoint's contents. Checkpoints are shared between people, so they are read with
+    ``weights_only=True``: tensors and plain data only (the config is a dict of plain values),
+    and a pickle that would build any other object, or run code, is refused.
+
+    Raises:
+        FileNotFoundError: no such file.
+        DataError: the file is truncated, corrupt or not a clfd checkpoint.
+    """
+    try:
+        state = torch.load(path, map_location="cpu", weights_only=True)
+    except FileNotFoundError:
+        raise
+    except pickle.UnpicklingError as e:
+        raise clfd.DataError(
+            f"checkpoint {os.fspath(path)} holds objects other than tensors and plain data; "
+            f"refused without running them (a clfd checkpoint never does): {e}"
+        ) from None
+    except Exception as e:  # torch raises several types for truncated or foreign files
+        raise clfd.DataError(f"checkpoint {os.fspath(path)} is unreadable ({e})") from None
+    if not isinstance(state, dict) or "encoder" not in state or "config" not in state:
+        raise clfd.DataError(f"checkpoint {os.fspath(path)} is not a clfd training checkpoint")
+    return state
+
+
+def load_checkpoint(
+    path: str | os.PathLike[str], device: str | torch.device = "cpu"
+) -> tuple[nn.Module, TrainConfig]:
+    """The trained encoder network (in eval mode) and the config it was trained with; wrap
+    them in :class:`Encoder` (or call :meth:`Encoder.load`) to embed frames.
+
+    Raises:
+        FileNotFoundError: no such file.
+        DataError: the file is truncated, corrupt or not a clfd checkpoint.
+    """
+    state = read_checkpoint(path)
+    known = {f.name for f in dataclasses.fields(TrainConfig)}
+    unknown = sorted(set(state["config"]) - known)
+    if unknown:
+        raise clfd.DataError(
+            f"checkpoint {os.fspath(path)} has config keys this clfd does not know "
+            f"({', '.join(unknown)}): made by another version ({state.get('clfd_version')})?"
+        )
+    config = TrainConfig(**state["config"])
+    model = build_encoder(config.encoder, embedding_dim=config.embedding_dim)
+    try:
+        model.load_state_dict(state["encoder"])
+    except (RuntimeError, KeyError) as e:
+        raise clfd.DataError(
+            f"checkpoint {os.fspath(path)}: its weights do not fit a {config.encoder} encoder "
+            f"of {config.embedding_dim}-d embeddings ({str(e).splitlines()[0]})"
+        ) from None
+    return model.to(device).eval(), config
+
+
+def device_named(name: str) -> torch.device:
+    """``auto`` (a CUDA GPU when torch sees one, else the CPU), ``cpu`` or ``cuda``; the GPU
+    of this process's ``LOCAL_RANK`` under torchrun.
+
+    Raises:
+        InvalidInputError: ``cuda`` without a GPU.
+    """
+    if name == "cuda" or (name == "auto" and torch.cuda.is_available()):
+        if not torch.cuda.is_available():
+            raise clfd.InvalidInputError("device cuda was asked for, but torch sees no CUDA GPU")
+        return torch.device("cuda", int(os.environ.get("LOCAL_RANK", "0")))
+    return torch.device("cpu")
+
+
+class Encoder:
+    """A trained encoder network and its config: uint8 ``N x H x W x 3`` frames in, float32
+    ``N x D`` embeddings out, in eval mode and without autograd (a network in training is put
+    back in training mode after each call, so validation can use the one being trained), on
+    the network's device, preprocessed as it was trained (:func:`preprocess`).
+
+    ``bf16`` runs the network under bf16 autocast (training's validation does where the
+    hardware makes it pay). With ``optimize`` each input shape gets a frozen TorchScript graph
+    made for inference (batch norm folded into the convolutions, constants propagated:
+    ``torch.jit.freeze`` + ``optimize_for_inference``) on its first call; the embeddings equal
+    eager mode's to float rounding (a test checks it). Off by default: ``python -m
+    clfd.bench.env`` measured no gain over eager inference mode at 64 px with 1 thread, and a
+    collapse with 2 threads on a busy machine. What matters for the environment is the thread
+    count: 1 torch thread (``clfd rl`` sets it). bf16 is not used there either: on the
+    Sapphire Rapids Xeon (AMX) it gave the TCN encoder at 64 px no gain for one image
+    (10.2 ms) and 1.4x for four, while rounding the embeddings by 0.01, a seventh of what five
+    control steps move them.
+
+    Frames of another size than the data set the encoder was trained on (its config's
+    ``data_resolution``) are resized as usual, with a warning (once per size): its embeddings
+    of them are not comparable with those of its own data.
+    """
+
+    def __init__(
+        self,
+        model: nn.Module,
+        config: TrainConfig,
+        *,
+        bf16: bool = False,
+        batch_size: int = 128,
+        optimize: bool = False,
+    ) -> None:
+        self.model = model
+        self.config = config
+        self.bf16 = bf16
+        self.batch_size = batch_size
+        self.optimize = optimize
+        self._preprocess: dict[int, Preprocess] = {}
+        self._graphs: dict[tuple[int, ...], Any] = {}
+
+    @classmethod
+    def load(cls, path: str | os.PathLike[str], device: str | torch.device = "cpu") -> Encoder:
+        """The encoder of a ``clfd train`` checkpoint (``best.pt`` or ``last.pt``) on
+        ``device`` (``auto``: a GPU when there is one).
+
+        Raises:
+            FileNotFoundError: no such file.
+            DataError: the file is truncated, corrupt or not a clfd checkpoint.
+        """
+        if device == "auto":
+            device = device_named("auto")
+        return cls(*load_checkpoint(path, device))
+
+    @property
+    def device(self) -> torch.device:
+        return next(self.model.parameters()).device
+
+    @property
+    def embedding_dim(self) -> int:
+        return self.config.embedding_dim
+
+    def __call__(self, frames: np.ndarray) -> np.ndarray:
+        """The embeddings of ``frames`` (uint8 ``N x H x W x 3``), in one forward pass.
+
+        Raises:
+            InvalidInputError: ``frames`` are not ``N x H x W x 3`` uint8 images.
+        """
+        if frames.ndim != 4 or frames.shape[-1] != 3 or frames.dtype != np.uint8:
+            raise clfd.InvalidInputError(
+                f"frames must be uint8 N x H x W x 3 images, got {frames.dtype} {frames.shape}"
+            )
+        x = self._preprocess_for(frames.shape[2])(frames).to(self.device)
+        was_training = self.model.training
+        if was_training:
+            self.model.eval()
+        try:
+            if self.optimize:
+                with torch.no_grad():
+                    return self._graph(x)(x).float().cpu().numpy()
+            with (
+                torch.inference_mode(),
+                torch.autocast(self.device.type, dtype=torch.bfloat16, enabled=self.bf16),
+            ):
+                return self.model(x).float().cpu().numpy()
+        finally:
+            if was_training:
+                self.model.train()
+
+    def embed_rows(
+        self,
+        store: DemoStore,
+        demos: Sequence[int],
+        steps: Sequence[int],
+        cameras: Sequence[str],
+        *,
+        progress: bool = False,
+    ) -> np.ndarray:
+        """``N x D``: the embedding of frame ``steps[i]`` of demo ``demos[i]`` (a position in
+        ``store.demos()``) from camera ``cameras[i]``, read and encoded ``batch_size`` at a
+        time."""
+        chunks = []
+        for start in tqdm(
+            range(0, len(demos), self.batch_size), desc="embed", disable=not progress, leave=False
+        ):
+            end = start + self.batch_size
+            frames = store.read_batch(
+                list(demos[start:end]), list(steps[start:end]), list(cameras[start:end])
+            )
+            chunks.append(self(frames))
+        return np.concatenate(chunks)
+
+    def embed_demos(
+        self,
+        store: DemoStore,
+        demos: Sequence[int],
+        cameras: Sequence[str],
+        *,
+        progress: bool = False,
+    ) -> list[list[np.ndarray]]:
+        """``out[d][c]``: the ``L_d x D`` embeddings of every step of ``demos[d]`` (positions
+        in ``store.demos()``) seen from ``cameras[c]``."""
+        infos = store.demos()
+        lengths = [infos[d]["steps"] for d in demos]
+        requests = [(d, s, c) for d in demos for c in cameras for s in range(infos[d]["steps"])]
+        flat = self.embed_rows(
+            store,
+            [r[0] for r in requests],
+            [r[1] for r in requests],
+            [r[2] for r in requests],
+            progress=progress,
+        )
+        result, offset = [], 0
+        for n in lengths:
+            result.append(
+                [flat[offset + k * n : offset + (k + 1) * n] for k in range(len(cameras))]
+            )
+            offset += n * len(cameras)
+        return result
+
+    def _preprocess_for(self, width: int) -> Preprocess:
+        if width not in self._preprocess:
+            trained = self.config.data_resolution
+            if trained and width != trained:
+                warnings.warn(
+                    f"this {self.config.method}/{self.config.encoder} encoder was trained on "
+                    f"{trained} px frames and is given {width} px ones: they are resized to its "
+                    f"{self.config.image_size} px input, but its embeddings of them are not "
+                    "comparable with those of its own data",
+                    stacklevel=3,
+                )
+            self._preprocess[width] = preprocess(self.config, width)
+        return self._preprocess[width]
+
+    def _graph(self, x: torch.Tensor) -> Any:
+        key = tuple(x.shape)
+        if key not in self._graphs:
+            with torch.no_grad(), warnings.catch_warnings():
+                warnings.simplefilter("ignore", FutureWarning)  # TorchScript is "deprecated"
+                traced = torch.jit.trace(self.model, x, check_trace=False)
+                self._graphs[key] = torch.jit.optimize_for_inference(torch.jit.freeze(traced))
+        return self._graphs[key]
+
+
+def embed_split(
+    checkpoint: str | os.PathLike[str],
+    data: str | os.PathLike[str],
+    out: str | os.PathLike[str],
+    *,
+    split: str | None = "test",
+    cameras: Sequence[str] | None = None,
+    batch_size: int = 128,
+    progress: bool = True,
+) -> pathlib.Path:
+    """``clfd embed``: writes ``out`` (.npz): ``embeddings`` (frames x cameras x D, float32),
+    ``demo`` and ``step`` per frame, ``cameras``, ``split``: every step of every demo of
+    ``split`` (``None``: all demos) from every camera of the store, or of ``cameras``.
+
+    Raises:
+        InvalidInputError: a camera the store lacks.
+    """
+    encoder = Encoder.load(checkpoint, "auto")
+    encoder.batch_size = batch_size
+    store = DemoStore(os.fspath(data))
+    cameras = list(cameras or store.cameras)
+    missing = sorted(set(cameras) - set(store.cameras))
+    if missing:
+        raise clfd.InvalidInputError(
+            f"{data} has no camera {', '.join(missing)} (it has {store.cameras})"
+        )
+    demos = FrameIndex(store, split).demos
+    per_demo = encoder.embed_demos(store, demos, cameras, progress=progress)
+    infos = store.demos()
+    path = pathlib.Path(out)
+    path.parent.mkdir(parents=True, exist_ok=True)
+    tmp = path.with_name(path.name + ".partial.npz")
+    np.savez(
+        tmp,
+        embeddings=np.concatenate([np.stack(views, axis=1) for views in per_demo]),
+        demo=np.concatenate([np.full(infos[d]["steps"], infos[d]["index"]) for d in demos]),
+        step=np.concatenate([np.arange(infos[d]["steps"]) for d in demos]),
+        cameras=np.array(cameras),
+        split=np.array(split or "all"),
+    )
+    os.replace(tmp, path)
+    return path
