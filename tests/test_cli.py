@@ -1,11 +1,15 @@
 """The command line runs end to end (`clfd demo` itself is the quick reproduction, which
 test_reproduce.py runs on a tiny setting)."""
 
+import dataclasses
 import json
 import subprocess
 import sys
 
 import clfd
+import pytest
+from clfd import env, rl, train
+from clfd.rl import RLConfig
 
 
 def _clfd(*args: str) -> subprocess.CompletedProcess:
@@ -81,3 +85,52 @@ def test_rendering_without_xdg_runtime_dir_prints_no_mesa_error():
     )
     assert result.returncode == 0 and "(1, 16, 16, 3)" in result.stdout, result.stderr
     assert "XDG_RUNTIME_DIR" not in result.stderr and "error" not in result.stderr.lower()
+
+
+def _help(parser) -> dict[str, str]:
+    """Each flag's help text, as ``-h`` prints it (on one line)."""
+    texts = {}
+    for action in parser._actions:
+        for flag in action.option_strings:
+            texts[flag] = " ".join((action.help or "").split()) % {}
+    return texts
+
+
+def test_train_and_rl_flags_all_have_help_choices_and_say_which_are_required():
+    # Every flag printed "(default: )" or nothing; --method took any string until validate.
+    for parser in (train.argument_parser(), rl.argument_parser()):
+        for flag, text in _help(parser).items():
+            assert text and not text.endswith("(default: )"), (parser.prog, flag, text)
+            if flag not in ("-h", "--help", "--config"):
+                assert "(default: " in text or "(required)" in text, (parser.prog, flag, text)
+        assert _help(parser)["--data"].endswith("(required)")
+    usage = " ".join(train.argument_parser().format_help().split())
+    assert "--method {clfd,tcn,cmc,tcc}" in usage and "--encoder {resnet18,tcn}" in usage
+    assert "--data-resolution" not in usage  # recorded by the trainer, not a setting
+    train_help = _help(train.argument_parser())
+    assert train_help["--batch-size"] == "pairs per batch and process (default: 32)"
+    assert train_help["--cameras"].endswith("(default: all of the data set's)")
+    assert train_help["--augment"].endswith("(default: off)")
+    rl_usage = " ".join(rl.argument_parser().format_help().split())
+    assert "--goal {embedding,box,reach}" in rl_usage and "--stage {pick,place}" in rl_usage
+    result = _clfd("train", "-h")
+    assert result.returncode == 0 and "--method {clfd,tcn,cmc,tcc}" in result.stdout
+
+
+def test_rl_config_allows_the_values_the_environment_takes():
+    choices = {f.name: f.metadata.get("choices") for f in dataclasses.fields(RLConfig)}
+    for name, allowed in (("stage", env.STAGES), ("goal", env.GOALS), ("actions", env.ACTIONS),
+                          ("scenes", env.SCENES), ("reward", ("dense", "sparse"))):  # fmt: skip
+        assert set(choices[name]) == set(allowed), name
+    with pytest.raises(clfd.InvalidInputError, match="goal must be one of"):
+        RLConfig(data="x", goal="cube").validate()
+
+
+def test_no_progress_hides_the_bars_but_not_the_epoch_lines(tiny_demos, tmp_path):
+    result = _clfd("train", "--data", tiny_demos, "--out", str(tmp_path / "run"),
+                   "--cameras", "front,top", "--epochs", "1", "--batch-size", "16",
+                   "--frame-stride", "3", "--no-progress", "--no-tensorboard")  # fmt: skip
+    assert result.returncode == 0, result.stderr
+    lines = [line for line in result.stderr.splitlines() if "] epoch " in line]
+    assert [line.split("] epoch ")[1].split(":")[0] for line in lines] == ["0", "1"], lines
+    assert "\r" not in result.stderr and "it/s" not in result.stderr  # no tqdm bar

@@ -15,6 +15,7 @@ from typing import TYPE_CHECKING, Any
 
 from clfd import InvalidInputError
 from clfd.encoders import ENCODERS
+from clfd.flags import check_choices
 
 if TYPE_CHECKING:
     from clfd.data import DemoStore
@@ -57,7 +58,7 @@ class TrainConfig:
     seed: int = 0
     """seed of the initialisation and of every epoch's sampling"""
     weights: str = ""
-    """local torchvision backbone weights (ImageNet; default: random init)"""
+    """a local torchvision backbone weights file, ImageNet's (default: random init)"""
     normalization: str = _choice("imagenet", ("imagenet", "centered", "unit"))
     """pixel normalisation"""
     augment: bool = False
@@ -105,12 +106,7 @@ class TrainConfig:
     from before clfd recorded it); an encoder warns on frames of another size"""
 
     def validate(self) -> None:
-        for f in dataclasses.fields(self):
-            allowed = f.metadata.get("choices")
-            if allowed is not None and getattr(self, f.name) not in allowed:
-                raise InvalidInputError(
-                    f"{f.name} must be one of {', '.join(allowed)}, got {getattr(self, f.name)!r}"
-                )
+        check_choices(self)
         if not self.data:
             raise InvalidInputError(
                 "no data set: pass --data DIR (a directory clfd gen-demos wrote)"

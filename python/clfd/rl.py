@@ -36,58 +36,90 @@ import os
 import pathlib
 import sys
 import time
-from dataclasses import dataclass
+from dataclasses import dataclass, field
 from typing import Any
 
 import numpy as np
 
-from clfd import DataError, InvalidInputError
+from clfd import DataError, InvalidInputError, flags
 from clfd.board import sb3_logger
 
 __all__ = ["RLConfig", "evaluate_policy", "train_agent"]
 
 
+def _choice(default: str, choices: tuple[str, ...]) -> Any:
+    return field(default=default, metadata={"choices": choices})
+
+
 @dataclass
 class RLConfig:
-    data: str = ""  # demo store: goals and start states come from its held-out demos
-    encoder: str = ""  # checkpoint of `clfd train` (for goal=embedding)
-    out: str = ""  # run directory (default runs/rl-<goal>-<stage>-s<seed>)
-    stage: str = "pick"  # pick | place
-    scenes: str = "scripted"  # training scenes: scripted (a fresh seed each episode) | demos
-    goal: str = "embedding"  # embedding | box (oracle) | reach (easy: gripper to the box)
+    """Every setting of an RL run; each is also a command-line flag (``--demo-episodes``)."""
+
+    data: str = field(default="", metadata={"required": True})
+    """demo store: the goals and start states come from its held-out demos"""
+    encoder: str = ""
+    """checkpoint of clfd train (needed for --goal embedding)"""
+    out: str = ""
+    """run directory (default: runs/rl-<goal>-<stage>-s<seed>)"""
+    stage: str = _choice("pick", ("pick", "place"))
+    """the stage to learn"""
+    scenes: str = _choice("scripted", ("scripted", "demos"))
+    """training scenes: scripted (a fresh seed each episode) or the test demos'"""
+    goal: str = _choice("embedding", ("embedding", "box", "reach"))
+    """embedding, box (oracle: the true box position) or reach (easy: the gripper to the box)"""
     camera: str = "front"
-    envs: int = (
-        1  # environments stepped together (images encoded in one batch, physics on all cores)
-    )
-    reward: str = "dense"  # dense -||a - g|| | sparse
-    actions: str = "end_effector"  # end_effector (Fetch / panda-gym) | joint (the paper's)
-    yaw: bool = True  # end-effector actions turn the hand about the vertical too
+    """the camera the encoder sees"""
+    envs: int = 1
+    """environments stepped together (images encoded in one batch, physics on all cores)"""
+    reward: str = _choice("dense", ("dense", "sparse"))
+    """dense: -||achieved - desired||; sparse: -1 until within the threshold"""
+    actions: str = _choice("end_effector", ("end_effector", "joint"))
+    """end_effector (as Fetch and panda-gym) or joint velocities (the paper's)"""
+    yaw: bool = True
+    """end-effector actions turn the hand about the vertical too"""
     episodes: int = 3000
-    max_steps: int = 0  # steps per episode; 0 = 1.5x the longest demonstrated stage
+    """training episodes"""
+    max_steps: int = 0
+    """steps per episode (default: 0, 1.5x the longest demonstrated stage)"""
     seed: int = 0
-    robot_urdf: str = "auto"  # auto: the data set's recorded robot; bundled | a URDF path
-    demo_episodes: int = 0  # goal-demo episodes put in the replay buffer first (0: paper)
-    demo_cloning: float = 0.0  # weight of a cloning loss on them (Nair et al.; 0: off)
-    demo_noise: float = 0.3  # action noise of the demo episodes after the first pass (DART)
-    learning_starts: int = 200  # random-action steps before learning
-    train_every: int = 1  # env steps per gradient step
+    """seed of the agent and of the training scenes"""
+    robot_urdf: str = "auto"
+    """auto (the data set's recorded robot), bundled, or a URDF path"""
+    demo_episodes: int = 0
+    """goal-demo episodes put in the replay buffer first (default: 0, as the paper)"""
+    demo_cloning: float = 0.0
+    """weight of a cloning loss on the demo transitions (Nair et al.; default: 0, off)"""
+    demo_noise: float = 0.3
+    """action noise of the demo episodes after the first pass (DART)"""
+    learning_starts: int = 200
+    """random-action steps before learning"""
+    train_every: int = 1
+    """environment steps per gradient step"""
     batch_size: int = 256
-    hidden: int = 256  # units of each of the two hidden layers of actor and critic
+    """transitions per gradient step"""
+    hidden: int = 256
+    """units of each of the two hidden layers of actor and critic"""
     learning_rate: float = 1e-3
+    """Adam learning rate of actor and critic"""
     action_noise: float = 0.2
-    her_goals: int = 4  # relabelled goals per transition ("future" strategy)
+    """standard deviation of the Gaussian exploration noise"""
+    her_goals: int = 4
+    """relabelled goals per transition (HER's "future" strategy)"""
     eval_episodes: int = 100
-    checkpoint_every: int = 50  # episodes
+    """held-out episodes the final policy is evaluated on"""
+    checkpoint_every: int = 50
+    """episodes between checkpoints"""
     progress: bool = True
-    tensorboard: bool = True  # SB3's logger into <out>/tensorboard (episodes.csv always)
+    """progress bar"""
+    tensorboard: bool = True
+    """SB3's logger into <out>/tensorboard (episodes.csv is always written)"""
 
     def run_dir(self) -> pathlib.Path:
         return pathlib.Path(self.out or f"runs/rl-{self.goal}-{self.stage}-s{self.seed}")
 
     def validate(self) -> None:
-        """Raises ValueError for settings no run can have, before anything is written."""
-        if self.scenes not in ("scripted", "demos"):
-            raise InvalidInputError(f"scenes must be scripted or demos, got {self.scenes!r}")
+        """Raises InvalidInputError for settings no run can have, before anything is written."""
+        flags.check_choices(self)
         if self.episodes < 1:
             raise InvalidInputError(f"episodes must be at least 1, got {self.episodes}")
         if self.max_steps < 0:
@@ -598,17 +630,17 @@ def _train_agent(config: RLConfig) -> dict[str, Any]:
     return result
 
 
-def main(argv: list[str] | None = None) -> int:
+def argument_parser() -> argparse.ArgumentParser:
+    """``clfd rl``'s flags: one per :class:`RLConfig` field (:mod:`clfd.flags`)."""
     parser = argparse.ArgumentParser(prog="clfd rl", description=__doc__.split("\n\n")[0])
-    for f in dataclasses.fields(RLConfig):
-        flag = "--" + f.name.replace("_", "-")
-        if f.type == "bool":
-            parser.add_argument(flag, action=argparse.BooleanOptionalAction, default=f.default)
-        else:
-            kind = {"int": int, "float": float}.get(str(f.type), str)
-            parser.add_argument(flag, type=kind, default=f.default, help=f"(default: {f.default})")
+    flags.add_arguments(parser, RLConfig)
+    return parser
+
+
+def main(argv: list[str] | None = None) -> int:
+    parser = argument_parser()
     args = parser.parse_args(argv)
-    config = RLConfig(**{f.name: getattr(args, f.name) for f in dataclasses.fields(RLConfig)})
+    config = RLConfig(**flags.given(args, RLConfig))
     if not config.data:
         parser.error("--data DIR is required (the demos the goals come from)")
     try:

@@ -48,6 +48,7 @@ from torch import nn
 from tqdm import tqdm
 
 import clfd
+from clfd import flags
 from clfd.board import TrainBoard, val_projection
 from clfd.config import METHODS, TrainConfig, load_config
 from clfd.data import DemoStore
@@ -78,28 +79,13 @@ __all__ = ["METHODS", "TrainConfig", "embed_frames", "load_checkpoint", "load_co
 RESUMABLE_CHANGES = {"epochs", "progress", "workers", "out", "device", "tensorboard"}
 
 
-def add_config_arguments(parser: argparse.ArgumentParser) -> None:
-    """One flag per :class:`TrainConfig` field; an unset flag leaves the file's value."""
+def argument_parser() -> argparse.ArgumentParser:
+    """``clfd train``'s flags: ``--config FILE``, then one per :class:`TrainConfig` field; a
+    flag left unset keeps the file's value (:mod:`clfd.flags`)."""
+    parser = argparse.ArgumentParser(prog="clfd train", description=__doc__.split("\n\n")[0])
     parser.add_argument("--config", default=None, help="TOML/JSON/YAML file of settings")
-    for f in dataclasses.fields(TrainConfig):
-        flag = "--" + f.name.replace("_", "-")
-        default = f.default if f.default is not dataclasses.MISSING else "[]"
-        if f.type == "bool":
-            parser.add_argument(flag, action=argparse.BooleanOptionalAction, default=None)
-        elif f.type == "list[str]":
-            parser.add_argument(
-                flag,
-                default=None,
-                type=lambda s: [c for c in s.split(",") if c],
-                help=f"comma-separated (default: {default or 'all'})",
-            )
-        else:
-            kind = {"int": int, "float": float}.get(str(f.type), str)
-            parser.add_argument(flag, type=kind, default=None, help=f"(default: {default})")
-
-
-def overrides_from(args: argparse.Namespace) -> dict[str, Any]:
-    return {f.name: getattr(args, f.name, None) for f in dataclasses.fields(TrainConfig)}
+    flags.add_arguments(parser, TrainConfig)
+    return parser
 
 
 # ----------------------------------------------------------------------------------------------
@@ -450,7 +436,7 @@ def train(config: TrainConfig) -> TrainResult:
             with open(run_dir / "metrics.jsonl", "a") as f:
                 f.write(json.dumps(row) + "\n")
             board.epoch(row, optimizer.param_groups[0]["lr"])
-        if config.progress and rank == 0:
+            # One line per logged epoch, with or without progress bars.
             ae = row.get("val_alignment_error")
             print(
                 f"[{config.method}/{config.encoder} s{config.seed}] epoch {row['epoch']}: "
@@ -594,10 +580,8 @@ def train(config: TrainConfig) -> TrainResult:
 
 
 def main(argv: list[str] | None = None) -> int:
-    parser = argparse.ArgumentParser(prog="clfd train", description=__doc__.split("\n\n")[0])
-    add_config_arguments(parser)
-    args = parser.parse_args(argv)
-    config = load_config(args.config, overrides_from(args))
+    args = argument_parser().parse_args(argv)
+    config = load_config(args.config, flags.given(args, TrainConfig))
     result = train(config)
     if int(os.environ.get("RANK", "0")) == 0:
         print(

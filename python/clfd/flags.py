@@ -1,0 +1,92 @@
+"""Command-line flags from a config dataclass, as CleanRL's ``Args``: one flag per field
+(``batch_size`` is ``--batch-size``), its help text the docstring under the field, its allowed
+values (``field(metadata={"choices": ...})``) shown as ``{a,b,c}``, ``(required)`` where the
+field says ``metadata={"required": True}``, its default otherwise. Fields with
+``metadata={"cli": False}`` (values a program records, not settings) get no flag.
+
+A flag left unset parses to ``None``, so that a config file's value (``clfd train --config``)
+or the field's default applies: :func:`given`. Checking the values is the dataclass's own
+``validate()`` (:func:`check_choices` for the allowed values), one place whether they come from
+flags, a file or Python.
+"""
+
+from __future__ import annotations
+
+import argparse
+import ast
+import dataclasses
+import inspect
+import textwrap
+from typing import Any
+
+from clfd import InvalidInputError
+
+__all__ = ["add_arguments", "check_choices", "field_docs", "given"]
+
+
+def field_docs(cls: type) -> dict[str, str]:
+    """The docstring written under each field of the dataclass ``cls``, on one line."""
+    try:
+        source = textwrap.dedent(inspect.getsource(cls))
+    except (OSError, TypeError):  # no source (a frozen application): flags without help
+        return {}
+    body = ast.parse(source).body[0].body  # type: ignore[attr-defined]
+    docs = {}
+    for node, after in zip(body, body[1:], strict=False):
+        if (
+            isinstance(node, ast.AnnAssign)
+            and isinstance(node.target, ast.Name)
+            and isinstance(after, ast.Expr)
+            and isinstance(after.value, ast.Constant)
+            and isinstance(after.value.value, str)
+        ):
+            docs[node.target.id] = " ".join(after.value.value.split())
+    return docs
+
+
+def add_arguments(parser: argparse.ArgumentParser, cls: type) -> None:
+    """One flag per field of the dataclass ``cls`` (see the module)."""
+    docs = field_docs(cls)
+    for f in dataclasses.fields(cls):
+        if not f.metadata.get("cli", True):
+            continue
+        flag = "--" + f.name.replace("_", "-")
+        default = f.default_factory() if f.default is dataclasses.MISSING else f.default  # type: ignore[misc]
+        text = docs.get(f.name, "")
+        if f.metadata.get("required"):
+            text += " (required)"
+        elif "(default" not in text:
+            shown = ("on" if default else "off") if isinstance(default, bool) else default
+            shown = "none" if shown == "" else shown
+            text += f" (default: {shown})"
+        text = text.strip().replace("%", "%%")
+        choices = f.metadata.get("choices")
+        metavar = "{" + ",".join(choices) + "}" if choices else None
+        if f.type == "bool":
+            parser.add_argument(flag, action=argparse.BooleanOptionalAction, help=text)
+        elif f.type == "list[str]":
+            parser.add_argument(
+                flag,
+                type=lambda s: [c for c in s.split(",") if c],
+                metavar="A,B,...",
+                help=f"comma-separated: {text}",
+            )
+        else:
+            kind = {"int": int, "float": float}.get(str(f.type), str)
+            parser.add_argument(flag, type=kind, metavar=metavar, help=text)
+
+
+def given(args: argparse.Namespace, cls: type) -> dict[str, Any]:
+    """The fields of ``cls`` set on the command line (unset flags left out)."""
+    values = {f.name: getattr(args, f.name, None) for f in dataclasses.fields(cls)}
+    return {k: v for k, v in values.items() if v is not None}
+
+
+def check_choices(config: Any) -> None:
+    """Raises InvalidInputError for a field outside its ``choices``."""
+    for f in dataclasses.fields(config):
+        allowed = f.metadata.get("choices")
+        if allowed is not None and getattr(config, f.name) not in allowed:
+            raise InvalidInputError(
+                f"{f.name} must be one of {', '.join(allowed)}, got {getattr(config, f.name)!r}"
+            )
