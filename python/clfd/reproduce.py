@@ -5,7 +5,10 @@
 3. evaluate each run's best checkpoint: test-split alignment error and stage classification,
 4. train DDPG + HER agents on each method's embeddings and an oracle (box position goal),
 5. write ``report.md`` with the tables beside the paper's numbers, the plots, the configs,
-   the software versions, the rendering adapter and the wall times.
+   the software versions, the rendering adapter and the wall times (:mod:`clfd.report`).
+
+:func:`reproduce` calls one function per stage in turn (:func:`make_data`,
+:func:`train_encoders`, :func:`evaluate_encoders`, :func:`train_agents`, then the report's).
 
 Every stage keeps its results in ``DIR`` (``runs/``, ``eval/``, ``rl/``), so a rerun resumes where a
 kill stopped it and only redoes what is missing.
@@ -19,9 +22,9 @@ import json
 import math
 import os
 import pathlib
-import platform
 import sys
 import time
+from collections.abc import Callable
 from dataclasses import dataclass, field
 from typing import Any
 
@@ -29,22 +32,18 @@ import numpy as np
 import torch
 
 import clfd
-from clfd import data, metrics, suite
+from clfd import data, report, suite
 from clfd.config import METHODS, TrainConfig
-from clfd.embed import Encoder, load_checkpoint
+from clfd.embed import load_checkpoint
 from clfd.encoders import ProjectionHead, build_encoder
 from clfd.evaluate import (
-    STAGE_GROUPS,
     StageSet,
-    compare,
-    mean_interval,
-    plot_alignment_curves,
-    plot_embedding_projection,
-    plot_nearest_neighbours,
     split_alignment_error,
     stage_classification,
-    wilson_interval,
 )
+from clfd.report import PAPER_ALIGNMENT as PAPER_ALIGNMENT
+from clfd.report import PAPER_STAGE as PAPER_STAGE
+from clfd.report import claims_table, read_jsonl, run_name
 from clfd.rl import RLConfig, plot_rewards, train_agent
 from clfd.train import (
     Trainable,
@@ -55,15 +54,6 @@ from clfd.train import (
 )
 
 __all__ = ["PROFILES", "Profile", "reproduce"]
-
-# The paper's numbers (Tables 1 and 2), shown beside ours and labelled as the paper's.
-PAPER_ALIGNMENT = {
-    ("PickPlace", "resnet18"): {"tcn": 24.98, "cmc": 12.79, "clfd": 16.82},
-    ("PickPlace", "tcn"): {"tcn": 15.35, "cmc": 4.45, "clfd": 1.90},
-    ("Pouring", "resnet18"): {"tcn": 27.20, "cmc": 27.80, "clfd": 23.28},
-    ("Pouring", "tcn"): {"tcn": 26.74, "cmc": 24.57, "clfd": 19.84},
-}
-PAPER_STAGE = {"seen": 100.0, "seen+unseen": 99.41, "unseen": 98.69}  # CLfD, TCN encoder
 
 
 @dataclass(frozen=True)
@@ -262,44 +252,12 @@ def _timed_rates(
     return rate
 
 
-def _run_name(method: str, encoder: str, seed: int) -> str:
-    return f"{method}-{encoder}-s{seed}"
-
-
-def _read_jsonl(path: pathlib.Path) -> list[dict[str, Any]]:
-    return [json.loads(x) for x in path.read_text().splitlines() if x.strip()]
-
-
 # Bump when an evaluation row changes shape: cached rows of another format are recomputed.
 EVAL_FORMAT = 2
 
 
-def _cell(summary: dict[str, Any], unit: str = "") -> str:
-    """``mean [lo, hi]`` (95 % interval), or ``value (1 seed)`` where there is none."""
-    if summary["ci95"] is None:
-        return f"{summary['mean']:.2f}{unit} (1 seed)"
-    lo, hi = summary["ci95"]
-    return f"{summary['mean']:.2f}{unit} [{lo:.2f}, {hi:.2f}]"
-
-
-def _proportion(correct: list[int], n: list[int]) -> dict[str, Any]:
-    """Mean percentage over seeds with one 95 % interval for every proportion in the report
-    (accuracies, success rates): the Wilson interval of the pooled counts, widened to the
-    t-interval over seeds where there are two or more (so seed-to-seed spread counts too)."""
-    rates = [100 * c / m for c, m in zip(correct, n, strict=True)]
-    summary = mean_interval(rates, bounds=(0.0, 100.0))
-    lo, hi = wilson_interval(sum(correct), sum(n))
-    if summary["ci95"] is not None:
-        lo, hi = min(lo, summary["ci95"][0]), max(hi, summary["ci95"][1])
-    summary["ci95"] = [lo, hi]
-    summary["images"] = sum(n)
-    return summary
-
-
-def _alignment_verdict(clfd: dict[str, Any], other: dict[str, Any]) -> str:
-    if clfd["ci95"] is None or other["ci95"] is None:
-        return "no verdict (1 seed, no interval)"
-    return compare(clfd["ci95"], other["ci95"], lower_is_better=True)
+Say = Callable[[str], None]
+Run = tuple[str, str, int]  # method, encoder, seed
 
 
 def reproduce(
@@ -316,20 +274,8 @@ def reproduce(
     wall: dict[str, float] = {}
     say = (lambda msg: print(msg, file=sys.stderr, flush=True)) if progress else (lambda m: None)
 
-    # 1. Data --------------------------------------------------------------------------------
     start = time.perf_counter()
-    data_path = pathlib.Path(data_dir) if data_dir else out / "data"
-    if data_dir is None:
-        say(f"[1/5] data set: {profile.demos} demos at {profile.resolution} px -> {data_path}")
-        report = data.generate(
-            data_path,
-            demos=profile.demos,
-            resolution=profile.resolution,
-            splits=profile.splits,
-            progress=progress,
-        )
-        if report["given_up"]:
-            raise RuntimeError(f"data generation gave up: {report}")
+    data_path = make_data(profile, out, data_dir, say=say, progress=progress)
     store = data.DemoStore(str(data_path))
     seen = [c for c in profile.seen_cameras if c in store.cameras]
     if len(seen) < 2:
@@ -337,11 +283,88 @@ def reproduce(
     unseen = [c for c in store.cameras if c not in seen]
     wall["data"] = time.perf_counter() - start
 
-    # 2. Training ----------------------------------------------------------------------------
     start = time.perf_counter()
     runs = [(m, e, s) for e in profile.encoders for m in profile.methods for s in profile.seeds]
+    train_encoders(profile, out, data_path, runs, seen, say=say, progress=progress)
+    wall["training"] = time.perf_counter() - start
+
+    start = time.perf_counter()
+    results, stage_sets = evaluate_encoders(profile, out, store, runs, seen, say=say)
+    wall["evaluation"] = time.perf_counter() - start
+
+    start = time.perf_counter()
+    rl_results = train_agents(profile, out, data_path, store, seen, say=say, progress=progress)
+    wall["reinforcement learning"] = time.perf_counter() - start
+
+    start = time.perf_counter()
+    say("[5/5] report")
+    figures = report.figures(profile, out, store, runs, seen)
+    wall["report"] = time.perf_counter() - start
+    path = report.write_report(
+        profile,
+        out,
+        store,
+        data_path,
+        seen,
+        unseen,
+        runs,
+        results,
+        figures,
+        wall,
+        stage_sets,
+        rl_results,
+    )
+    rl_rows = {
+        label: [{k: v for k, v in r.items() if k != "rewards"} for r in agent_runs]
+        for label, agent_runs in rl_results.items()
+    }
+    if profile.suite:  # the temporal suite, as its own section (clfd.suite)
+        say("[5/5] temporal evaluation suite")
+        suites = suite.evaluate_runs(out, store, runs, seen=seen, seeds=profile.seeds, say=say)
+        suite.add_to_report(path, suite.report_section(suites))
+    (out / "results.json").write_text(json.dumps({"runs": results, "rl": rl_rows}, indent=2))
+    return path
+
+
+def make_data(
+    profile: Profile,
+    out: pathlib.Path,
+    data_dir: str | os.PathLike[str] | None,
+    *,
+    say: Say,
+    progress: bool,
+) -> pathlib.Path:
+    """Stage 1: the data set, ``data_dir`` when given, else generated (or resumed) in
+    ``out/data``; returns its path."""
+    data_path = pathlib.Path(data_dir) if data_dir else out / "data"
+    if data_dir is None:
+        say(f"[1/5] data set: {profile.demos} demos at {profile.resolution} px -> {data_path}")
+        generated = data.generate(
+            data_path,
+            demos=profile.demos,
+            resolution=profile.resolution,
+            splits=profile.splits,
+            progress=progress,
+        )
+        if generated["given_up"]:
+            raise RuntimeError(f"data generation gave up: {generated}")
+    return data_path
+
+
+def train_encoders(
+    profile: Profile,
+    out: pathlib.Path,
+    data_path: pathlib.Path,
+    runs: list[Run],
+    seen: list[str],
+    *,
+    say: Say,
+    progress: bool,
+) -> None:
+    """Stage 2: every run of ``runs`` trained (or resumed) on the ``seen`` cameras into
+    ``out/runs/<run>``."""
     for k, (method, encoder, seed) in enumerate(runs):
-        name = _run_name(method, encoder, seed)
+        name = run_name(method, encoder, seed)
         say(f"[2/5] training {k + 1}/{len(runs)}: {name}")
         train(
             TrainConfig(
@@ -360,10 +383,20 @@ def reproduce(
                 progress=progress,
             )
         )
-    wall["training"] = time.perf_counter() - start
 
-    # 3. Evaluation --------------------------------------------------------------------------
-    start = time.perf_counter()
+
+def evaluate_encoders(
+    profile: Profile,
+    out: pathlib.Path,
+    store: data.DemoStore,
+    runs: list[Run],
+    seen: list[str],
+    *,
+    say: Say,
+) -> tuple[dict[str, dict[str, Any]], dict[int, StageSet]]:
+    """Stage 3: each run's best checkpoint evaluated (test-split alignment error, stage
+    classification where the demos have robot state), each row cached in
+    ``out/eval/<run>.json``; returns the rows by run name and the stage sets by seed."""
     has_stages = all(d["has_robot_state"] for d in store.demos())
     stage_sets: dict[int, StageSet] = {}
     if has_stages:  # one draw per seed: the seed follows every random choice of a run
@@ -373,7 +406,7 @@ def reproduce(
             )
     results: dict[str, dict[str, Any]] = {}
     for method, encoder, seed in runs:
-        name = _run_name(method, encoder, seed)
+        name = run_name(method, encoder, seed)
         cached = out / "eval" / f"{name}.json"
         best = out / "runs" / name / "best.pt"
         if cached.exists() and cached.stat().st_mtime >= best.stat().st_mtime:
@@ -383,7 +416,7 @@ def reproduce(
                 continue
         say(f"[3/5] evaluating {name}")
         model, config = load_checkpoint(best)
-        history = _read_jsonl(out / "runs" / name / "metrics.jsonl")
+        history = read_jsonl(out / "runs" / name / "metrics.jsonl")
         trained = [r for r in history if r["epoch"] > 0]
         best_row = min(trained, key=lambda r: r["val_alignment_error"])
         test = split_alignment_error(model, config, store, seen)
@@ -415,10 +448,23 @@ def reproduce(
         cached.parent.mkdir(exist_ok=True)
         cached.write_text(json.dumps(row, indent=2))
         results[name] = row
-    wall["evaluation"] = time.perf_counter() - start
+    return results, stage_sets
 
-    # 4. Reinforcement learning ----------------------------------------------------------------
-    start = time.perf_counter()
+
+def train_agents(
+    profile: Profile,
+    out: pathlib.Path,
+    data_path: pathlib.Path,
+    store: data.DemoStore,
+    seen: list[str],
+    *,
+    say: Say,
+    progress: bool,
+) -> dict[str, list[dict[str, Any]]]:
+    """Stage 4: DDPG + HER agents on each method's embeddings and the oracle, into
+    ``out/rl/<run>`` (none without robot state or RL episodes); returns their results by
+    method."""
+    has_stages = all(d["has_robot_state"] for d in store.demos())
     rl_results: dict[str, list[dict[str, Any]]] = {}
     rl_encoder = profile.rl_encoder if profile.rl_encoder in profile.encoders else None
     if has_stages and profile.rl_episodes > 0:
@@ -427,7 +473,7 @@ def reproduce(
         agents.append(("oracle", ""))
         for label, encoder in agents:
             for seed in profile.rl_seeds if profile.rl_seeds is not None else profile.seeds:
-                run = _run_name(label, encoder, seed) if encoder else f"oracle-s{seed}"
+                run = run_name(label, encoder, seed) if encoder else f"oracle-s{seed}"
                 say(f"[4/5] DDPG + HER, {profile.rl_stage} stage: {run}")
                 rl_results.setdefault(label, []).append(
                     train_agent(
@@ -455,487 +501,7 @@ def reproduce(
             out / "rl-rewards.png",
             f"DDPG + HER, {profile.rl_stage} stage",
         )
-    wall["reinforcement learning"] = time.perf_counter() - start
-
-    # 5. Report ------------------------------------------------------------------------------
-    start = time.perf_counter()
-    say("[5/5] report")
-    figures = _figures(profile, out, store, runs, seen)
-    wall["report"] = time.perf_counter() - start
-    path = _write_report(
-        profile,
-        out,
-        store,
-        data_path,
-        seen,
-        unseen,
-        runs,
-        results,
-        figures,
-        wall,
-        stage_sets,
-        rl_results,
-    )
-    rl_rows = {
-        label: [{k: v for k, v in r.items() if k != "rewards"} for r in agent_runs]
-        for label, agent_runs in rl_results.items()
-    }
-    if profile.suite:  # the temporal suite, as its own section (clfd.suite)
-        say("[5/5] temporal evaluation suite")
-        suites = suite.evaluate_runs(out, store, runs, seen=seen, seeds=profile.seeds, say=say)
-        suite.add_to_report(path, suite.report_section(suites))
-    (out / "results.json").write_text(json.dumps({"runs": results, "rl": rl_rows}, indent=2))
-    return path
-
-
-def _figures(
-    profile: Profile, out: pathlib.Path, store: data.DemoStore, runs: list, seen: list[str]
-) -> dict[str, str]:
-    figures = {}
-    for encoder in profile.encoders:
-        histories = {
-            m: [
-                _read_jsonl(out / "runs" / _run_name(m, encoder, s) / "metrics.jsonl")
-                for s in profile.seeds
-            ]
-            for m in profile.methods
-        }
-        name = f"alignment-curves-{encoder}.png"
-        plot_alignment_curves(histories, out / name, f"{encoder} encoder")
-        figures[f"Validation alignment error over epochs ({encoder})"] = name
-    test_demo = [i for i, d in enumerate(store.demos()) if d["split"] == "test"][0]
-    embeddings = {}
-    for method, encoder, seed in runs:
-        if seed != profile.seeds[0]:
-            continue
-        trained = Encoder.load(out / "runs" / _run_name(method, encoder, seed) / "best.pt")
-        views = trained.embed_demos(store, [test_demo], seen)[0]
-        embeddings[f"{method} / {encoder}"] = views
-    plot_embedding_projection(embeddings, seen, out / "embeddings-pca.png", "pca")
-    figures["PCA of one test demo's embeddings (colour: time, marker: camera)"] = (
-        "embeddings-pca.png"
-    )
-    try:
-        import sklearn  # noqa: F401
-
-        plot_embedding_projection(embeddings, seen, out / "embeddings-tsne.png", "tsne")
-        figures["t-SNE of the same embeddings"] = "embeddings-tsne.png"
-    except ImportError:
-        pass
-    best_clfd = f"clfd / {profile.encoders[0]}"
-    if best_clfd in embeddings:
-        views = embeddings[best_clfd]
-        plot_nearest_neighbours(
-            store,
-            test_demo,
-            (seen[0], views[0]),
-            (seen[1], views[1]),
-            out / "nearest-neighbours.png",
-        )
-        figures[
-            f"Nearest neighbours across cameras ({best_clfd}, test demo; green: within "
-            "5 % of the demo's length)"
-        ] = "nearest-neighbours.png"
-    return figures
-
-
-def _versions() -> dict[str, str]:
-    import torch
-
-    return {
-        "clfd": clfd.__version__,
-        "python": platform.python_version(),
-        "torch": torch.__version__,
-        "numpy": np.__version__,
-        "platform": platform.platform(),
-        "cpu threads": str(torch.get_num_threads()),
-        "cuda": torch.cuda.get_device_name(0) if torch.cuda.is_available() else "none",
-        "metric kernels": metrics.instruction_set(),
-    }
-
-
-def _adapter() -> str:
-    try:
-        return str(clfd._native.render_throughput(16, 0.05)["adapter"])
-    except Exception as e:  # a machine without any adapter can still report
-        return f"unavailable ({e})"
-
-
-def _alignment_summaries(
-    profile: Profile, results: dict[str, dict[str, Any]], encoder: str, method: str
-) -> dict[str, dict[str, Any]]:
-    rows = [results[_run_name(method, encoder, s)] for s in profile.seeds]
-    keys = (
-        "best_val_alignment_error",
-        "test_alignment_error",
-        "test_alignment_error_raw",
-        "untrained_val_alignment_error",
-    )
-    return {k: mean_interval([r[k] for r in rows], bounds=(0.0, 100.0)) for k in keys}
-
-
-def _stage_summary(
-    profile: Profile, results: dict[str, dict[str, Any]], encoder: str, method: str
-) -> dict[str, dict[str, dict[str, Any]]]:
-    """``out[classifier][group]``: :func:`_proportion` over seeds."""
-    rows = [results[_run_name(method, encoder, s)]["stage"] for s in profile.seeds]
-    return {
-        k: {
-            g: _proportion([r[k][g]["correct"] for r in rows], [r[k][g]["n"] for r in rows])
-            for g in rows[0][k]
-        }
-        for k in rows[0]
-    }
-
-
-def _rl_summary(runs: list[dict[str, Any]]) -> dict[str, Any]:
-    return _proportion(
-        [round(r["eval_success_rate"] * r["eval_episodes"]) for r in runs],
-        [r["eval_episodes"] for r in runs],
-    )
-
-
-def _threshold_verdict(summary: dict[str, Any], threshold: float) -> str:
-    lo, hi = summary["ci95"]
-    if lo >= threshold:
-        return "holds"
-    if hi < threshold:
-        return "does not hold"
-    return f"undecided (interval spans {threshold:.0f} %)"
-
-
-def _claims(
-    profile: Profile,
-    results: dict[str, dict[str, Any]],
-    stage_sets: dict[int, StageSet],
-    rl_results: dict[str, list[dict[str, Any]]],
-    unseen: list[str],
-) -> list[str]:
-    """The paper's claims beside our figures, each with a verdict that rests on intervals."""
-    lines = [
-        "## Claims",
-        "",
-        "Each of the paper's claims beside our figure and its 95 % interval. A verdict of "
-        "*beats* or *holds* is given only where the intervals separate (or clear the stated "
-        "threshold); *tie within noise* otherwise. Alignment: test-split error of the best "
-        "validation checkpoint, t-interval over seeds. Proportions: see *Statistics* below.",
-        "",
-        "| claim (paper's figure) | ours | verdict |",
-        "|---|---|---|",
-    ]
-    if "clfd" in profile.methods:
-        for encoder in profile.encoders:
-            ours = _alignment_summaries(profile, results, encoder, "clfd")["test_alignment_error"]
-            paper = PAPER_ALIGNMENT[("PickPlace", encoder)]
-            for other in (m for m in profile.methods if m != "clfd" and m in paper):
-                theirs = _alignment_summaries(profile, results, encoder, other)
-                theirs = theirs["test_alignment_error"]
-                lines.append(
-                    f"| alignment, {encoder} encoder: CLfD below {other.upper()} "
-                    f"({paper['clfd']:.2f} vs {paper[other]:.2f} %) | "
-                    f"{_cell(ours, ' %')} vs {_cell(theirs, ' %')} | "
-                    f"{_alignment_verdict(ours, theirs)} |"
-                )
-    stage_encoder = "tcn" if "tcn" in profile.encoders else profile.encoders[0]
-    if stage_sets and unseen and "clfd" in profile.methods:
-        summary = _stage_summary(profile, results, stage_encoder, "clfd")["mlp"]
-        for group, paper in (("unseen", PAPER_STAGE["unseen"]), ("seen->unseen", None)):
-            label = (
-                f"stage classification on unseen cameras, trained on unseen ({paper} %)"
-                if paper
-                else "stage classification trained on seen cameras, tested on unseen "
-                "(viewpoint invariance; not in the paper)"
-            )
-            lines.append(
-                f"| {label}, CLfD, {stage_encoder} encoder, MLP, holds at >= 90 % | "
-                f"{_cell(summary[group], ' %')} | {_threshold_verdict(summary[group], 90)} |"
-            )
-    if "clfd" in rl_results and len(set(rl_results) - {"clfd", "oracle"}):
-        clfd = _rl_summary(rl_results["clfd"])
-        others = {m: _rl_summary(rl_results[m]) for m in rl_results if m not in ("clfd",)}
-        versus = [f"{m.upper()} {_cell(s, ' %')}" for m, s in others.items() if m != "oracle"]
-        beaten = [
-            compare(clfd["ci95"], s["ci95"], lower_is_better=False)
-            for m, s in others.items()
-            if m != "oracle"
-        ]
-        if clfd["mean"] == 0:
-            verdict = "does not hold (the CLfD agent never succeeded)"
-        elif all(v == "beats" for v in beaten):
-            verdict = "holds"
-        elif any(v == "loses" for v in beaten):
-            verdict = "does not hold"
-        else:
-            verdict = "tie within noise"
-        oracle = f"; oracle {_cell(others['oracle'], ' %')}" if "oracle" in others else ""
-        lines.append(
-            f"| RL, {profile.rl_stage} stage: the CLfD-rewarded agent succeeds where TCN and "
-            f"CMC do not | CLfD {_cell(clfd, ' %')} vs {', '.join(versus)}{oracle} | "
-            f"{verdict} |"
-        )
-    return lines
-
-
-def _write_report(
-    profile: Profile,
-    out: pathlib.Path,
-    store: data.DemoStore,
-    data_path: pathlib.Path,
-    seen: list[str],
-    unseen: list[str],
-    runs: list,
-    results: dict[str, dict[str, Any]],
-    figures: dict[str, str],
-    wall: dict[str, float],
-    stage_sets: dict[int, StageSet],
-    rl_results: dict[str, list[dict[str, Any]]],
-) -> pathlib.Path:
-    manifest = data.manifest(store)
-    source = manifest.get("source", "clfd-sim")
-    dataset = "PickPlace" if source.startswith("clfd-sim") else source
-    seeds = list(profile.seeds)
-    lines = [f"# CLfD reproduction: `{profile.name}` profile", ""]
-    lines += [f"> {note}" for note in profile.notes] + [""]
-    lines += [
-        f"Data: `{data_path}`, {len(store)} demos ({manifest.get('source', '?')}), "
-        f"{store.width}x{store.height} px, cameras {', '.join(store.cameras)}. Encoders are "
-        f"trained on the seen cameras **{', '.join(seen)}**; unseen: {', '.join(unseen) or '-'}. "
-        "Encoders start from random initialisation (no ImageNet weights on this machine; the "
-        f"paper pre-trains on ImageNet). Seeds: {seeds} (n = {len(seeds)}).",
-        "",
-    ]
-    if dataset == "PickPlace":
-        lines += _claims(profile, results, stage_sets, rl_results, unseen) + [""]
-    lines += [
-        "## Statistics",
-        "",
-        "- Cells are `mean [95 % interval]` over seeds. Alignment errors: Student's t-interval "
-        "of the mean over seeds (none with one seed: `(1 seed)`, and no verdict). "
-        "Accuracies and success rates: the Wilson interval of the counts pooled over seeds, "
-        "widened to the t-interval over seeds where n >= 2.",
-        "- Every random choice of a run follows its seed: training, the stage-classification "
-        "draw and classifiers, and the RL agent.",
-        "- Alignment error is measured on L2-normalised embeddings (nearest neighbours by "
-        "cosine similarity) for every method, the geometry all three losses train in; the "
-        "raw-embedding error is the secondary column.",
-        "- The best checkpoint is the trained epoch with the lowest validation error (the "
-        "untrained epoch 0 never competes).",
-        "",
-        "## Alignment error (Table 1)",
-        "",
-        "Percent, lower is better. *val*: the lowest validation error over trained epochs (what "
-        "the paper reports; optimistic, since it also picks the checkpoint); *test*: the "
-        "test-split error of that checkpoint (what the verdicts use); *test raw*: the same on "
-        "unnormalised embeddings. All over every ordered pair of seen cameras.",
-        "",
-        "| data set | encoder | method | untrained (val) | val | test | test raw |",
-        "|---|---|---|---|---|---|---|",
-    ]
-    for encoder in profile.encoders:
-        for method in profile.methods:
-            s = _alignment_summaries(profile, results, encoder, method)
-            lines.append(
-                f"| {dataset} | {encoder} | {method.upper()} | "
-                f"{_cell(s['untrained_val_alignment_error'])} | "
-                f"{_cell(s['best_val_alignment_error'])} | {_cell(s['test_alignment_error'])} | "
-                f"{_cell(s['test_alignment_error_raw'])} |"
-            )
-    unconverged = [
-        f"{name} (epoch {r['best_epoch']})"
-        for name, r in results.items()
-        if r["best_epoch"] == r["last_epoch"]
-    ]
-    lines += [
-        "",
-        "**Not converged** (best epoch is the last one: more epochs would likely lower the "
-        "error): " + (", ".join(unconverged) if unconverged else "none") + ".",
-    ]
-    if "cmc" in profile.methods:
-        lines += [
-            "",
-            "CMC's memory banks start from one pass of the untrained encoder over every "
-            "training (camera, step), not from random vectors as in the reference CMC (which "
-            "trains for hundreds of epochs): at small budgets most random entries would never "
-            "be written.",
-        ]
-    lines += [
-        "",
-        "The paper's Table 1 (ImageNet-pretrained, 1000 epochs; **paper's numbers**, not ours):",
-        "",
-        "| data set | encoder | TCN | CMC | CLfD |",
-        "|---|---|---|---|---|",
-    ]
-    for (ds, enc), v in PAPER_ALIGNMENT.items():
-        lines.append(f"| {ds} | {enc} | {v['tcn']:.2f} | {v['cmc']:.2f} | {v['clfd']:.2f} |")
-
-    if stage_sets:
-        first = stage_sets[seeds[0]]
-        groups = [g for g in STAGE_GROUPS if unseen or g == "seen"]
-        sample = _stage_summary(profile, results, profile.encoders[0], profile.methods[0])["mlp"]
-        counts = ", ".join(f"{g} {sample[g]['images']}" for g in groups if g in sample)
-        lines += [
-            "",
-            "## Stage classification (Table 2)",
-            "",
-            f"Pick/place accuracy in percent on frozen embeddings. Per seed: {len(first.train)} "
-            f"training images (train and val demos) and {len(first.test)} test images (test "
-            f"demos), balanced over the 2 stages and the {len(first.cameras)} cameras. As in "
-            "the paper, one classifier per group of cameras, trained and tested within it "
-            "(*seen*, *seen+unseen*, *unseen*); *seen->unseen* is trained on the seen cameras "
-            "only and tested on the unseen ones: the test of viewpoint invariance. "
-            f"{profile.stage_epochs} full-batch epochs. Seen: {', '.join(seen)}; unseen: "
-            f"{', '.join(unseen)}. Test images per cell, pooled over seeds: {counts}.",
-            "",
-        ]
-        for classifier, title in (
-            ("mlp", "MLP (2 fully connected layers)"),
-            ("linear", "linear probe"),
-        ):
-            lines += [
-                f"{title}:",
-                "",
-                "| encoder | method | " + " | ".join(groups) + " |",
-                "|---|---|" + "---|" * len(groups),
-            ]
-            for encoder in profile.encoders:
-                for method in profile.methods:
-                    summary = _stage_summary(profile, results, encoder, method)[classifier]
-                    cells = [_cell(summary[g]) if g in summary else "-" for g in groups]
-                    lines.append(f"| {encoder} | {method.upper()} | " + " | ".join(cells) + " |")
-            lines.append("")
-        lines += [
-            "The paper's Table 2 (CLfD, TCN encoder; **paper's numbers**): "
-            + ", ".join(f"{k} {v}" for k, v in PAPER_STAGE.items())
-            + ".",
-        ]
-    else:
-        lines += [
-            "",
-            "## Stage classification",
-            "",
-            "Skipped: the data set has no stage labels "
-            "(demos without robot state, e.g. imported video).",
-        ]
-
-    if rl_results:
-        eval_episodes = profile.rl_eval_episodes
-        first = next(iter(rl_results.values()))[0]
-        agent_steps = first.get("max_steps", profile.rl_max_steps)
-        action_text = (
-            "joint-velocity actions (the paper's)"
-            if profile.rl_actions == "joint"
-            else "end-effector actions (gripper displacement, yaw and gripper, through the "
-            "world's IK; the paper uses joint velocities)"
-        )
-        demo_text = (
-            f"{profile.rl_demo_episodes} goal-demo episodes seeding the replay buffer"
-            + (
-                f" with a cloning loss of weight {profile.rl_demo_cloning}"
-                if profile.rl_demo_cloning
-                else ""
-            )
-            if profile.rl_demo_episodes
-            else "no demonstrations (the paper's setting)"
-        )
-        scripted = profile.rl_scenes == "scripted"
-        scene_text = (
-            "Every training episode is a fresh scene (box and goal drawn from a new seed), its "
-            "goal frame made by the scripted demonstrator there."
-            if scripted
-            else "Training episodes take the test demos' scenes and goal frames."
-        )
-        lines += [
-            "",
-            f"## Reinforcement learning ({profile.rl_stage} stage)",
-            "",
-            f"DDPG + HER (stable-baselines3, gamma 0.99), {profile.rl_episodes} episodes of "
-            f"{agent_steps} steps per agent and seed, {action_text}, {demo_text}, reward "
-            f"-||f(s_t) - f(s_g)|| on the embeddings of camera {seen[0]}; the oracle's goal is "
-            "the true box position. "
-            "Success is the task's own test, the one that switches the world to the place "
-            "stage (box held, 2 cm clear of the table) or, for place, the box at rest on the "
-            f"goal. {scene_text} Evaluation: {eval_episodes} episodes per seed on held-out "
-            f"{'scenes (seeds training never draws)' if scripted else 'validation demos'}, "
-            "deterministic policy.",
-            "",
-            "| agent | seeds | evaluation success | success, last 100 training episodes | "
-            "evaluation mean reward | env steps/s |",
-            "|---|---|---|---|---|---|",
-        ]
-        for label, agent_runs in rl_results.items():
-            train_success = mean_interval([100 * r["train_success_last_100"] for r in agent_runs])
-            reward = mean_interval([r["eval_mean_reward"] for r in agent_runs])
-            speed = np.mean([r["env_steps_per_s"] for r in agent_runs])
-            lines.append(
-                f"| {label} | {len(agent_runs)} | {_cell(_rl_summary(agent_runs), ' %')} | "
-                f"{train_success['mean']:.0f} % | {_cell(reward)} | {speed:.0f} |"
-            )
-        lines += [
-            "",
-            "Rewards of different encoders live in different embedding spaces, so "
-            "compare success rates across agents, and reward curves only within one."
-            + (
-                ""
-                if set(rl_results) - {"clfd", "oracle"}
-                else " This profile runs no TCN or CMC agent, so the claims table has no RL "
-                "row (the standard profile and `python -m clfd.bench.rl` have them)."
-            ),
-        ]
-        figures["Accumulated reward per episode (DDPG + HER, first seed)"] = "rl-rewards.png"
-
-    lines += ["", "## Pictures", ""]
-    for caption, name in figures.items():
-        lines += [f"**{caption}**", "", f"![{caption}]({name})", ""]
-
-    lines += [
-        "## Runs",
-        "",
-        "| run | train wall time | training img/s | untrained val AE | best epoch / last |",
-        "|---|---|---|---|---|",
-    ]
-    for method, encoder, seed in runs:
-        r = results[_run_name(method, encoder, seed)]
-        lines.append(
-            f"| {_run_name(method, encoder, seed)} | {r['train_wall_s']:.0f} s | "
-            f"{r['images_per_s']:.0f} | {r['untrained_val_alignment_error']:.2f} % | "
-            f"{r['best_epoch']} / {r['last_epoch']} |"
-        )
-    lines += [
-        "",
-        "Wall time of this invocation (a resumed run only counts what it redid): "
-        + ", ".join(f"{k} {v:.0f} s" for k, v in wall.items())
-        + ".",
-    ]
-    lines += ["", "## Environment", "", f"- rendering adapter: {_adapter()}"]
-    lines += [f"- {k}: {v}" for k, v in _versions().items()]
-    first = _run_name(*runs[0])
-    config = json.loads((out / "runs" / first / "config.json").read_text())
-    lines += [
-        "",
-        "## Configs",
-        "",
-        f"Profile (`profile.json`) and the config of `{first}` "
-        "(every run's is in `runs/<run>/config.json`; they differ in method, encoder, "
-        "seed and image size):",
-        "",
-        "```json",
-        json.dumps(config, indent=2),
-        "```",
-        "",
-    ]
-    path = out / "report.md"
-    path.write_text("\n".join(lines))
-    return path
-
-
-def claims_table(report_path: str | os.PathLike[str]) -> str:
-    """The claims section of a finished report (printed at the end of a run)."""
-    lines = pathlib.Path(report_path).read_text().splitlines()
-    if "## Claims" not in lines:
-        return "(no claims table: the data set is not the simulated pick-and-place task)"
-    start = lines.index("## Claims")
-    end = next((i for i in range(start + 1, len(lines)) if lines[i].startswith("## ")), len(lines))
-    return "\n".join(line for line in lines[start:end] if line.startswith("|"))
+    return rl_results
 
 
 def main(argv: list[str] | None = None) -> int:

@@ -1,0 +1,528 @@
+"""The report of a reproduction, ``report.md``: the claims table with its verdicts, the
+tables beside the paper's numbers, the pictures, the statistics, the environment and the
+configs; written by :func:`write_report` from what ``clfd reproduce``'s stages left in its
+directory (``runs/``, ``eval/``, ``rl/``)."""
+
+from __future__ import annotations
+
+import json
+import os
+import pathlib
+import platform
+from typing import TYPE_CHECKING, Any
+
+import numpy as np
+
+import clfd
+from clfd import data, metrics
+from clfd.embed import Encoder
+from clfd.evaluate import (
+    STAGE_GROUPS,
+    StageSet,
+    compare,
+    mean_interval,
+    plot_alignment_curves,
+    plot_embedding_projection,
+    plot_nearest_neighbours,
+    wilson_interval,
+)
+
+if TYPE_CHECKING:
+    from clfd.reproduce import Profile
+
+__all__ = ["claims_table", "figures", "read_jsonl", "run_name", "write_report"]
+
+# The paper's numbers (Tables 1 and 2), shown beside ours and labelled as the paper's.
+PAPER_ALIGNMENT = {
+    ("PickPlace", "resnet18"): {"tcn": 24.98, "cmc": 12.79, "clfd": 16.82},
+    ("PickPlace", "tcn"): {"tcn": 15.35, "cmc": 4.45, "clfd": 1.90},
+    ("Pouring", "resnet18"): {"tcn": 27.20, "cmc": 27.80, "clfd": 23.28},
+    ("Pouring", "tcn"): {"tcn": 26.74, "cmc": 24.57, "clfd": 19.84},
+}
+PAPER_STAGE = {"seen": 100.0, "seen+unseen": 99.41, "unseen": 98.69}  # CLfD, TCN encoder
+
+
+def run_name(method: str, encoder: str, seed: int) -> str:
+    return f"{method}-{encoder}-s{seed}"
+
+
+def read_jsonl(path: pathlib.Path) -> list[dict[str, Any]]:
+    return [json.loads(x) for x in path.read_text().splitlines() if x.strip()]
+
+
+def _cell(summary: dict[str, Any], unit: str = "") -> str:
+    """``mean [lo, hi]`` (95 % interval), or ``value (1 seed)`` where there is none."""
+    if summary["ci95"] is None:
+        return f"{summary['mean']:.2f}{unit} (1 seed)"
+    lo, hi = summary["ci95"]
+    return f"{summary['mean']:.2f}{unit} [{lo:.2f}, {hi:.2f}]"
+
+
+def _proportion(correct: list[int], n: list[int]) -> dict[str, Any]:
+    """Mean percentage over seeds with one 95 % interval for every proportion in the report
+    (accuracies, success rates): the Wilson interval of the pooled counts, widened to the
+    t-interval over seeds where there are two or more (so seed-to-seed spread counts too)."""
+    rates = [100 * c / m for c, m in zip(correct, n, strict=True)]
+    summary = mean_interval(rates, bounds=(0.0, 100.0))
+    lo, hi = wilson_interval(sum(correct), sum(n))
+    if summary["ci95"] is not None:
+        lo, hi = min(lo, summary["ci95"][0]), max(hi, summary["ci95"][1])
+    summary["ci95"] = [lo, hi]
+    summary["images"] = sum(n)
+    return summary
+
+
+def _alignment_verdict(clfd: dict[str, Any], other: dict[str, Any]) -> str:
+    if clfd["ci95"] is None or other["ci95"] is None:
+        return "no verdict (1 seed, no interval)"
+    return compare(clfd["ci95"], other["ci95"], lower_is_better=True)
+
+
+def figures(
+    profile: Profile, out: pathlib.Path, store: data.DemoStore, runs: list, seen: list[str]
+) -> dict[str, str]:
+    figures = {}
+    for encoder in profile.encoders:
+        histories = {
+            m: [
+                read_jsonl(out / "runs" / run_name(m, encoder, s) / "metrics.jsonl")
+                for s in profile.seeds
+            ]
+            for m in profile.methods
+        }
+        name = f"alignment-curves-{encoder}.png"
+        plot_alignment_curves(histories, out / name, f"{encoder} encoder")
+        figures[f"Validation alignment error over epochs ({encoder})"] = name
+    test_demo = [i for i, d in enumerate(store.demos()) if d["split"] == "test"][0]
+    embeddings = {}
+    for method, encoder, seed in runs:
+        if seed != profile.seeds[0]:
+            continue
+        trained = Encoder.load(out / "runs" / run_name(method, encoder, seed) / "best.pt")
+        views = trained.embed_demos(store, [test_demo], seen)[0]
+        embeddings[f"{method} / {encoder}"] = views
+    plot_embedding_projection(embeddings, seen, out / "embeddings-pca.png", "pca")
+    figures["PCA of one test demo's embeddings (colour: time, marker: camera)"] = (
+        "embeddings-pca.png"
+    )
+    try:
+        import sklearn  # noqa: F401
+
+        plot_embedding_projection(embeddings, seen, out / "embeddings-tsne.png", "tsne")
+        figures["t-SNE of the same embeddings"] = "embeddings-tsne.png"
+    except ImportError:
+        pass
+    best_clfd = f"clfd / {profile.encoders[0]}"
+    if best_clfd in embeddings:
+        views = embeddings[best_clfd]
+        plot_nearest_neighbours(
+            store,
+            test_demo,
+            (seen[0], views[0]),
+            (seen[1], views[1]),
+            out / "nearest-neighbours.png",
+        )
+        figures[
+            f"Nearest neighbours across cameras ({best_clfd}, test demo; green: within "
+            "5 % of the demo's length)"
+        ] = "nearest-neighbours.png"
+    return figures
+
+
+def _versions() -> dict[str, str]:
+    import torch
+
+    return {
+        "clfd": clfd.__version__,
+        "python": platform.python_version(),
+        "torch": torch.__version__,
+        "numpy": np.__version__,
+        "platform": platform.platform(),
+        "cpu threads": str(torch.get_num_threads()),
+        "cuda": torch.cuda.get_device_name(0) if torch.cuda.is_available() else "none",
+        "metric kernels": metrics.instruction_set(),
+    }
+
+
+def _adapter() -> str:
+    try:
+        return str(clfd._native.render_throughput(16, 0.05)["adapter"])
+    except Exception as e:  # a machine without any adapter can still report
+        return f"unavailable ({e})"
+
+
+def _alignment_summaries(
+    profile: Profile, results: dict[str, dict[str, Any]], encoder: str, method: str
+) -> dict[str, dict[str, Any]]:
+    rows = [results[run_name(method, encoder, s)] for s in profile.seeds]
+    keys = (
+        "best_val_alignment_error",
+        "test_alignment_error",
+        "test_alignment_error_raw",
+        "untrained_val_alignment_error",
+    )
+    return {k: mean_interval([r[k] for r in rows], bounds=(0.0, 100.0)) for k in keys}
+
+
+def _stage_summary(
+    profile: Profile, results: dict[str, dict[str, Any]], encoder: str, method: str
+) -> dict[str, dict[str, dict[str, Any]]]:
+    """``out[classifier][group]``: :func:`_proportion` over seeds."""
+    rows = [results[run_name(method, encoder, s)]["stage"] for s in profile.seeds]
+    return {
+        k: {
+            g: _proportion([r[k][g]["correct"] for r in rows], [r[k][g]["n"] for r in rows])
+            for g in rows[0][k]
+        }
+        for k in rows[0]
+    }
+
+
+def _rl_summary(runs: list[dict[str, Any]]) -> dict[str, Any]:
+    return _proportion(
+        [round(r["eval_success_rate"] * r["eval_episodes"]) for r in runs],
+        [r["eval_episodes"] for r in runs],
+    )
+
+
+def _threshold_verdict(summary: dict[str, Any], threshold: float) -> str:
+    lo, hi = summary["ci95"]
+    if lo >= threshold:
+        return "holds"
+    if hi < threshold:
+        return "does not hold"
+    return f"undecided (interval spans {threshold:.0f} %)"
+
+
+def _claims(
+    profile: Profile,
+    results: dict[str, dict[str, Any]],
+    stage_sets: dict[int, StageSet],
+    rl_results: dict[str, list[dict[str, Any]]],
+    unseen: list[str],
+) -> list[str]:
+    """The paper's claims beside our figures, each with a verdict that rests on intervals."""
+    lines = [
+        "## Claims",
+        "",
+        "Each of the paper's claims beside our figure and its 95 % interval. A verdict of "
+        "*beats* or *holds* is given only where the intervals separate (or clear the stated "
+        "threshold); *tie within noise* otherwise. Alignment: test-split error of the best "
+        "validation checkpoint, t-interval over seeds. Proportions: see *Statistics* below.",
+        "",
+        "| claim (paper's figure) | ours | verdict |",
+        "|---|---|---|",
+    ]
+    if "clfd" in profile.methods:
+        for encoder in profile.encoders:
+            ours = _alignment_summaries(profile, results, encoder, "clfd")["test_alignment_error"]
+            paper = PAPER_ALIGNMENT[("PickPlace", encoder)]
+            for other in (m for m in profile.methods if m != "clfd" and m in paper):
+                theirs = _alignment_summaries(profile, results, encoder, other)
+                theirs = theirs["test_alignment_error"]
+                lines.append(
+                    f"| alignment, {encoder} encoder: CLfD below {other.upper()} "
+                    f"({paper['clfd']:.2f} vs {paper[other]:.2f} %) | "
+                    f"{_cell(ours, ' %')} vs {_cell(theirs, ' %')} | "
+                    f"{_alignment_verdict(ours, theirs)} |"
+                )
+    stage_encoder = "tcn" if "tcn" in profile.encoders else profile.encoders[0]
+    if stage_sets and unseen and "clfd" in profile.methods:
+        summary = _stage_summary(profile, results, stage_encoder, "clfd")["mlp"]
+        for group, paper in (("unseen", PAPER_STAGE["unseen"]), ("seen->unseen", None)):
+            label = (
+                f"stage classification on unseen cameras, trained on unseen ({paper} %)"
+                if paper
+                else "stage classification trained on seen cameras, tested on unseen "
+                "(viewpoint invariance; not in the paper)"
+            )
+            lines.append(
+                f"| {label}, CLfD, {stage_encoder} encoder, MLP, holds at >= 90 % | "
+                f"{_cell(summary[group], ' %')} | {_threshold_verdict(summary[group], 90)} |"
+            )
+    if "clfd" in rl_results and len(set(rl_results) - {"clfd", "oracle"}):
+        clfd = _rl_summary(rl_results["clfd"])
+        others = {m: _rl_summary(rl_results[m]) for m in rl_results if m not in ("clfd",)}
+        versus = [f"{m.upper()} {_cell(s, ' %')}" for m, s in others.items() if m != "oracle"]
+        beaten = [
+            compare(clfd["ci95"], s["ci95"], lower_is_better=False)
+            for m, s in others.items()
+            if m != "oracle"
+        ]
+        if clfd["mean"] == 0:
+            verdict = "does not hold (the CLfD agent never succeeded)"
+        elif all(v == "beats" for v in beaten):
+            verdict = "holds"
+        elif any(v == "loses" for v in beaten):
+            verdict = "does not hold"
+        else:
+            verdict = "tie within noise"
+        oracle = f"; oracle {_cell(others['oracle'], ' %')}" if "oracle" in others else ""
+        lines.append(
+            f"| RL, {profile.rl_stage} stage: the CLfD-rewarded agent succeeds where TCN and "
+            f"CMC do not | CLfD {_cell(clfd, ' %')} vs {', '.join(versus)}{oracle} | "
+            f"{verdict} |"
+        )
+    return lines
+
+
+def write_report(
+    profile: Profile,
+    out: pathlib.Path,
+    store: data.DemoStore,
+    data_path: pathlib.Path,
+    seen: list[str],
+    unseen: list[str],
+    runs: list,
+    results: dict[str, dict[str, Any]],
+    figures: dict[str, str],
+    wall: dict[str, float],
+    stage_sets: dict[int, StageSet],
+    rl_results: dict[str, list[dict[str, Any]]],
+) -> pathlib.Path:
+    manifest = data.manifest(store)
+    source = manifest.get("source", "clfd-sim")
+    dataset = "PickPlace" if source.startswith("clfd-sim") else source
+    seeds = list(profile.seeds)
+    lines = [f"# CLfD reproduction: `{profile.name}` profile", ""]
+    lines += [f"> {note}" for note in profile.notes] + [""]
+    lines += [
+        f"Data: `{data_path}`, {len(store)} demos ({manifest.get('source', '?')}), "
+        f"{store.width}x{store.height} px, cameras {', '.join(store.cameras)}. Encoders are "
+        f"trained on the seen cameras **{', '.join(seen)}**; unseen: {', '.join(unseen) or '-'}. "
+        "Encoders start from random initialisation (no ImageNet weights on this machine; the "
+        f"paper pre-trains on ImageNet). Seeds: {seeds} (n = {len(seeds)}).",
+        "",
+    ]
+    if dataset == "PickPlace":
+        lines += _claims(profile, results, stage_sets, rl_results, unseen) + [""]
+    lines += [
+        "## Statistics",
+        "",
+        "- Cells are `mean [95 % interval]` over seeds. Alignment errors: Student's t-interval "
+        "of the mean over seeds (none with one seed: `(1 seed)`, and no verdict). "
+        "Accuracies and success rates: the Wilson interval of the counts pooled over seeds, "
+        "widened to the t-interval over seeds where n >= 2.",
+        "- Every random choice of a run follows its seed: training, the stage-classification "
+        "draw and classifiers, and the RL agent.",
+        "- Alignment error is measured on L2-normalised embeddings (nearest neighbours by "
+        "cosine similarity) for every method, the geometry all three losses train in; the "
+        "raw-embedding error is the secondary column.",
+        "- The best checkpoint is the trained epoch with the lowest validation error (the "
+        "untrained epoch 0 never competes).",
+        "",
+        "## Alignment error (Table 1)",
+        "",
+        "Percent, lower is better. *val*: the lowest validation error over trained epochs (what "
+        "the paper reports; optimistic, since it also picks the checkpoint); *test*: the "
+        "test-split error of that checkpoint (what the verdicts use); *test raw*: the same on "
+        "unnormalised embeddings. All over every ordered pair of seen cameras.",
+        "",
+        "| data set | encoder | method | untrained (val) | val | test | test raw |",
+        "|---|---|---|---|---|---|---|",
+    ]
+    for encoder in profile.encoders:
+        for method in profile.methods:
+            s = _alignment_summaries(profile, results, encoder, method)
+            lines.append(
+                f"| {dataset} | {encoder} | {method.upper()} | "
+                f"{_cell(s['untrained_val_alignment_error'])} | "
+                f"{_cell(s['best_val_alignment_error'])} | {_cell(s['test_alignment_error'])} | "
+                f"{_cell(s['test_alignment_error_raw'])} |"
+            )
+    unconverged = [
+        f"{name} (epoch {r['best_epoch']})"
+        for name, r in results.items()
+        if r["best_epoch"] == r["last_epoch"]
+    ]
+    lines += [
+        "",
+        "**Not converged** (best epoch is the last one: more epochs would likely lower the "
+        "error): " + (", ".join(unconverged) if unconverged else "none") + ".",
+    ]
+    if "cmc" in profile.methods:
+        lines += [
+            "",
+            "CMC's memory banks start from one pass of the untrained encoder over every "
+            "training (camera, step), not from random vectors as in the reference CMC (which "
+            "trains for hundreds of epochs): at small budgets most random entries would never "
+            "be written.",
+        ]
+    lines += [
+        "",
+        "The paper's Table 1 (ImageNet-pretrained, 1000 epochs; **paper's numbers**, not ours):",
+        "",
+        "| data set | encoder | TCN | CMC | CLfD |",
+        "|---|---|---|---|---|",
+    ]
+    for (ds, enc), v in PAPER_ALIGNMENT.items():
+        lines.append(f"| {ds} | {enc} | {v['tcn']:.2f} | {v['cmc']:.2f} | {v['clfd']:.2f} |")
+
+    if stage_sets:
+        first = stage_sets[seeds[0]]
+        groups = [g for g in STAGE_GROUPS if unseen or g == "seen"]
+        sample = _stage_summary(profile, results, profile.encoders[0], profile.methods[0])["mlp"]
+        counts = ", ".join(f"{g} {sample[g]['images']}" for g in groups if g in sample)
+        lines += [
+            "",
+            "## Stage classification (Table 2)",
+            "",
+            f"Pick/place accuracy in percent on frozen embeddings. Per seed: {len(first.train)} "
+            f"training images (train and val demos) and {len(first.test)} test images (test "
+            f"demos), balanced over the 2 stages and the {len(first.cameras)} cameras. As in "
+            "the paper, one classifier per group of cameras, trained and tested within it "
+            "(*seen*, *seen+unseen*, *unseen*); *seen->unseen* is trained on the seen cameras "
+            "only and tested on the unseen ones: the test of viewpoint invariance. "
+            f"{profile.stage_epochs} full-batch epochs. Seen: {', '.join(seen)}; unseen: "
+            f"{', '.join(unseen)}. Test images per cell, pooled over seeds: {counts}.",
+            "",
+        ]
+        for classifier, title in (
+            ("mlp", "MLP (2 fully connected layers)"),
+            ("linear", "linear probe"),
+        ):
+            lines += [
+                f"{title}:",
+                "",
+                "| encoder | method | " + " | ".join(groups) + " |",
+                "|---|---|" + "---|" * len(groups),
+            ]
+            for encoder in profile.encoders:
+                for method in profile.methods:
+                    summary = _stage_summary(profile, results, encoder, method)[classifier]
+                    cells = [_cell(summary[g]) if g in summary else "-" for g in groups]
+                    lines.append(f"| {encoder} | {method.upper()} | " + " | ".join(cells) + " |")
+            lines.append("")
+        lines += [
+            "The paper's Table 2 (CLfD, TCN encoder; **paper's numbers**): "
+            + ", ".join(f"{k} {v}" for k, v in PAPER_STAGE.items())
+            + ".",
+        ]
+    else:
+        lines += [
+            "",
+            "## Stage classification",
+            "",
+            "Skipped: the data set has no stage labels "
+            "(demos without robot state, e.g. imported video).",
+        ]
+
+    if rl_results:
+        eval_episodes = profile.rl_eval_episodes
+        first = next(iter(rl_results.values()))[0]
+        agent_steps = first.get("max_steps", profile.rl_max_steps)
+        action_text = (
+            "joint-velocity actions (the paper's)"
+            if profile.rl_actions == "joint"
+            else "end-effector actions (gripper displacement, yaw and gripper, through the "
+            "world's IK; the paper uses joint velocities)"
+        )
+        demo_text = (
+            f"{profile.rl_demo_episodes} goal-demo episodes seeding the replay buffer"
+            + (
+                f" with a cloning loss of weight {profile.rl_demo_cloning}"
+                if profile.rl_demo_cloning
+                else ""
+            )
+            if profile.rl_demo_episodes
+            else "no demonstrations (the paper's setting)"
+        )
+        scripted = profile.rl_scenes == "scripted"
+        scene_text = (
+            "Every training episode is a fresh scene (box and goal drawn from a new seed), its "
+            "goal frame made by the scripted demonstrator there."
+            if scripted
+            else "Training episodes take the test demos' scenes and goal frames."
+        )
+        lines += [
+            "",
+            f"## Reinforcement learning ({profile.rl_stage} stage)",
+            "",
+            f"DDPG + HER (stable-baselines3, gamma 0.99), {profile.rl_episodes} episodes of "
+            f"{agent_steps} steps per agent and seed, {action_text}, {demo_text}, reward "
+            f"-||f(s_t) - f(s_g)|| on the embeddings of camera {seen[0]}; the oracle's goal is "
+            "the true box position. "
+            "Success is the task's own test, the one that switches the world to the place "
+            "stage (box held, 2 cm clear of the table) or, for place, the box at rest on the "
+            f"goal. {scene_text} Evaluation: {eval_episodes} episodes per seed on held-out "
+            f"{'scenes (seeds training never draws)' if scripted else 'validation demos'}, "
+            "deterministic policy.",
+            "",
+            "| agent | seeds | evaluation success | success, last 100 training episodes | "
+            "evaluation mean reward | env steps/s |",
+            "|---|---|---|---|---|---|",
+        ]
+        for label, agent_runs in rl_results.items():
+            train_success = mean_interval([100 * r["train_success_last_100"] for r in agent_runs])
+            reward = mean_interval([r["eval_mean_reward"] for r in agent_runs])
+            speed = np.mean([r["env_steps_per_s"] for r in agent_runs])
+            lines.append(
+                f"| {label} | {len(agent_runs)} | {_cell(_rl_summary(agent_runs), ' %')} | "
+                f"{train_success['mean']:.0f} % | {_cell(reward)} | {speed:.0f} |"
+            )
+        lines += [
+            "",
+            "Rewards of different encoders live in different embedding spaces, so "
+            "compare success rates across agents, and reward curves only within one."
+            + (
+                ""
+                if set(rl_results) - {"clfd", "oracle"}
+                else " This profile runs no TCN or CMC agent, so the claims table has no RL "
+                "row (the standard profile and `python -m clfd.bench.rl` have them)."
+            ),
+        ]
+        figures["Accumulated reward per episode (DDPG + HER, first seed)"] = "rl-rewards.png"
+
+    lines += ["", "## Pictures", ""]
+    for caption, name in figures.items():
+        lines += [f"**{caption}**", "", f"![{caption}]({name})", ""]
+
+    lines += [
+        "## Runs",
+        "",
+        "| run | train wall time | training img/s | untrained val AE | best epoch / last |",
+        "|---|---|---|---|---|",
+    ]
+    for method, encoder, seed in runs:
+        r = results[run_name(method, encoder, seed)]
+        lines.append(
+            f"| {run_name(method, encoder, seed)} | {r['train_wall_s']:.0f} s | "
+            f"{r['images_per_s']:.0f} | {r['untrained_val_alignment_error']:.2f} % | "
+            f"{r['best_epoch']} / {r['last_epoch']} |"
+        )
+    lines += [
+        "",
+        "Wall time of this invocation (a resumed run only counts what it redid): "
+        + ", ".join(f"{k} {v:.0f} s" for k, v in wall.items())
+        + ".",
+    ]
+    lines += ["", "## Environment", "", f"- rendering adapter: {_adapter()}"]
+    lines += [f"- {k}: {v}" for k, v in _versions().items()]
+    first = run_name(*runs[0])
+    config = json.loads((out / "runs" / first / "config.json").read_text())
+    lines += [
+        "",
+        "## Configs",
+        "",
+        f"Profile (`profile.json`) and the config of `{first}` "
+        "(every run's is in `runs/<run>/config.json`; they differ in method, encoder, "
+        "seed and image size):",
+        "",
+        "```json",
+        json.dumps(config, indent=2),
+        "```",
+        "",
+    ]
+    path = out / "report.md"
+    path.write_text("\n".join(lines))
+    return path
+
+
+def claims_table(report_path: str | os.PathLike[str]) -> str:
+    """The claims section of a finished report (printed at the end of a run)."""
+    lines = pathlib.Path(report_path).read_text().splitlines()
+    if "## Claims" not in lines:
+        return "(no claims table: the data set is not the simulated pick-and-place task)"
+    start = lines.index("## Claims")
+    end = next((i for i in range(start + 1, len(lines)) if lines[i].startswith("## ")), len(lines))
+    return "\n".join(line for line in lines[start:end] if line.startswith("|"))
