@@ -29,7 +29,14 @@ from clfd.data import DemoStore
 from clfd.datasets import FrameIndex, Preprocess
 from clfd.encoders import build_encoder
 
-__all__ = ["Encoder", "embed_split", "load_checkpoint", "preprocess"]
+__all__ = [
+    "Encoder",
+    "device_named",
+    "embed_split",
+    "load_checkpoint",
+    "preprocess",
+    "read_checkpoint",
+]
 
 
 def preprocess(config: TrainConfig, width: int) -> Preprocess:
