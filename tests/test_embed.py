@@ -111,3 +111,16 @@ def test_runs_and_checkpoints_from_before_resolved_configs_still_resume_and_load
     )  # fmt: skip
     assert [r["epoch"] for r in resumed.history] == [0, 1, 2]
     assert json.loads((old / "config.json").read_text())["cameras"] == ["front", "wrist", "top"]
+
+
+def test_the_old_names_still_import_from_clfd_train_for_one_release(tiny_demos, run):
+    from clfd import train as old
+    from clfd.datasets import Preprocess
+
+    assert old.load_checkpoint is load_checkpoint and old.TrainConfig is TrainConfig
+    model, config = load_checkpoint(run / "best.pt")
+    store = data.DemoStore(tiny_demos)
+    with pytest.warns(DeprecationWarning, match="embed_frames is deprecated"):
+        before = old.embed_frames(model, store, Preprocess(32), [1], ["front"])
+    after = Encoder(model, config).embed_demos(store, [1], ["front"])
+    np.testing.assert_array_equal(before[0][0], after[0][0])

@@ -138,7 +138,7 @@ def _init_distributed(device: torch.device) -> tuple[int, int]:
 
 
 # ----------------------------------------------------------------------------------------------
-# The networks and their losses
+# What an epoch samples, the networks and their losses
 
 
 def tcc_sequences(config: TrainConfig) -> int:
@@ -298,29 +298,6 @@ def _read_history(run_dir: pathlib.Path, upto_epoch: int) -> list[dict[str, Any]
             rows.append(row)
     path.write_text("".join(json.dumps(r) + "\n" for r in rows))
     return rows
-
-
-def embed_frames(
-    encoder: nn.Module,
-    store: DemoStore,
-    preprocess: Preprocess,
-    demos: Sequence[int],
-    cameras: Sequence[str],
-    *,
-    batch_size: int = 128,
-    bf16: bool = False,
-    progress: bool = False,
-) -> list[list[np.ndarray]]:
-    """Deprecated: ``Encoder(model, config).embed_demos(store, demos, cameras)``
-    (:class:`clfd.embed.Encoder`), which takes the preprocessing from the config."""
-    warnings.warn(
-        "clfd.train.embed_frames is deprecated: use clfd.embed.Encoder(...).embed_demos",
-        DeprecationWarning,
-        stacklevel=2,
-    )
-    config = TrainConfig(image_size=preprocess.image_size, normalization=preprocess.normalization)
-    inference = Encoder(encoder, config, bf16=bf16, batch_size=batch_size)
-    return inference.embed_demos(store, demos, cameras, progress=progress)
 
 
 # ----------------------------------------------------------------------------------------------
@@ -591,6 +568,33 @@ def main(argv: list[str] | None = None) -> int:
     if dist.is_initialized():
         dist.destroy_process_group()
     return 0
+
+
+# ----------------------------------------------------------------------------------------------
+# Deprecated
+
+
+def embed_frames(
+    encoder: nn.Module,
+    store: DemoStore,
+    preprocess: Preprocess,
+    demos: Sequence[int],
+    cameras: Sequence[str],
+    *,
+    batch_size: int = 128,
+    bf16: bool = False,
+    progress: bool = False,
+) -> list[list[np.ndarray]]:
+    """Deprecated: ``Encoder(model, config).embed_demos(store, demos, cameras)``
+    (:class:`clfd.embed.Encoder`), which takes the preprocessing from the config."""
+    warnings.warn(
+        "clfd.train.embed_frames is deprecated: use clfd.embed.Encoder(...).embed_demos",
+        DeprecationWarning,
+        stacklevel=2,
+    )
+    config = TrainConfig(image_size=preprocess.image_size, normalization=preprocess.normalization)
+    inference = Encoder(encoder, config, bf16=bf16, batch_size=batch_size)
+    return inference.embed_demos(store, demos, cameras, progress=progress)
 
 
 if __name__ == "__main__":
