@@ -3,7 +3,7 @@ embeddings for validation, evaluation, the environment and `clfd embed`; a run's
 config.json records the values it resolved."""
 
 import json
-import warnings
+import logging
 
 import clfd
 import numpy as np
@@ -25,6 +25,13 @@ def run(tiny_demos, tmp_path_factory):
         )
     )  # fmt: skip
     return out
+
+
+@pytest.fixture
+def logs(caplog, monkeypatch):
+    """caplog, also after `clfd`'s command line stopped its logger propagating (cli.main)."""
+    monkeypatch.setattr(logging.getLogger("clfd"), "propagate", True)
+    return caplog
 
 
 def test_config_json_records_the_cameras_and_image_size_the_run_used(tiny_demos, run):
@@ -66,13 +73,14 @@ def test_the_encoder_batches_like_one_call_and_puts_a_training_network_back(tiny
     np.testing.assert_allclose(per_demo[0][0][3], once[1], rtol=1e-5, atol=1e-5)
 
 
-def test_the_encoder_warns_on_frames_of_another_size_and_refuses_what_are_not_frames(run):
+def test_the_encoder_warns_on_frames_of_another_size_and_refuses_what_are_not_frames(run, logs):
     encoder = Encoder.load(run / "best.pt")
-    with warnings.catch_warnings():
-        warnings.simplefilter("error")
-        encoder(np.zeros((2, 32, 32, 3), np.uint8))  # its own data's size: no warning
-    with pytest.warns(UserWarning, match="trained on 32 px frames and is given 64 px"):
-        assert encoder(np.zeros((1, 64, 64, 3), np.uint8)).shape == (1, 32)
+    encoder(np.zeros((2, 32, 32, 3), np.uint8))  # its own data's size: no warning
+    assert not logs.records
+    assert encoder(np.zeros((1, 64, 64, 3), np.uint8)).shape == (1, 32)
+    encoder(np.zeros((1, 64, 64, 3), np.uint8))
+    assert [r.levelname for r in logs.records] == ["WARNING"]  # once per size
+    assert "trained on 32 px frames and is given 64 px ones" in logs.text
     with pytest.raises(clfd.InvalidInputError, match="uint8 N x H x W x 3"):
         encoder(np.zeros((32, 32, 3), np.uint8))
     with pytest.raises(clfd.InvalidInputError, match="uint8 N x H x W x 3"):
@@ -80,7 +88,7 @@ def test_the_encoder_warns_on_frames_of_another_size_and_refuses_what_are_not_fr
 
 
 def test_runs_and_checkpoints_from_before_resolved_configs_still_resume_and_load(
-    tiny_demos, run, tmp_path
+    tiny_demos, run, tmp_path, logs
 ):
     # An older clfd wrote cameras [] / eval_cameras [] / image_size 0 and no data_resolution.
     old = tmp_path / "old"
@@ -96,9 +104,8 @@ def test_runs_and_checkpoints_from_before_resolved_configs_still_resume_and_load
         torch.save(state, old / name)
     encoder = Encoder.load(old / "best.pt")
     assert encoder.config.image_size == 0 and encoder.config.data_resolution == 0
-    with warnings.catch_warnings():
-        warnings.simplefilter("error")  # nothing recorded, nothing to warn about
-        old_embeddings = encoder(np.zeros((1, 32, 32, 3), np.uint8))
+    old_embeddings = encoder(np.zeros((1, 32, 32, 3), np.uint8))
+    assert not logs.records  # nothing recorded, nothing to warn about
     np.testing.assert_array_equal(
         old_embeddings, Encoder.load(run / "best.pt")(np.zeros((1, 32, 32, 3), np.uint8))
     )

@@ -11,6 +11,7 @@ out) that validation during training, evaluation, the temporal suite, the enviro
 from __future__ import annotations
 
 import dataclasses
+import logging
 import os
 import pathlib
 import pickle
@@ -28,6 +29,8 @@ from clfd.config import TrainConfig
 from clfd.data import DemoStore
 from clfd.datasets import FrameIndex, Preprocess
 from clfd.encoders import build_encoder
+
+log = logging.getLogger(__name__)
 
 __all__ = [
     "Encoder",
@@ -134,8 +137,8 @@ class Encoder:
     control steps move them.
 
     Frames of another size than the data set the encoder was trained on (its config's
-    ``data_resolution``) are resized as usual, with a warning (once per size): its embeddings
-    of them are not comparable with those of its own data.
+    ``data_resolution``) are resized as usual, with a warning logged (once per size): its
+    embeddings of them are not comparable with those of its own data.
     """
 
     def __init__(
@@ -258,12 +261,15 @@ class Encoder:
         if width not in self._preprocess:
             trained = self.config.data_resolution
             if trained and width != trained:
-                warnings.warn(
-                    f"this {self.config.method}/{self.config.encoder} encoder was trained on "
-                    f"{trained} px frames and is given {width} px ones: they are resized to its "
-                    f"{self.config.image_size} px input, but its embeddings of them are not "
+                log.warning(
+                    "this %s/%s encoder was trained on %d px frames and is given %d px ones: "
+                    "they are resized to its %d px input, but its embeddings of them are not "
                     "comparable with those of its own data",
-                    stacklevel=3,
+                    self.config.method,
+                    self.config.encoder,
+                    trained,
+                    width,
+                    self.config.image_size,
                 )
             self._preprocess[width] = preprocess(self.config, width)
         return self._preprocess[width]
