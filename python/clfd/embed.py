@@ -126,15 +126,13 @@ class Encoder:
 
     ``bf16`` runs the network under bf16 autocast (training's validation does where the
     hardware makes it pay). With ``optimize`` each input shape gets a frozen TorchScript graph
-    made for inference (batch norm folded into the convolutions, constants propagated:
-    ``torch.jit.freeze`` + ``optimize_for_inference``) on its first call; the embeddings equal
-    eager mode's to float rounding (a test checks it). Off by default: ``python -m
-    clfd.bench.env`` measured no gain over eager inference mode at 64 px with 1 thread, and a
-    collapse with 2 threads on a busy machine. What matters for the environment is the thread
-    count: 1 torch thread (``clfd rl`` sets it). bf16 is not used there either: on the
-    Sapphire Rapids Xeon (AMX) it gave the TCN encoder at 64 px no gain for one image
-    (10.2 ms) and 1.4x for four, while rounding the embeddings by 0.01, a seventh of what five
-    control steps move them.
+    (batch norm folded into the convolutions, constants propagated: ``torch.jit.freeze``) on
+    its first call; the embeddings equal eager mode's to float rounding (a test checks it).
+    The environment uses it: it is what one image at a time needs (the TCN encoder at 64 px on
+    one thread of the Sapphire Rapids Xeon: 9-10 ms eager, 5.5-6.3 ms frozen). Not
+    ``optimize_for_inference`` on top: its oneDNN layouts made one 64 px image slower than
+    eager (14 ms). bf16 is not used there: for one image it was slower than fp32 (13-18 ms)
+    and it rounds the embeddings by 0.01, a seventh of what five control steps move them.
 
     Frames of another size than the data set the encoder was trained on (its config's
     ``data_resolution``) are resized as usual, with a warning logged (once per size): its
@@ -280,7 +278,7 @@ class Encoder:
             with torch.no_grad(), warnings.catch_warnings():
                 warnings.simplefilter("ignore", FutureWarning)  # TorchScript is "deprecated"
                 traced = torch.jit.trace(self.model, x, check_trace=False)
-                self._graphs[key] = torch.jit.optimize_for_inference(torch.jit.freeze(traced))
+                self._graphs[key] = torch.jit.freeze(traced)
         return self._graphs[key]
 
 

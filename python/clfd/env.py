@@ -106,9 +106,10 @@ WORKSPACE_HIGH = np.array([0.78, 0.38, 0.5])
 
 def _load_encoder(checkpoint: str | os.PathLike[str], embedding_dim: int, device: str) -> Encoder:
     """The encoder of ``checkpoint``, checked to give ``embedding_dim``-d embeddings. The
-    environment encodes at 1 torch thread (``clfd rl`` sets it) in eager inference mode:
-    see :class:`clfd.embed.Encoder` for what was measured against a frozen graph and bf16."""
+    environment encodes at 1 torch thread (``clfd rl`` sets it) through a frozen graph per
+    input shape: see :class:`clfd.embed.Encoder` for what was measured."""
     encoder = Encoder.load(checkpoint, device)
+    encoder.optimize = True
     if encoder.embedding_dim != embedding_dim:
         raise InvalidInputError(
             f"encoder {os.fspath(checkpoint)} gives {encoder.embedding_dim}-d "
