@@ -279,3 +279,27 @@ def test_generation_options_left_unset_take_the_rust_defaults():
         env={**os.environ, "COLUMNS": "200"},  # argparse wraps at the terminal's width
     ).stdout
     assert "(default: 150)" in help_text and "(default: 100/25/25)" in help_text
+
+
+@pytest.mark.skipif(
+    __import__("importlib").util.find_spec("triton") is None, reason="needs triton (torch's)"
+)
+def test_rendering_then_importing_torchvision_does_not_crash(tmp_path):
+    # Rendering loads Mesa's llvmpipe and with it libLLVM-15; triton's own LLVM, loaded after
+    # it by `import torchvision`, crashed in its static initialisers (SIGSEGV).
+    script = (
+        "import sys\n"
+        "from clfd import data\n"
+        "data.generate(sys.argv[1], demos=1, resolution=16, cameras=['front'], splits=(1, 0, 0),"
+        " progress=False)\n"
+        "import torchvision\n"
+        "print('imported')\n"
+    )
+    done = subprocess.run(
+        [sys.executable, "-c", script, str(tmp_path / "demos")],
+        capture_output=True,
+        text=True,
+        timeout=300,
+    )
+    assert done.returncode == 0, (done.returncode, done.stderr[-2000:])
+    assert "imported" in done.stdout
