@@ -372,7 +372,8 @@ class Sim:
         values: the grasp point's displacement in metres (x, y, z, world frame) for one control
         period, a turn of the downward-pointing hand about the vertical in radians, and the
         gripper in [-1, 1]; turned into joint velocities (within the URDF limits, scaled
-        together) by the world's inverse kinematics, as the scripted demonstrator moves.
+        together) by the world's inverse kinematics from the measured arm, as position
+        control: the motors' joint targets become the solution, so a zero command holds it.
 
         Raises:
             InvalidInputError: not 5 float32 values, or NaN/inf.

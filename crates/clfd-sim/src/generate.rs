@@ -132,8 +132,22 @@ fn step_frames(world: &World, renderer: &Renderer, cameras: &[String]) -> Vec<Fr
 /// for as long as the value lives; the system drops it when the process dies, so a killed
 /// writer never blocks a resume. Shards (and two runs by mistake) share a directory safely:
 /// each demo is written by one writer, and only the holder removes that demo's leftovers.
+/// A claim on a demo that exists when it is dropped removes the lock file (still holding the
+/// lock): a writer that opened the file before it went, or makes a new one after, finds the
+/// demo published once it holds its lock, and leaves it.
 struct DemoClaim {
-    _lock: std::fs::File,
+    lock: std::fs::File,
+    lock_path: PathBuf,
+    demo: PathBuf,
+}
+
+impl Drop for DemoClaim {
+    fn drop(&mut self) {
+        if self.demo.exists() {
+            let _ = std::fs::remove_file(&self.lock_path);
+        }
+        let _ = self.lock.unlock();
+    }
 }
 
 impl DemoClaim {
@@ -164,7 +178,11 @@ impl DemoClaim {
                 let _ = std::fs::remove_file(entry.path());
             }
         }
-        Ok(Some(Self { _lock: lock }))
+        Ok(Some(Self {
+            lock,
+            lock_path: path,
+            demo,
+        }))
     }
 }
 

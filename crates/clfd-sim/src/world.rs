@@ -661,16 +661,25 @@ impl World {
     /// exceeds its URDF velocity limit (the direction of motion is kept).
     pub fn joint_velocities_towards(&self, target_tcp: &Pose) -> [f32; ARM_JOINTS] {
         let dt = 1.0 / self.config.physics.control_hz;
+        let displacement = self.grasp_point_displacement(target_tcp);
+        self.within_velocity_limits(displacement.map(|d| IK_GAIN * d / dt))
+    }
+
+    /// The joint displacement that takes the grasp point to `target_tcp`: the inverse
+    /// kinematics of the hand, which sits `tcp_offset` behind the grasp point along its z.
+    fn grasp_point_displacement(&self, target_tcp: &Pose) -> [f32; ARM_JOINTS] {
         let tcp_offset = self.config.robot.tcp_offset;
         let target_hand = *target_tcp * Pose::from_translation(Vector::new(0.0, 0.0, -tcp_offset));
-        let displacement = self.inverse_kinematics(&target_hand, IK_ITERATIONS);
+        self.inverse_kinematics(&target_hand, IK_ITERATIONS)
+    }
+
+    /// `velocities` scaled together so that none exceeds its URDF limit (the direction of
+    /// motion is kept).
+    fn within_velocity_limits(&self, velocities: [f32; ARM_JOINTS]) -> [f32; ARM_JOINTS] {
         let limits = self.robot.velocity_limits;
-        let mut velocities = [0.0; ARM_JOINTS];
-        let mut scale: f32 = 1.0;
-        for j in 0..ARM_JOINTS {
-            velocities[j] = IK_GAIN * displacement[j] / dt;
-            scale = scale.max(velocities[j].abs() / limits[j]);
-        }
+        let scale = (0..ARM_JOINTS).fold(1.0f32, |scale, j| {
+            scale.max(velocities[j].abs() / limits[j])
+        });
         velocities.map(|v| v / scale)
     }
 
@@ -695,22 +704,16 @@ impl World {
         let rotation = Rotation::from_rotation_z(heading + yaw)
             * Rotation::from_rotation_x(std::f32::consts::PI);
         let target = Pose::from_parts(tcp.translation + Vector::from_array(displacement), rotation);
-        let tcp_offset = self.config.robot.tcp_offset;
-        let target_hand = target * Pose::from_translation(Vector::new(0.0, 0.0, -tcp_offset));
-        let correction = self.inverse_kinematics(&target_hand, IK_ITERATIONS);
+        let correction = self.grasp_point_displacement(&target);
         let measured = self.state().joint_positions;
         let period = 1.0 / self.config.physics.control_hz;
-        let limits = self.robot.velocity_limits;
-        let mut velocities = [0.0; ARM_JOINTS];
-        let mut scale: f32 = 1.0;
-        for j in 0..ARM_JOINTS {
+        let velocities = std::array::from_fn(|j| {
             let goal =
                 (measured[j] + correction[j]).clamp(self.robot.lower[j], self.robot.upper[j]);
-            velocities[j] = (goal - self.dynamic.arm_targets[j]) / period;
-            scale = scale.max(velocities[j].abs() / limits[j]);
-        }
+            (goal - self.dynamic.arm_targets[j]) / period
+        });
         Action {
-            joint_velocities: velocities.map(|v| v / scale),
+            joint_velocities: self.within_velocity_limits(velocities),
             gripper,
         }
     }

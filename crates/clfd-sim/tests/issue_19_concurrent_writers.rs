@@ -47,7 +47,18 @@ fn shards_and_duplicate_runs_share_one_directory_without_losing_a_demo() {
         let problems = Dataset::verify(&out);
         assert!(problems.is_empty(), "{name}: {problems:?}");
         assert_eq!(Dataset::open(&out).unwrap().demos().len(), 6, "{name}");
+        assert_eq!(
+            lock_files(&out),
+            Vec::<String>::new(),
+            "{name}: locks left behind"
+        );
     }
+}
+
+fn lock_files(out: &std::path::Path) -> Vec<String> {
+    let names = std::fs::read_dir(out).unwrap().flatten();
+    let names = names.map(|entry| entry.file_name().to_string_lossy().into_owned());
+    names.filter(|name| name.ends_with(".lock")).collect()
 }
 
 #[test]
@@ -76,4 +87,5 @@ fn leftovers_of_a_killed_writer_go_and_a_live_writer_s_file_stays() {
     assert_eq!((report.written, report.skipped), (1, 2));
     assert!(!live.exists());
     assert!(Dataset::verify(&out).is_empty());
+    assert_eq!(lock_files(&out), Vec::<String>::new());
 }
