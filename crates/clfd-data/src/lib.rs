@@ -12,18 +12,18 @@
 //! step's simulated time). A demo is
 //! written to `*.mcap.partial` and renamed when complete, so a crash loses only the demo in
 //! progress. [`DemoFile`] reads any frame through the MCAP summary and message indexes with a
-//! cache of decompressed chunks; [`Dataset`] reads batches in parallel.
+//! cache of decompressed chunks; [`DemoStore`] reads batches in parallel.
 
-mod dataset;
 mod error;
 mod messages;
 mod reader;
+mod store;
 mod writer;
 
-pub use dataset::{demo_file_name, Dataset, DemoInfo, Manifest, RobotInfo, Split, FORMAT_VERSION};
 pub use error::DataError;
 pub use messages::{ImageEncoding, TaskState, Topics, PHASES};
 pub use reader::{DemoFile, DemoMetadata, DemoStates};
+pub use store::{demo_file_name, DemoInfo, DemoStore, Manifest, RobotInfo, Split, FORMAT_VERSION};
 pub use writer::{CameraIntrinsics, DemoWriter, FramePose, RobotRecord, StepRecord};
 
 /// The largest image side a data set may declare. Sizes come from files: a manifest of

@@ -239,7 +239,7 @@ impl DemoWriter {
         with_robot: bool,
     ) -> Result<Self, DataError> {
         let writer = Self::create(
-            &crate::Dataset::demo_path(dir, index),
+            &crate::DemoStore::demo_path(dir, index),
             &manifest.cameras,
             manifest.width,
             manifest.height,

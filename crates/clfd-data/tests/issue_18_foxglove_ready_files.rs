@@ -7,7 +7,7 @@ use std::path::PathBuf;
 
 use clfd_data::writer_support::robot_record;
 use clfd_data::{
-    CameraIntrinsics, Dataset, DemoFile, DemoMetadata, DemoWriter, FramePose, ImageEncoding,
+    CameraIntrinsics, DemoFile, DemoMetadata, DemoStore, DemoWriter, FramePose, ImageEncoding,
     Manifest, RobotInfo, StepRecord,
 };
 use foxglove::messages::{CameraCalibration, FrameTransforms};
@@ -78,7 +78,7 @@ fn metadata(steps: usize) -> DemoMetadata {
 #[test]
 fn calibrations_and_transforms_are_written_at_every_step_at_real_log_times() {
     let dir = temp_dir("foxglove");
-    let path = Dataset::demo_path(&dir, 0);
+    let path = DemoStore::demo_path(&dir, 0);
     let steps = 5;
     let mut writer = DemoWriter::create(&path, &cameras(), W, H, ImageEncoding::Raw, true)
         .unwrap()
@@ -155,7 +155,7 @@ fn calibrations_and_transforms_are_written_at_every_step_at_real_log_times() {
 #[test]
 fn frames_without_calibrations_and_calibrations_of_the_wrong_count_are_refused() {
     let dir = temp_dir("refused");
-    let path = Dataset::demo_path(&dir, 0);
+    let path = DemoStore::demo_path(&dir, 0);
     let make = || DemoWriter::create(&path, &cameras(), W, H, ImageEncoding::Raw, false).unwrap();
     let error = make()
         .with_calibrations(vec![intrinsics(1.0)])
@@ -211,14 +211,14 @@ fn manifest() -> Manifest {
 #[test]
 fn a_resume_keeps_the_time_origin_and_refuses_another_robot() {
     let dir = temp_dir("manifest");
-    assert_eq!(Dataset::create(&dir, &manifest()).unwrap(), manifest());
+    assert_eq!(DemoStore::create(&dir, &manifest()).unwrap(), manifest());
     // A later run (a resume, another shard) has another clock: the data set's origin stays.
     let later = Manifest {
         time_origin_ns: ORIGIN + 3_600_000_000_000,
         ..manifest()
     };
     assert_eq!(
-        Dataset::create(&dir, &later).unwrap().time_origin_ns,
+        DemoStore::create(&dir, &later).unwrap().time_origin_ns,
         ORIGIN
     );
     let other_robot = Manifest {
@@ -229,7 +229,9 @@ fn a_resume_keeps_the_time_origin_and_refuses_another_robot() {
         }),
         ..manifest()
     };
-    let error = Dataset::create(&dir, &other_robot).unwrap_err().to_string();
+    let error = DemoStore::create(&dir, &other_robot)
+        .unwrap_err()
+        .to_string();
     assert!(
         error.contains("robot: ") && error.contains("/robots/panda.urdf"),
         "{error}"
@@ -238,7 +240,9 @@ fn a_resume_keeps_the_time_origin_and_refuses_another_robot() {
         scene: Some(serde_json::json!({"physics": {"dt": 0.2}})),
         ..manifest()
     };
-    let error = Dataset::create(&dir, &other_scene).unwrap_err().to_string();
+    let error = DemoStore::create(&dir, &other_scene)
+        .unwrap_err()
+        .to_string();
     assert!(error.contains("scene config differs"), "{error}");
 }
 
@@ -250,7 +254,7 @@ fn a_manifest_written_before_robots_were_recorded_still_opens_and_resumes() {
         old.as_object_mut().unwrap().remove(key);
     }
     std::fs::write(dir.join("manifest.json"), old.to_string()).unwrap();
-    let kept = Dataset::create(&dir, &manifest()).unwrap();
+    let kept = DemoStore::create(&dir, &manifest()).unwrap();
     assert_eq!((kept.time_origin_ns, kept.robot), (0, None));
-    assert!(Dataset::open(&dir).unwrap().demos().is_empty());
+    assert!(DemoStore::open(&dir).unwrap().demos().is_empty());
 }

@@ -6,7 +6,7 @@
 
 use std::sync::Barrier;
 
-use clfd_data::{Dataset, ImageEncoding, Manifest};
+use clfd_data::{DemoStore, ImageEncoding, Manifest};
 
 #[test]
 fn writers_starting_together_all_get_the_one_manifest() {
@@ -36,7 +36,7 @@ fn writers_starting_together_all_get_the_one_manifest() {
                         );
                         manifest.time_origin_ns = 1_000 + n;
                         start.wait();
-                        Dataset::create(dir, &manifest).map(|m| m.time_origin_ns)
+                        DemoStore::create(dir, &manifest).map(|m| m.time_origin_ns)
                     })
                 })
                 .collect();
@@ -44,7 +44,7 @@ fn writers_starting_together_all_get_the_one_manifest() {
                 .map(|run| run.join().unwrap().expect("every writer succeeds"))
                 .collect()
         });
-        let on_disk = Dataset::read_manifest(&dir).unwrap().time_origin_ns;
+        let on_disk = DemoStore::read_manifest(&dir).unwrap().time_origin_ns;
         assert!(
             origins.iter().all(|&o| o == on_disk),
             "attempt {attempt}: writers saw {origins:?}, the file holds {on_disk}"

@@ -4,7 +4,7 @@ use std::path::PathBuf;
 
 use clfd_data::writer_support::robot_record;
 use clfd_data::{
-    DataError, Dataset, DemoFile, DemoMetadata, DemoWriter, ImageEncoding, Manifest, StepRecord,
+    DataError, DemoFile, DemoMetadata, DemoStore, DemoWriter, ImageEncoding, Manifest, StepRecord,
     TaskState,
 };
 
@@ -44,7 +44,7 @@ fn write_demo_with(
     encoding: ImageEncoding,
     record: impl Fn(usize) -> clfd_data::RobotRecord,
 ) -> PathBuf {
-    let path = Dataset::demo_path(dir, index);
+    let path = DemoStore::demo_path(dir, index);
     let mut writer = DemoWriter::create(&path, &cameras(), W, H, encoding, true).unwrap();
     for step in 0..steps {
         let images = [frame(step, 0), frame(step, 1)];
@@ -126,11 +126,11 @@ fn a_data_set_reads_batches_across_demos() {
         100,
         "test",
     );
-    Dataset::create(&dir, &manifest).unwrap();
+    DemoStore::create(&dir, &manifest).unwrap();
     for i in 0..3 {
         write_demo(&dir, i, 10 + i, ImageEncoding::Raw);
     }
-    let set = Dataset::open(&dir).unwrap();
+    let set = DemoStore::open(&dir).unwrap();
     assert_eq!(set.demos().len(), 3);
     let frames = [(0, 3, "front"), (2, 11, "wrist"), (1, 0, "front")];
     let mut out = vec![0u8; frames.len() * (W * H * 3) as usize];
@@ -138,7 +138,7 @@ fn a_data_set_reads_batches_across_demos() {
     let n = (W * H * 3) as usize;
     assert_eq!(&out[..n], frame(3, 0).as_slice());
     assert_eq!(&out[n..2 * n], frame(11, 1).as_slice());
-    assert!(Dataset::verify(&dir).is_empty());
+    assert!(DemoStore::verify(&dir).is_empty());
 }
 
 #[test]
@@ -155,8 +155,8 @@ fn a_manifest_with_other_settings_is_refused() {
         0,
         "test",
     );
-    Dataset::create(&dir, &manifest).unwrap();
-    Dataset::create(&dir, &manifest).unwrap();
+    DemoStore::create(&dir, &manifest).unwrap();
+    DemoStore::create(&dir, &manifest).unwrap();
     let other = Manifest::new(
         cameras(),
         W * 2,
@@ -169,7 +169,7 @@ fn a_manifest_with_other_settings_is_refused() {
         "test",
     );
     assert!(matches!(
-        Dataset::create(&dir, &other),
+        DemoStore::create(&dir, &other),
         Err(DataError::Manifest { .. })
     ));
 }
@@ -227,7 +227,7 @@ fn truncated_corrupt_and_foreign_files_are_errors_naming_the_file() {
         .unwrap_or_else(|| panic!("damage was not detected"));
     assert!(err.to_string().contains("flipped.mcap"), "{err}");
 
-    let problems = Dataset::verify(&dir);
+    let problems = DemoStore::verify(&dir);
     let bad: Vec<String> = problems
         .iter()
         .map(|(p, _)| p.file_name().unwrap().to_string_lossy().into_owned())
@@ -252,7 +252,7 @@ fn truncated_corrupt_and_foreign_files_are_errors_naming_the_file() {
 #[test]
 fn an_unfinished_writer_leaves_no_file_behind() {
     let dir = temp_dir("unfinished");
-    let path = Dataset::demo_path(&dir, 0);
+    let path = DemoStore::demo_path(&dir, 0);
     {
         let mut writer =
             DemoWriter::create(&path, &cameras(), W, H, ImageEncoding::Raw, false).unwrap();
@@ -273,14 +273,14 @@ fn an_unfinished_writer_leaves_no_file_behind() {
         std::fs::read_dir(&dir).unwrap().next().is_none(),
         "a partial file was left"
     );
-    assert!(Dataset::completed(&dir).unwrap().is_empty());
+    assert!(DemoStore::completed(&dir).unwrap().is_empty());
 }
 
 #[test]
 fn wrong_image_sizes_are_refused_on_write() {
     let dir = temp_dir("sizes");
     let mut writer = DemoWriter::create(
-        &Dataset::demo_path(&dir, 0),
+        &DemoStore::demo_path(&dir, 0),
         &cameras(),
         W,
         H,
@@ -363,7 +363,7 @@ fn issue_19_sizes_from_a_manifest_are_bounded_not_a_panic_or_a_2tb_allocation() 
     for (width, height) in [(0, 16), (16, 0), (65536, 65536)] {
         let dir = temp_dir(&format!("size-{width}x{height}"));
         let good = manifest_with(W, H, cameras());
-        Dataset::create(&dir, &good).unwrap();
+        DemoStore::create(&dir, &good).unwrap();
         // Edit the file as a user (or damage) would: the reader must refuse it, naming it.
         let path = dir.join("manifest.json");
         let text = std::fs::read_to_string(&path).unwrap();
@@ -374,12 +374,12 @@ fn issue_19_sizes_from_a_manifest_are_bounded_not_a_panic_or_a_2tb_allocation() 
                 &format!("\"height\": {height}"),
             );
         std::fs::write(&path, text).unwrap();
-        let message = Dataset::open(&dir).err().expect("refused").to_string();
+        let message = DemoStore::open(&dir).err().expect("refused").to_string();
         assert!(
             message.contains("manifest.json") && message.contains("each side must be in"),
             "{message}"
         );
-        assert!(Dataset::create(&dir, &manifest_with(width, height, cameras())).is_err());
+        assert!(DemoStore::create(&dir, &manifest_with(width, height, cameras())).is_err());
     }
 }
 
@@ -387,7 +387,7 @@ fn issue_19_sizes_from_a_manifest_are_bounded_not_a_panic_or_a_2tb_allocation() 
 fn issue_19_a_camera_listed_twice_is_refused_before_anything_is_written() {
     let dir = temp_dir("twice").join("set");
     let twice = manifest_with(W, H, vec!["front".into(), "front".into()]);
-    let error = Dataset::create(&dir, &twice).unwrap_err().to_string();
+    let error = DemoStore::create(&dir, &twice).unwrap_err().to_string();
     assert!(error.contains("each once"), "{error}");
     assert!(!dir.exists());
 }
@@ -396,14 +396,14 @@ fn issue_19_a_camera_listed_twice_is_refused_before_anything_is_written() {
 #[test]
 fn issue_19_a_fifo_named_like_a_demo_is_an_error_not_a_hang() {
     let dir = temp_dir("fifo");
-    Dataset::create(&dir, &manifest_with(W, H, cameras())).unwrap();
-    let fifo = Dataset::demo_path(&dir, 0);
+    DemoStore::create(&dir, &manifest_with(W, H, cameras())).unwrap();
+    let fifo = DemoStore::demo_path(&dir, 0);
     let made = std::process::Command::new("mkfifo")
         .arg(&fifo)
         .status()
         .unwrap();
     assert!(made.success());
-    let message = Dataset::open(&dir).err().expect("refused").to_string();
+    let message = DemoStore::open(&dir).err().expect("refused").to_string();
     assert!(message.contains("not a regular file"), "{message}");
 }
 
@@ -426,16 +426,16 @@ fn three_demo_set(name: &str) -> PathBuf {
         splits: [1, 1, 1],
         ..manifest_with(W, H, cameras())
     };
-    Dataset::create(&dir, &manifest).unwrap();
+    DemoStore::create(&dir, &manifest).unwrap();
     for i in 0..3 {
         write_demo(&dir, i, 12, ImageEncoding::Raw);
     }
-    assert!(Dataset::verify(&dir).is_empty());
+    assert!(DemoStore::verify(&dir).is_empty());
     dir
 }
 
 fn problems(dir: &std::path::Path) -> String {
-    Dataset::verify(dir)
+    DemoStore::verify(dir)
         .iter()
         .map(|(p, e)| format!("{}: {e}\n", p.display()))
         .collect()
@@ -444,7 +444,7 @@ fn problems(dir: &std::path::Path) -> String {
 #[test]
 fn issue_19_verify_missed_a_flipped_bit_in_a_message_index() {
     let dir = three_demo_set("index-bit");
-    let path = Dataset::demo_path(&dir, 1);
+    let path = DemoStore::demo_path(&dir, 1);
     let mut bytes = std::fs::read(&path).unwrap();
     // A message index record: opcode, length, channel id, records length, then (log time,
     // offset) pairs. Flip a bit of the first log time.
@@ -494,10 +494,10 @@ fn issue_19_verify_reports_foreign_demos_stray_names_leftovers_and_missing_demos
             time_origin_ns: 0,
         })
         .unwrap();
-    std::fs::copy(&path, Dataset::demo_path(&dir, 2)).unwrap();
-    std::fs::copy(Dataset::demo_path(&dir, 1), dir.join("demo_1.mcap")).unwrap();
+    std::fs::copy(&path, DemoStore::demo_path(&dir, 2)).unwrap();
+    std::fs::copy(DemoStore::demo_path(&dir, 1), dir.join("demo_1.mcap")).unwrap();
     std::fs::write(dir.join("demo_00003.mcap.partial"), b"half").unwrap();
-    std::fs::remove_file(Dataset::demo_path(&dir, 0)).unwrap();
+    std::fs::remove_file(DemoStore::demo_path(&dir, 0)).unwrap();
     let report = problems(&dir);
     for expected in [
         "demo_00002.mcap: not a readable MCAP demo: does not belong to this data set: 32x12",
@@ -507,7 +507,7 @@ fn issue_19_verify_reports_foreign_demos_stray_names_leftovers_and_missing_demos
     ] {
         assert!(report.contains(expected), "{expected}\n---\n{report}");
     }
-    let opened = Dataset::open(&dir).err().expect("refused").to_string();
+    let opened = DemoStore::open(&dir).err().expect("refused").to_string();
     assert!(opened.contains("demo_00002.mcap"), "{opened}");
 }
 

@@ -2,7 +2,7 @@
 
 use std::path::PathBuf;
 
-use clfd_data::{Dataset, ImageEncoding};
+use clfd_data::ImageEncoding;
 use numpy::ndarray::{Array2, Array4};
 use numpy::{IntoPyArray, PyArray1, PyArray2};
 use pyo3::prelude::*;
@@ -41,7 +41,7 @@ pub(crate) fn states_dict<'py>(
 #[pyclass(frozen, module = "clfd._native")]
 pub(crate) struct DemoStore {
     path: PathBuf,
-    dataset: Dataset,
+    store: clfd_data::DemoStore,
 }
 
 fn rows<'py, const N: usize>(
@@ -64,10 +64,10 @@ fn index(name: &str, value: i64) -> PyResult<usize> {
 impl DemoStore {
     #[new]
     fn new(py: Python<'_>, path: PathBuf) -> PyResult<Self> {
-        let dataset = py
-            .detach(|| in_process_pool(|| Dataset::open(&path)))
+        let store = py
+            .detach(|| in_process_pool(|| clfd_data::DemoStore::open(&path)))
             .map_err(Error::from)?;
-        Ok(Self { path, dataset })
+        Ok(Self { path, store })
     }
 
     /// The data set's directory.
@@ -78,33 +78,33 @@ impl DemoStore {
 
     #[getter]
     fn cameras(&self) -> Vec<String> {
-        self.dataset.manifest().cameras.clone()
+        self.store.manifest().cameras.clone()
     }
 
     #[getter]
     fn width(&self) -> u32 {
-        self.dataset.manifest().width
+        self.store.manifest().width
     }
 
     #[getter]
     fn height(&self) -> u32 {
-        self.dataset.manifest().height
+        self.store.manifest().height
     }
 
     /// The manifest as JSON text.
     fn manifest_json(&self) -> PyResult<String> {
-        serde_json::to_string(self.dataset.manifest()).map_err(|e| invalid_input(e.to_string()))
+        serde_json::to_string(self.store.manifest()).map_err(|e| invalid_input(e.to_string()))
     }
 
     fn __len__(&self) -> usize {
-        self.dataset.demos().len()
+        self.store.demos().len()
     }
 
     /// One dict per completed demo: index, split, seed, steps, success, stage_boundary,
     /// has_robot_state.
     fn demos<'py>(&self, py: Python<'py>) -> PyResult<Bound<'py, PyList>> {
         let list = PyList::empty(py);
-        for demo in self.dataset.demos() {
+        for demo in self.store.demos() {
             let m = demo.file.metadata();
             let d = PyDict::new(py);
             d.set_item("index", demo.index)?;
@@ -130,7 +130,7 @@ impl DemoStore {
         let (demo, step) = (index("demo", demo)?, index("step", step)?);
         let (w, h) = (self.width() as usize, self.height() as usize);
         let rgb = py
-            .detach(|| self.dataset.demo(demo)?.file.read_image(step, camera))
+            .detach(|| self.store.demo(demo)?.file.read_image(step, camera))
             .map_err(Error::from)?;
         let array = numpy::ndarray::Array3::from_shape_vec((h, w, 3), rgb)
             .map_err(|e| invalid_input(e.to_string()))?;
@@ -173,7 +173,7 @@ impl DemoStore {
                 .zip(&cameras)
                 .map(|((&d, &s), c)| (d, s, c.as_str()))
                 .collect();
-            in_process_pool(|| self.dataset.read_batch(&frames, &mut out))
+            in_process_pool(|| self.store.read_batch(&frames, &mut out))
         })
         .map_err(Error::from)?;
         let array = Array4::from_shape_vec((demos.len(), h, w, 3), out)
@@ -189,7 +189,7 @@ impl DemoStore {
     fn states<'py>(&self, py: Python<'py>, demo: i64) -> PyResult<Bound<'py, PyDict>> {
         let demo = index("demo", demo)?;
         let s = py
-            .detach(|| self.dataset.demo(demo)?.file.states())
+            .detach(|| self.store.demo(demo)?.file.states())
             .map_err(Error::from)?;
         states_dict(py, &s)
     }
@@ -211,8 +211,8 @@ impl DemoStore {
         format!(
             "DemoStore({:?}: {} demos, cameras {:?}, {}x{})",
             self.path,
-            self.dataset.demos().len(),
-            self.dataset.manifest().cameras,
+            self.store.demos().len(),
+            self.store.manifest().cameras,
             self.width(),
             self.height()
         )
@@ -334,7 +334,7 @@ fn generate_defaults(py: Python<'_>) -> PyResult<Bound<'_, PyDict>> {
 /// Checks every file of a data set; returns `(path, problem)` pairs (empty when sound).
 #[pyfunction]
 fn verify_demos(py: Python<'_>, path: PathBuf) -> Vec<(PathBuf, String)> {
-    py.detach(|| in_process_pool(|| Dataset::verify(&path)))
+    py.detach(|| in_process_pool(|| clfd_data::DemoStore::verify(&path)))
         .into_iter()
         .map(|(p, e)| (p, e.to_string()))
         .collect()

@@ -3,7 +3,7 @@
 
 use std::path::PathBuf;
 
-use clfd_data::{Dataset, DemoMetadata, DemoWriter, ImageEncoding, Manifest, StepRecord};
+use clfd_data::{DemoMetadata, DemoStore, DemoWriter, ImageEncoding, Manifest, StepRecord};
 use numpy::{PyReadonlyArray4, PyUntypedArrayMethods};
 use pyo3::prelude::*;
 
@@ -38,7 +38,7 @@ fn create_image_dataset(
     let splits = [splits.0, splits.1, splits.2];
     let manifest = Manifest::for_images(cameras, width, height, encoding, fps, splits, &source)
         .map_err(Error::from)?;
-    Dataset::create(&out, &manifest).map_err(Error::from)?;
+    DemoStore::create(&out, &manifest).map_err(Error::from)?;
     Ok(())
 }
 
@@ -56,7 +56,7 @@ impl ImageDemoWriter {
     /// Starts demo `index` of the data set at `out` (its manifest gives cameras and size).
     #[new]
     fn new(out: PathBuf, index: usize) -> PyResult<Self> {
-        let manifest = Dataset::read_manifest(&out).map_err(Error::from)?;
+        let manifest = DemoStore::read_manifest(&out).map_err(Error::from)?;
         let writer = DemoWriter::for_demo(&out, &manifest, index, false).map_err(Error::from)?;
         Ok(Self {
             writer: Some(writer),

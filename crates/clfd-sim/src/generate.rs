@@ -8,8 +8,8 @@ use std::sync::Mutex;
 use std::time::Instant;
 
 use clfd_data::{
-    Dataset, DemoMetadata, DemoWriter, FramePose, ImageEncoding, Manifest, RobotRecord, StepRecord,
-    TaskState,
+    DemoMetadata, DemoStore, DemoWriter, FramePose, ImageEncoding, Manifest, RobotRecord,
+    StepRecord, TaskState,
 };
 
 use crate::{record_demo, Action, Renderer, SceneConfig, SimError, Stage, State, World};
@@ -153,7 +153,7 @@ impl Drop for DemoClaim {
 impl DemoClaim {
     /// The claim on demo `index`, or `None` while another live writer holds it.
     fn take(out: &std::path::Path, index: usize) -> Result<Option<Self>, SimError> {
-        let demo = Dataset::demo_path(out, index);
+        let demo = DemoStore::demo_path(out, index);
         let path = demo.with_extension("mcap.lock");
         let io = |e: std::io::Error| clfd_data::DataError::Io {
             path: path.clone(),
@@ -200,8 +200,8 @@ pub fn generate(options: &GenerateOptions) -> Result<GenerateReport, SimError> {
         return Err(SimError::Config("demos must be at least 1".into()));
     }
     World::new(options.scene.clone())?; // a bad config or URDF fails here, before any thread
-    let manifest = Dataset::create(&options.out, &new_manifest(options)?)?;
-    let done = Dataset::completed(&options.out)?;
+    let manifest = DemoStore::create(&options.out, &new_manifest(options)?)?;
+    let done = DemoStore::completed(&options.out)?;
     let mine: Vec<usize> = (0..options.demos).filter(|i| i % shards == shard).collect();
     let todo: Vec<usize> = mine.iter().copied().filter(|i| !done.contains(i)).collect();
     let run = Run {
@@ -331,7 +331,7 @@ impl Run<'_> {
             let out = &self.options.out;
             match DemoClaim::take(out, index)? {
                 // Unless another writer finished it since we listed.
-                Some(_claim) if !Dataset::demo_path(out, index).exists() => {
+                Some(_claim) if !DemoStore::demo_path(out, index).exists() => {
                     if !self.demo(&mut world, &mut renderer, index)? {
                         lock(&self.given_up).push(index);
                     }

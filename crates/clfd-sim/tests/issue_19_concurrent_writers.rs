@@ -5,7 +5,7 @@
 
 use std::path::PathBuf;
 
-use clfd_data::Dataset;
+use clfd_data::DemoStore;
 use clfd_sim::{generate, GenerateOptions};
 
 fn options(out: &std::path::Path, shard: (usize, usize)) -> GenerateOptions {
@@ -44,9 +44,9 @@ fn shards_and_duplicate_runs_share_one_directory_without_losing_a_demo() {
         });
         let written: usize = reports.iter().map(|r| r.written).sum();
         assert_eq!(written, 6, "{name}: every demo written once ({reports:?})");
-        let problems = Dataset::verify(&out);
+        let problems = DemoStore::verify(&out);
         assert!(problems.is_empty(), "{name}: {problems:?}");
-        assert_eq!(Dataset::open(&out).unwrap().demos().len(), 6, "{name}");
+        assert_eq!(DemoStore::open(&out).unwrap().demos().len(), 6, "{name}");
         assert_eq!(
             lock_files(&out),
             Vec::<String>::new(),
@@ -72,7 +72,7 @@ fn leftovers_of_a_killed_writer_go_and_a_live_writer_s_file_stays() {
         .unwrap()
     };
     run();
-    std::fs::remove_file(Dataset::demo_path(&out, 2)).unwrap();
+    std::fs::remove_file(DemoStore::demo_path(&out, 2)).unwrap();
     // A live writer of demo 2 (it holds the demo's lock): its partial file is left alone.
     let live = out.join("demo_00002.mcap.999999-0.partial");
     std::fs::write(&live, b"being written").unwrap();
@@ -86,6 +86,6 @@ fn leftovers_of_a_killed_writer_go_and_a_live_writer_s_file_stays() {
     let report = run();
     assert_eq!((report.written, report.skipped), (1, 2));
     assert!(!live.exists());
-    assert!(Dataset::verify(&out).is_empty());
+    assert!(DemoStore::verify(&out).is_empty());
     assert_eq!(lock_files(&out), Vec::<String>::new());
 }

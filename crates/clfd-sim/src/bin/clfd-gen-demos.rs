@@ -14,7 +14,7 @@
 use std::path::PathBuf;
 use std::process::ExitCode;
 
-use clfd_data::{Dataset, ImageEncoding};
+use clfd_data::{DemoStore, ImageEncoding};
 use clfd_sim::{
     generate, python_site_packages, resolve_robot_urdf, robot_info, GenerateOptions, SceneConfig,
 };
@@ -108,11 +108,11 @@ fn run() -> Result<ExitCode, String> {
         } else {
             dir
         };
-        let problems = Dataset::verify(&dir);
+        let problems = DemoStore::verify(&dir);
         for (_, problem) in &problems {
             println!("BAD {problem}"); // every problem names its file
         }
-        let demos = Dataset::completed(&dir).map(|d| d.len()).unwrap_or(0);
+        let demos = DemoStore::completed(&dir).map(|d| d.len()).unwrap_or(0);
         println!(
             "{}: {demos} demo files, {} problem(s)",
             dir.display(),

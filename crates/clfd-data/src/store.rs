@@ -188,7 +188,7 @@ pub struct DemoInfo {
 }
 
 /// An open data set.
-pub struct Dataset {
+pub struct DemoStore {
     dir: PathBuf,
     manifest: Manifest,
     demos: Vec<DemoInfo>,
@@ -210,7 +210,7 @@ fn parse_index(name: &str) -> Option<usize> {
     (demo_file_name(index) == name).then_some(index)
 }
 
-impl Dataset {
+impl DemoStore {
     /// Writes `manifest.json` in `dir` (creating it), or checks that the one there matches:
     /// a resumed or sharded generation must not mix settings. Returns the manifest in force:
     /// the one already there keeps its `time_origin_ns` (and, in data sets made before they
@@ -365,7 +365,7 @@ impl Dataset {
         &self.demos
     }
 
-    /// Demo at position `i` of [`Dataset::demos`].
+    /// Demo at position `i` of [`DemoStore::demos`].
     pub fn demo(&self, i: usize) -> Result<&DemoInfo, DataError> {
         self.demos.get(i).ok_or(DataError::MissingDemo {
             demo: i,
