@@ -131,3 +131,40 @@ def test_the_old_names_still_import_from_clfd_train_for_one_release(tiny_demos, 
         before = old.embed_frames(model, store, Preprocess(32), [1], ["front"])
     after = Encoder(model, config).embed_demos(store, [1], ["front"])
     np.testing.assert_array_equal(before[0][0], after[0][0])
+
+
+def test_runs_and_checkpoints_with_the_flat_settings_of_before_17_still_resume_and_load(
+    tiny_demos, run, tmp_path
+):
+    # Before #17 config.json held every method's settings, flat (cmc_negatives, tcc_frames),
+    # and checkpoints None for the parts a method does not have.
+    from clfd.config import FLAT_SETTINGS, TrainConfig
+
+    record = json.loads((run / "config.json").read_text())
+    assert "cmc" not in record and "tcn" not in record  # a CLfD run records CLfD's only
+    flat = {k: v for k, v in record.items() if k != "clfd"}
+    for name, (method, setting) in FLAT_SETTINGS.items():
+        flat[name] = getattr(TrainConfig(), method).__dict__[setting]
+    flat.update(record["clfd"])
+    assert "cmc_negatives" in flat and "triplet_normalize" in flat and "temperature" in flat
+    old = tmp_path / "old"
+    old.mkdir()
+    (old / "config.json").write_text(json.dumps(flat))
+    (old / "metrics.jsonl").write_text((run / "metrics.jsonl").read_text())
+    for name in ("best.pt", "last.pt"):
+        state = torch.load(run / name, weights_only=True)
+        state.update(config=flat, cmc=None, cmc_sampler=None)
+        torch.save(state, old / name)
+    model, config = load_checkpoint(old / "best.pt")
+    assert config == load_checkpoint(run / "best.pt")[1] == TrainConfig(**record)
+    resumed = train(
+        TrainConfig(
+            data=tiny_demos, out=str(old), cameras=["front", "top"], batch_size=16, epochs=2,
+            frame_stride=3, precision="fp32", progress=False, tensorboard=False,
+        )
+    )  # fmt: skip
+    assert [r["epoch"] for r in resumed.history] == [0, 1, 2]
+    assert json.loads((old / "config.json").read_text()) == {**record, "out": str(old), "epochs": 2}
+    # A changed setting of the run's own method is still "other settings", by its flag's name.
+    with pytest.raises(clfd.DataError, match="other settings.*temperature: 0.5 -> 0.25"):
+        train(TrainConfig.from_dict({**record, "out": str(old), "epochs": 3, "temperature": 0.25}))

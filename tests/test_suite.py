@@ -11,6 +11,7 @@ import pytest
 import torch
 from clfd import metrics, suite
 from clfd.cli import main as cli
+from clfd.config import TCCSettings
 from clfd.data import DemoStore
 from clfd.losses import tcc_loss
 from clfd.train import TrainConfig, load_checkpoint, train
@@ -175,7 +176,7 @@ def test_tcc_trains_and_resumes_exactly(tiny_demos, tmp_path):
     def config(out, epochs):
         return TrainConfig(
             data=tiny_demos, out=str(out), method="tcc", cameras=["front", "top"], batch_size=16,
-            epochs=epochs, lr=1e-3, frame_stride=2, tcc_frames=8, progress=False,
+            epochs=epochs, lr=1e-3, frame_stride=2, tcc=TCCSettings(frames=8), progress=False,
         )  # fmt: skip
 
     straight = train(config(tmp_path / "straight", 2))
@@ -189,7 +190,7 @@ def test_tcc_trains_and_resumes_exactly(tiny_demos, tmp_path):
     rows = straight.history
     assert all(np.isfinite(r["loss"]) and r["images_per_s"] > 0 for r in rows[1:])
     # 2 * 16 images per pair-method batch -> 4 sequences of 8 frames per TCC batch.
-    assert a["config"]["tcc_frames"] == 8
+    assert a["config"]["tcc"]["frames"] == 8
 
 
 # ----------------------------------------------------------------------------------------------

@@ -13,6 +13,7 @@ import pytest
 import torch
 import torchvision
 from clfd import DataError, data
+from clfd.config import CLfDSettings
 from clfd.datasets import EpochPlan, FrameIndex, Preprocess, ViewPairs
 from clfd.encoders import ProjectionHead, build_encoder
 from clfd.losses import CMCLoss, nt_xent, triplet_loss
@@ -211,7 +212,8 @@ def test_every_method_lowers_validation_alignment_error_below_the_untrained_enco
     assert config.method == method and not encoder.training
     best = torch.load(tmp_path / "run/best.pt", weights_only=False)
     assert best["epoch"] == result.best_epoch
-    assert (best["cmc"] is not None) == (method == "cmc")  # only CMC keeps a memory bank
+    assert ("cmc" in best) == (method == "cmc")  # only CMC keeps a memory bank
+    assert ("head" in best) == (method == "clfd")  # and only CLfD a projection head
 
 
 @pytest.mark.parametrize("method", ["tcn", "cmc"])
@@ -407,7 +409,7 @@ def test_checkpoints_from_elsewhere_and_zero_temperatures_are_named_errors(tiny_
     with pytest.raises(DataError, match="other.pt: its weights do not fit"):
         load_checkpoint(tmp_path / "other.pt")
     with pytest.raises(ValueError, match="temperature must be a positive number, got 0"):
-        _config(tiny_demos, tmp_path / "t", temperature=0.0).validate()
+        _config(tiny_demos, tmp_path / "t", clfd=CLfDSettings(temperature=0.0)).validate()
 
 
 def _scalars(log_dir) -> dict[str, list[tuple[int, float]]]:

@@ -10,7 +10,6 @@ out) that validation during training, evaluation, the temporal suite, the enviro
 
 from __future__ import annotations
 
-import dataclasses
 import logging
 import os
 import pathlib
@@ -85,14 +84,13 @@ def load_checkpoint(
         DataError: the file is truncated, corrupt or not a clfd checkpoint.
     """
     state = read_checkpoint(path)
-    known = {f.name for f in dataclasses.fields(TrainConfig)}
-    unknown = sorted(set(state["config"]) - known)
+    unknown = TrainConfig.unknown_keys(state["config"])
     if unknown:
         raise clfd.DataError(
             f"checkpoint {os.fspath(path)} has config keys this clfd does not know "
             f"({', '.join(unknown)}): made by another version ({state.get('clfd_version')})?"
         )
-    config = TrainConfig(**state["config"])
+    config = TrainConfig.from_dict(state["config"])  # flat, as before #17, or nested
     model = build_encoder(config.encoder, embedding_dim=config.embedding_dim)
     try:
         model.load_state_dict(state["encoder"])

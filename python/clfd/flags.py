@@ -2,7 +2,10 @@
 (``batch_size`` is ``--batch-size``), its help text the docstring under the field, its allowed
 values (``field(metadata={"choices": ...})``) shown as ``{a,b,c}``, ``(required)`` where the
 field says ``metadata={"required": True}``, its default otherwise. Fields with
-``metadata={"cli": False}`` (values a program records, not settings) get no flag.
+``metadata={"cli": False}`` (values a program records, not settings) get no flag. A field that
+is itself a dataclass (a method's settings in :class:`clfd.config.TrainConfig`) gives a group
+of flags, one per field of it, each named by its ``metadata={"flag": ...}`` (flat:
+``--cmc-negatives``).
 
 A flag left unset parses to ``None``, so that a config file's value (``clfd train --config``)
 or the field's default applies: :func:`given`. Checking the values is the dataclass's own
@@ -21,7 +24,7 @@ from typing import Any
 
 from clfd import InvalidInputError
 
-__all__ = ["add_arguments", "check_choices", "field_docs", "given"]
+__all__ = ["add_arguments", "check_choices", "field_docs", "flag_name", "given"]
 
 
 def field_docs(cls: type) -> dict[str, str]:
@@ -44,14 +47,41 @@ def field_docs(cls: type) -> dict[str, str]:
     return docs
 
 
-def add_arguments(parser: argparse.ArgumentParser, cls: type) -> None:
+def _default(f: dataclasses.Field) -> Any:
+    return f.default_factory() if f.default is dataclasses.MISSING else f.default  # type: ignore[misc]
+
+
+def flag_name(f: dataclasses.Field) -> str:
+    """The field's flag name (``cmc_negatives`` for ``--cmc-negatives``): its ``flag``
+    metadata, else its own name."""
+    return f.metadata.get("flag", f.name)
+
+
+def _flag_fields(cls: type) -> list[dataclasses.Field]:
+    """The fields of ``cls`` that are flags, a nested dataclass's fields in its place."""
+    fields = []
+    for f in dataclasses.fields(cls):
+        if not f.metadata.get("cli", True):
+            continue
+        if dataclasses.is_dataclass(_default(f)):
+            fields += _flag_fields(type(_default(f)))
+        else:
+            fields.append(f)
+    return fields
+
+
+def add_arguments(parser: argparse.ArgumentParser | argparse._ArgumentGroup, cls: type) -> None:
     """One flag per field of the dataclass ``cls`` (see the module)."""
     docs = field_docs(cls)
     for f in dataclasses.fields(cls):
         if not f.metadata.get("cli", True):
             continue
-        flag = "--" + f.name.replace("_", "-")
-        default = f.default_factory() if f.default is dataclasses.MISSING else f.default  # type: ignore[misc]
+        default = _default(f)
+        if dataclasses.is_dataclass(default):
+            group = parser.add_argument_group(docs.get(f.name) or f.name)
+            add_arguments(group, type(default))
+            continue
+        flag = "--" + flag_name(f).replace("_", "-")
         text = docs.get(f.name, "")
         if f.metadata.get("required"):
             text += " (required)"
@@ -77,16 +107,17 @@ def add_arguments(parser: argparse.ArgumentParser, cls: type) -> None:
 
 
 def given(args: argparse.Namespace, cls: type) -> dict[str, Any]:
-    """The fields of ``cls`` set on the command line (unset flags left out)."""
-    values = {f.name: getattr(args, f.name, None) for f in dataclasses.fields(cls)}
+    """The flags of ``cls`` set on the command line (unset flags left out), by flag name."""
+    values = {flag_name(f): getattr(args, flag_name(f), None) for f in _flag_fields(cls)}
     return {k: v for k, v in values.items() if v is not None}
 
 
 def check_choices(config: Any) -> None:
-    """Raises InvalidInputError for a field outside its ``choices``."""
+    """Raises InvalidInputError for a field outside its ``choices`` (named by its flag)."""
     for f in dataclasses.fields(config):
         allowed = f.metadata.get("choices")
-        if allowed is not None and getattr(config, f.name) not in allowed:
+        value = getattr(config, f.name)
+        if allowed is not None and value not in allowed:
             raise InvalidInputError(
-                f"{f.name} must be one of {', '.join(allowed)}, got {getattr(config, f.name)!r}"
+                f"{flag_name(f)} must be one of {', '.join(allowed)}, got {value!r}"
             )

@@ -27,7 +27,6 @@ CPUs); the global batch is ``N * batch_size`` and training matches one process w
 from __future__ import annotations
 
 import argparse
-import dataclasses
 import errno
 import json
 import math
@@ -144,7 +143,7 @@ def _init_distributed(device: torch.device) -> tuple[int, int]:
 def tcc_sequences(config: TrainConfig) -> int:
     """Sequences per TCC batch and process: about as many images as a CLfD batch of
     ``batch_size`` pairs (``2 * batch_size``), at least 2."""
-    return max(2, 2 * config.batch_size // config.tcc_frames)
+    return max(2, 2 * config.batch_size // config.tcc.frames)
 
 
 def _sequence_plan(
@@ -162,7 +161,7 @@ def _sequence_plan(
         epoch=epoch,
         batches=max(1, samples // config.batch_size),
         sequences=tcc_sequences(config) * world,
-        frames_per_sequence=config.tcc_frames,
+        frames_per_sequence=config.tcc.frames,
     )
 
 
@@ -175,8 +174,8 @@ def _epoch_plan(
         seed=config.seed,
         epoch=epoch,
         frame_stride=config.frame_stride,
-        negative=config.negative,  # type: ignore[arg-type]
-        negative_window=config.negative_window,
+        negative=config.tcn.negative,  # type: ignore[arg-type]
+        negative_window=config.tcn.negative_window,
     )
 
 
@@ -209,20 +208,20 @@ def _loss(
         return tcc_loss(
             h.view(*times.shape, -1),
             times,
-            temperature=config.tcc_temperature,
-            variance_lambda=config.tcc_variance_lambda,
+            temperature=config.tcc.temperature,
+            variance_lambda=config.tcc.variance_lambda,
         )
     h_anchor, h_positive = h[:n], h[n : 2 * n]
     if config.method == "clfd":
         assert z is not None
-        return nt_xent(z[:n], z[n : 2 * n], config.temperature)
+        return nt_xent(z[:n], z[n : 2 * n], config.clfd.temperature)
     if config.method == "tcn":
         return triplet_loss(
             h_anchor,
             h_positive,
             h[2 * n :],
-            margin=config.margin,
-            normalize=config.triplet_normalize,
+            margin=config.tcn.margin,
+            normalize=config.tcn.normalize,
         )
     assert cmc is not None
     return cmc(h_anchor, h_positive, batch["index"], batch["camera_a"], batch["camera_b"])
@@ -241,16 +240,17 @@ def _check_resumable(run_dir: pathlib.Path, config: TrainConfig, store: DemoStor
         saved = json.loads(saved_path.read_text())
     except json.JSONDecodeError as e:
         raise clfd.DataError(f"{saved_path} is unreadable ({e})") from None
-    mine = dataclasses.asdict(config)
     # A setting added after the run was made is absent from its config.json: it ran with the
-    # default (so a run from before TCC's settings existed still resumes). A run from before
-    # config.json recorded resolved values has [] and 0 where this one has what they meant.
-    defaults = dataclasses.asdict(TrainConfig())
-    theirs = TrainConfig(**{k: saved.get(k, v) for k, v in defaults.items()}).resolved(store)
+    # default (so a run from before TCC's settings existed still resumes); one since removed
+    # is ignored. A run from before config.json recorded resolved values has [] and 0 where
+    # this one has what they meant, and one from before #17 flat keys (cmc_negatives). Only
+    # the run's method's settings count: the flat view names them as the flags do.
+    theirs = TrainConfig.from_dict(saved, strict=False).resolved(store).flat()
+    mine = config.flat()
     changed = {
-        k: (getattr(theirs, k), v)
-        for k, v in mine.items()
-        if k not in RESUMABLE_CHANGES and getattr(theirs, k) != v
+        k: (theirs.get(k), mine.get(k))
+        for k in {**theirs, **mine}
+        if k not in RESUMABLE_CHANGES and theirs.get(k) != mine.get(k)
     }
     if changed:
         detail = ", ".join(f"{k}: {a!r} -> {b!r}" for k, (a, b) in changed.items())
@@ -348,21 +348,25 @@ def train(config: TrainConfig) -> TrainResult:
     if rank == 0:
         _check_resumable(run_dir, config, store)
         run_dir.mkdir(parents=True, exist_ok=True)
-        (run_dir / "config.json").write_text(json.dumps(dataclasses.asdict(config), indent=2))
+        (run_dir / "config.json").write_text(json.dumps(config.record(), indent=2))
 
-    head = ProjectionHead(config.embedding_dim, config.projection_dim)
+    # What a method trains or keeps besides the encoder: CLfD's projection head, CMC's memory
+    # banks; the other methods build neither.
+    head = None
+    if config.method == "clfd":
+        head = ProjectionHead(config.embedding_dim, config.clfd.projection_dim)
     cmc = None
     if config.method == "cmc":
         cmc = CMCLoss(
             len(cameras),
             len(frames),
             config.embedding_dim,
-            negatives=config.cmc_negatives,
-            temperature=config.cmc_temperature,
-            momentum=config.cmc_momentum,
+            negatives=config.cmc.negatives,
+            temperature=config.cmc.temperature,
+            momentum=config.cmc.momentum,
             seed=config.seed,
         )
-    trainable = Trainable(encoder, head if config.method == "clfd" else None)
+    trainable = Trainable(encoder, head)
     optimizer, channels_last = prepare_for_training(trainable, device, bf16, config.lr)
     validation = Encoder(encoder, config, bf16=bf16)  # the encoder in training, as evaluated
 
@@ -427,18 +431,21 @@ def train(config: TrainConfig) -> TrainResult:
             return
         state = {
             "clfd_version": clfd.__version__,
-            "config": dataclasses.asdict(config),
+            "config": config.record(),
             "epoch": epoch,
             "encoder": encoder.state_dict(),
-            "head": trainable.head.state_dict() if trainable.head is not None else None,
             "optimizer": optimizer.state_dict(),
-            "cmc": cmc.state_dict() if cmc is not None else None,
-            "cmc_sampler": cmc.sampler.get_state() if cmc is not None else None,
             "torch_rng": torch.get_rng_state(),
             "best": best_error,
             "best_epoch": best_epoch,
             "cameras": cameras,
         }
+        # Only the method's own parts (checkpoints before #17 had None for the others).
+        if trainable.head is not None:
+            state["head"] = trainable.head.state_dict()
+        if cmc is not None:
+            state["cmc"] = cmc.state_dict()
+            state["cmc_sampler"] = cmc.sampler.get_state()
         # best.pt first: a kill between the two writes resumes from the older last.pt and
         # redoes this epoch (deterministically), so best.pt is never older than the log says.
         if best_epoch == epoch:
