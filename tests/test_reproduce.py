@@ -12,6 +12,7 @@ from clfd.evaluate import StageSet, classify, compare, mean_interval, wilson_int
 from clfd.reproduce import (
     PROFILES,
     STEPS_PER_DEMO,
+    StageConfig,
     claims_table,
     estimate_training_seconds,
     reproduce,
@@ -88,21 +89,17 @@ def _table_rows(report: str, header_start: str) -> list[list[str]]:
 
 
 def test_reproduce_runs_the_whole_chain_and_resumes(tiny_demos, tmp_path):
+    quick = PROFILES["quick"]
     profile = dataclasses.replace(
-        PROFILES["quick"],
+        quick,
         methods=METHODS,  # quick leaves TCC and the suite out; the chain must carry them
         suite=True,
-        epochs=1,
-        batch_size=16,
-        frame_stride=3,
-        stage_images=60,
-        stage_test_images=12,
-        stage_epochs=50,
+        train=dataclasses.replace(quick.train, epochs=1, batch_size=16, frame_stride=3),
+        stage=StageConfig(images=60, test_images=12, epochs=50),
         image_sizes={"resnet18": 32, "tcn": 64},
-        rl_episodes=2,
-        rl_max_steps=10,
-        rl_eval_episodes=1,
-        rl_demo_episodes=2,
+        rl=dataclasses.replace(
+            quick.rl, episodes=2, max_steps=10, eval_episodes=1, demo_episodes=2
+        ),
         rl_methods=None,  # every method's agent, for the claims table's RL row
         seeds=(0, 1),
     )
@@ -153,18 +150,24 @@ def test_reproduce_runs_the_whole_chain_and_resumes(tiny_demos, tmp_path):
 
 
 def test_training_time_estimate_follows_the_profile():
+    quick = PROFILES["quick"]
     tiny = dataclasses.replace(
-        PROFILES["quick"], encoders=("tcn",), image_sizes={"tcn": 32}, resolution=32, batch_size=4
+        quick,
+        encoders=("tcn",),
+        image_sizes={"tcn": 32},
+        data=dataclasses.replace(quick.data, resolution=32),
+        train=dataclasses.replace(quick.train, batch_size=4),
     )
     one = estimate_training_seconds(tiny, timed_steps=1)
     assert one["device"] == "cpu" and set(one["images_per_s"]) == {"tcn"}
     rates = one["images_per_s"]["tcn"]
     assert rates["train"] > 0 and rates["inference"] > 0
     # The extrapolation itself, from the measured rates: runs x epochs x images / rate.
-    pairs = -(-6 * STEPS_PER_DEMO // tiny.frame_stride)
-    val = 2 * STEPS_PER_DEMO * 3 * (tiny.epochs + 1) / rates["inference"]
+    epochs = tiny.train.epochs
+    pairs = -(-6 * STEPS_PER_DEMO // tiny.train.frame_stride)
+    val = 2 * STEPS_PER_DEMO * 3 * (epochs + 1) / rates["inference"]
     expected = sum(
-        len(tiny.seeds) * (tiny.epochs * pairs * (3 if m == "tcn" else 2) / rates["train"] + val)
+        len(tiny.seeds) * (epochs * pairs * (3 if m == "tcn" else 2) / rates["train"] + val)
         for m in tiny.methods
     )
     assert one["seconds"] == pytest.approx(expected)

@@ -259,7 +259,7 @@ def _claims(
             verdict = "tie within noise"
         oracle = f"; oracle {_cell(others['oracle'], ' %')}" if "oracle" in others else ""
         lines.append(
-            f"| RL, {profile.rl_stage} stage: the CLfD-rewarded agent succeeds where TCN and "
+            f"| RL, {profile.rl.stage} stage: the CLfD-rewarded agent succeeds where TCN and "
             f"CMC do not | CLfD {_cell(clfd, ' %')} vs {', '.join(versus)}{oracle} | "
             f"{verdict} |"
         )
@@ -373,7 +373,7 @@ def write_report(
             "the paper, one classifier per group of cameras, trained and tested within it "
             "(*seen*, *seen+unseen*, *unseen*); *seen->unseen* is trained on the seen cameras "
             "only and tested on the unseen ones: the test of viewpoint invariance. "
-            f"{profile.stage_epochs} full-batch epochs. Seen: {', '.join(seen)}; unseen: "
+            f"{profile.stage.epochs} full-batch epochs. Seen: {', '.join(seen)}; unseen: "
             f"{', '.join(unseen)}. Test images per cell, pooled over seeds: {counts}.",
             "",
         ]
@@ -408,26 +408,26 @@ def write_report(
         ]
 
     if rl_results:
-        eval_episodes = profile.rl_eval_episodes
+        eval_episodes = profile.rl.eval_episodes
         first = next(iter(rl_results.values()))[0]
-        agent_steps = first.get("max_steps", profile.rl_max_steps)
+        agent_steps = first.get("max_steps", profile.rl.max_steps)
         action_text = (
             "joint-velocity actions (the paper's)"
-            if profile.rl_actions == "joint"
+            if profile.rl.actions == "joint"
             else "end-effector actions (gripper displacement, yaw and gripper, through the "
             "world's IK; the paper uses joint velocities)"
         )
         demo_text = (
-            f"{profile.rl_demo_episodes} goal-demo episodes seeding the replay buffer"
+            f"{profile.rl.demo_episodes} goal-demo episodes seeding the replay buffer"
             + (
-                f" with a cloning loss of weight {profile.rl_demo_cloning}"
-                if profile.rl_demo_cloning
+                f" with a cloning loss of weight {profile.rl.demo_cloning}"
+                if profile.rl.demo_cloning
                 else ""
             )
-            if profile.rl_demo_episodes
+            if profile.rl.demo_episodes
             else "no demonstrations (the paper's setting)"
         )
-        scripted = profile.rl_scenes == "scripted"
+        scripted = profile.rl.scenes == "scripted"
         scene_text = (
             "Every training episode is a fresh scene (box and goal drawn from a new seed), its "
             "goal frame made by the scripted demonstrator there."
@@ -436,9 +436,9 @@ def write_report(
         )
         lines += [
             "",
-            f"## Reinforcement learning ({profile.rl_stage} stage)",
+            f"## Reinforcement learning ({profile.rl.stage} stage)",
             "",
-            f"DDPG + HER (stable-baselines3, gamma 0.99), {profile.rl_episodes} episodes of "
+            f"DDPG + HER (stable-baselines3, gamma 0.99), {profile.rl.episodes} episodes of "
             f"{agent_steps} steps per agent and seed, {action_text}, {demo_text}, reward "
             f"-||f(s_t) - f(s_g)|| on the embeddings of camera {seen[0]}; the oracle's goal is "
             "the true box position. "
@@ -506,7 +506,7 @@ def write_report(
         "",
         f"Profile (`profile.json`) and the config of `{first}` "
         "(every run's is in `runs/<run>/config.json`; they differ in method, encoder, "
-        "seed and image size):",
+        "seed, image size and the method's own settings):",
         "",
         "```json",
         json.dumps(config, indent=2),

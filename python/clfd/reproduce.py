@@ -53,42 +53,52 @@ from clfd.train import (
     train,
 )
 
-__all__ = ["PROFILES", "Profile", "reproduce"]
+__all__ = ["PROFILES", "DataConfig", "Profile", "StageConfig", "reproduce", "training_run"]
+
+
+@dataclass(frozen=True)
+class DataConfig:
+    """The data set a profile generates (``clfd gen-demos``'s settings)."""
+
+    demos: int
+    """demonstrations"""
+    splits: tuple[int, int, int]
+    """train / val / test demos"""
+    resolution: int
+    """frame side in pixels"""
+
+
+@dataclass(frozen=True)
+class StageConfig:
+    """The stage-classification evaluation (:func:`clfd.evaluate.stage_classification`)."""
+
+    images: int = 4000
+    """training images of the linear classifier"""
+    test_images: int = 200
+    """its test images"""
+    epochs: int = 500
+    """its full-batch epochs"""
 
 
 @dataclass(frozen=True)
 class Profile:
-    """What ``clfd reproduce`` runs; ``quick``, ``standard`` and ``paper`` are in
-    :data:`PROFILES`."""
+    """What ``clfd reproduce`` runs, composed as LeRobot's ``TrainPipelineConfig``: the data
+    set, the training settings every encoder run shares (``train``; each run is it with its
+    method, encoder, seed, image size and cameras put in by ``dataclasses.replace``), the
+    stage-classification evaluation and the agents' settings (``rl``, likewise per agent), and
+    which runs to make. ``quick``, ``standard`` and ``paper`` are in :data:`PROFILES`."""
 
     name: str
-    demos: int
-    splits: tuple[int, int, int]
-    resolution: int
-    image_sizes: dict[str, int]  # encoder input side per encoder (0 = the data's resolution)
+    data: DataConfig
+    train: TrainConfig
     methods: tuple[str, ...]
     encoders: tuple[str, ...]
     seeds: tuple[int, ...]
-    epochs: int
-    batch_size: int
-    lr: float
-    frame_stride: int
-    eval_every: int
+    image_sizes: dict[str, int]  # encoder input side per encoder (0 = the data's resolution)
     seen_cameras: tuple[str, ...] = ("front", "top", "overhead")
-    stage_images: int = 4000
-    stage_test_images: int = 200
-    stage_epochs: int = 500
+    stage: StageConfig = field(default_factory=StageConfig)
+    rl: RLConfig = field(default_factory=RLConfig)
     rl_encoder: str = "tcn"  # the paper's RL figure uses the TCN encoder
-    rl_stage: str = "pick"
-    rl_episodes: int = 3000
-    rl_max_steps: int = 0  # 0: 1.5x the longest demonstrated stage
-    rl_eval_episodes: int = 100
-    rl_actions: str = "end_effector"  # or "joint", the paper's joint velocities
-    rl_demo_episodes: int = 0  # goal-demo episodes seeding the replay buffer (0: the paper's)
-    rl_demo_cloning: float = 0.0
-    # Training scenes: scripted (a fresh one per episode, judged on held-out seeds) or demos
-    # (the test demos' scenes, judged on the validation demos').
-    rl_scenes: str = "scripted"
     rl_seeds: tuple[int, ...] | None = None  # None: the profile's seeds
     rl_methods: tuple[str, ...] | None = None  # embedding agents (None: the profile's methods)
     suite: bool = True  # the temporal evaluation suite (clfd.suite) on every run
@@ -98,9 +108,8 @@ class Profile:
 PROFILES = {
     "quick": Profile(
         name="quick",
-        demos=10,
-        splits=(6, 2, 2),
-        resolution=64,
+        data=DataConfig(demos=10, splits=(6, 2, 2), resolution=64),
+        train=TrainConfig(epochs=4, batch_size=16, lr=1e-4, frame_stride=3, eval_every=1),
         image_sizes={"resnet18": 0, "tcn": 0},
         # The paper's three methods: TCC and the temporal suite would take make demo past its
         # 15 minutes (4 more training runs, 16 suite runs); `--methods` and `clfd suite` add them.
@@ -108,17 +117,8 @@ PROFILES = {
         suite=False,
         encoders=("resnet18", "tcn"),
         seeds=(0, 1),
-        epochs=4,
-        batch_size=16,
-        lr=1e-4,
-        frame_stride=3,
-        eval_every=1,
-        stage_images=2000,
-        stage_test_images=500,
-        rl_episodes=10,
-        rl_eval_episodes=10,
-        rl_demo_episodes=40,
-        rl_demo_cloning=1.0,
+        stage=StageConfig(images=2000, test_images=500),
+        rl=RLConfig(episodes=10, eval_episodes=10, demo_episodes=40, demo_cloning=1.0),
         rl_seeds=(0,),
         rl_methods=("clfd",),  # and the oracle; the claims row needs TCN and CMC agents too
         notes=(
@@ -132,9 +132,8 @@ PROFILES = {
     ),
     "standard": Profile(
         name="standard",
-        demos=20,
-        splits=(12, 4, 4),
-        resolution=64,
+        data=DataConfig(demos=20, splits=(12, 4, 4), resolution=64),
+        train=TrainConfig(epochs=20, batch_size=32, lr=3e-4, frame_stride=3, eval_every=1),
         image_sizes={"resnet18": 0, "tcn": 0},
         # The committed result (docs/results/standard) was made before TCC and the temporal
         # suite came: the profile keeps to it, so that its command reproduces that result.
@@ -142,18 +141,14 @@ PROFILES = {
         suite=False,
         encoders=("resnet18", "tcn"),
         seeds=(0, 1, 2),
-        epochs=20,
-        batch_size=32,
-        lr=3e-4,
-        frame_stride=3,
-        eval_every=1,
-        stage_images=4000,
-        stage_test_images=1000,
-        rl_episodes=20,
-        rl_eval_episodes=10,
-        rl_demo_episodes=8,
-        rl_demo_cloning=1.0,
-        rl_scenes="demos",  # as its committed result was made, before scripted scenes came
+        stage=StageConfig(images=4000, test_images=1000),
+        rl=RLConfig(
+            episodes=20,
+            eval_episodes=10,
+            demo_episodes=8,
+            demo_cloning=1.0,
+            scenes="demos",  # as its committed result was made, before scripted scenes came
+        ),
         notes=(
             "standard profile: sized to answer the paper's questions on a 2-core CPU in about "
             "two hours (20 demos at 64 px, 12/4/4 split, 3 seeds, 20 epochs on every 3rd step "
@@ -164,25 +159,45 @@ PROFILES = {
     ),
     "paper": Profile(
         name="paper",
-        demos=150,
-        splits=(100, 25, 25),
-        resolution=299,
+        data=DataConfig(demos=150, splits=(100, 25, 25), resolution=299),
+        train=TrainConfig(epochs=1000, batch_size=32, lr=3e-4, frame_stride=1, eval_every=25),
         image_sizes={"resnet18": 224, "tcn": 299},
         methods=METHODS,
         encoders=("resnet18", "tcn"),
         seeds=(0, 1, 2),
-        epochs=1000,
-        batch_size=32,
-        lr=3e-4,
-        frame_stride=1,
-        eval_every=25,
-        rl_actions="joint",
+        rl=RLConfig(actions="joint"),
         notes=(
             "paper profile: the paper's settings (150 demos, 1000 epochs, batch 32, "
             "validation every 25 epochs); meant for a GPU",
         ),
     ),
 }
+
+
+def training_run(
+    profile: Profile,
+    method: str,
+    encoder: str,
+    seed: int,
+    *,
+    data_path: str | os.PathLike[str],
+    out: str | os.PathLike[str],
+    cameras: list[str],
+    progress: bool,
+) -> TrainConfig:
+    """The config of one encoder run: the profile's shared training settings with the run's
+    own."""
+    return dataclasses.replace(
+        profile.train,
+        method=method,
+        encoder=encoder,
+        seed=seed,
+        data=str(data_path),
+        out=str(out),
+        cameras=list(cameras),
+        image_size=profile.image_sizes.get(encoder, 0),
+        progress=progress,
+    )
 
 
 # Steps per demo of the scripted demonstrator (168-200, mean 182, in a 20-demo set): what an
@@ -194,21 +209,21 @@ def estimate_training_seconds(profile: Profile, timed_steps: int = 2) -> dict[st
     """The profile's training wall time, extrapolated from a few timed training steps and
     validation forwards per encoder on the device ``clfd train`` would use: what to expect
     before committing hours (the paper profile on a GPU, say). Evaluation and RL come on top."""
-    config = TrainConfig(data="-", batch_size=profile.batch_size)
+    config = profile.train
     device = resolve_device(config)
     bf16 = resolve_bf16(config, device)
-    train_demos, val_demos, _ = profile.splits
-    pairs_per_epoch = math.ceil(train_demos * STEPS_PER_DEMO / profile.frame_stride)
+    train_demos, val_demos, _ = profile.data.splits
+    pairs_per_epoch = math.ceil(train_demos * STEPS_PER_DEMO / config.frame_stride)
     val_images = val_demos * STEPS_PER_DEMO * len(profile.seen_cameras)
-    evals = math.ceil(profile.epochs / profile.eval_every) + 1
+    evals = math.ceil(config.epochs / config.eval_every) + 1
     total, rates = 0.0, {}
     for encoder in profile.encoders:
-        size = profile.image_sizes.get(encoder) or profile.resolution
+        size = profile.image_sizes.get(encoder) or profile.data.resolution
         rate = _timed_rates(encoder, size, profile, device, bf16, timed_steps)
         rates[encoder] = rate
         for method in profile.methods:
             views = 3 if method == "tcn" else 2
-            per_run = profile.epochs * pairs_per_epoch * views / rate["train"]
+            per_run = config.epochs * pairs_per_epoch * views / rate["train"]
             per_run += evals * val_images / rate["inference"]
             total += per_run * len(profile.seeds)
     return {"seconds": total, "device": str(device), "bf16": bf16, "images_per_s": rates}
@@ -220,9 +235,9 @@ def _timed_rates(
     """Training and inference images/s of ``encoder`` at ``size`` px, the profile's batch."""
     torch.manual_seed(0)
     model = Trainable(build_encoder(encoder), ProjectionHead())
-    optimizer, channels_last = prepare_for_training(model, device, bf16, profile.lr)
+    optimizer, channels_last = prepare_for_training(model, device, bf16, profile.train.lr)
     memory = torch.channels_last if channels_last else torch.contiguous_format
-    x = torch.randn(2 * profile.batch_size, 3, size, size, device=device)
+    x = torch.randn(2 * profile.train.batch_size, 3, size, size, device=device)
     x = x.contiguous(memory_format=memory)
 
     def train_step() -> None:
@@ -338,12 +353,13 @@ def make_data(
     ``out/data``; returns its path."""
     data_path = pathlib.Path(data_dir) if data_dir else out / "data"
     if data_dir is None:
-        say(f"[1/5] data set: {profile.demos} demos at {profile.resolution} px -> {data_path}")
+        settings = profile.data
+        say(f"[1/5] data set: {settings.demos} demos at {settings.resolution} px -> {data_path}")
         generated = data.generate(
             data_path,
-            demos=profile.demos,
-            resolution=profile.resolution,
-            splits=profile.splits,
+            demos=settings.demos,
+            resolution=settings.resolution,
+            splits=settings.splits,
             progress=progress,
         )
         if generated["given_up"]:
@@ -367,19 +383,14 @@ def train_encoders(
         name = run_name(method, encoder, seed)
         say(f"[2/5] training {k + 1}/{len(runs)}: {name}")
         train(
-            TrainConfig(
-                method=method,
-                encoder=encoder,
-                data=str(data_path),
-                out=str(out / "runs" / name),
+            training_run(
+                profile,
+                method,
+                encoder,
+                seed,
+                data_path=data_path,
+                out=out / "runs" / name,
                 cameras=seen,
-                image_size=profile.image_sizes.get(encoder, 0),
-                batch_size=profile.batch_size,
-                epochs=profile.epochs,
-                lr=profile.lr,
-                seed=seed,
-                frame_stride=profile.frame_stride,
-                eval_every=profile.eval_every,
                 progress=progress,
             )
         )
@@ -402,7 +413,7 @@ def evaluate_encoders(
     if has_stages:  # one draw per seed: the seed follows every random choice of a run
         for seed in profile.seeds:
             stage_sets[seed] = StageSet.draw(
-                store, images=profile.stage_images, test_images=profile.stage_test_images, seed=seed
+                store, images=profile.stage.images, test_images=profile.stage.test_images, seed=seed
             )
     results: dict[str, dict[str, Any]] = {}
     for method, encoder, seed in runs:
@@ -442,7 +453,7 @@ def evaluate_encoders(
                 store,
                 stage_sets[seed],
                 seen=seen,
-                epochs=profile.stage_epochs,
+                epochs=profile.stage.epochs,
                 seed=seed,
             )
         cached.parent.mkdir(exist_ok=True)
@@ -467,29 +478,22 @@ def train_agents(
     has_stages = all(d["has_robot_state"] for d in store.demos())
     rl_results: dict[str, list[dict[str, Any]]] = {}
     rl_encoder = profile.rl_encoder if profile.rl_encoder in profile.encoders else None
-    if has_stages and profile.rl_episodes > 0:
+    if has_stages and profile.rl.episodes > 0:
         rl_methods = profile.rl_methods if profile.rl_methods is not None else profile.methods
         agents = [(m, rl_encoder or profile.encoders[0]) for m in rl_methods]
         agents.append(("oracle", ""))
         for label, encoder in agents:
             for seed in profile.rl_seeds if profile.rl_seeds is not None else profile.seeds:
                 run = run_name(label, encoder, seed) if encoder else f"oracle-s{seed}"
-                say(f"[4/5] DDPG + HER, {profile.rl_stage} stage: {run}")
+                say(f"[4/5] DDPG + HER, {profile.rl.stage} stage: {run}")
                 rl_results.setdefault(label, []).append(
                     train_agent(
-                        RLConfig(
+                        dataclasses.replace(
+                            profile.rl,
                             data=str(data_path),
                             encoder=str(out / "runs" / run / "best.pt") if encoder else "",
                             goal="embedding" if encoder else "box",
-                            stage=profile.rl_stage,
                             out=str(out / "rl" / run),
-                            episodes=profile.rl_episodes,
-                            max_steps=profile.rl_max_steps,
-                            eval_episodes=profile.rl_eval_episodes,
-                            actions=profile.rl_actions,
-                            demo_episodes=profile.rl_demo_episodes,
-                            demo_cloning=profile.rl_demo_cloning,
-                            scenes=profile.rl_scenes,
                             camera=seen[0],
                             seed=seed,
                             progress=progress,
@@ -499,7 +503,7 @@ def train_agents(
         plot_rewards(
             {k: v[0]["rewards"] for k, v in rl_results.items()},
             out / "rl-rewards.png",
-            f"DDPG + HER, {profile.rl_stage} stage",
+            f"DDPG + HER, {profile.rl.stage} stage",
         )
     return rl_results
 
@@ -538,7 +542,8 @@ def run(args: argparse.Namespace) -> int:
     if args.seeds:
         profile = dataclasses.replace(profile, seeds=tuple(int(s) for s in args.seeds.split(",")))
     if args.epochs:
-        profile = dataclasses.replace(profile, epochs=args.epochs)
+        settings = dataclasses.replace(profile.train, epochs=args.epochs)
+        profile = dataclasses.replace(profile, train=settings)
     if args.methods:
         methods = tuple(m.strip() for m in args.methods.split(","))
         unknown = sorted(set(methods) - set(METHODS))
