@@ -7,11 +7,12 @@ import logging
 import pathlib
 import platform
 import sys
+from dataclasses import dataclass, field
 
 import numpy as np
 
 import clfd
-from clfd import metrics
+from clfd import flags, metrics
 
 
 def info() -> None:
@@ -33,12 +34,50 @@ def demo(out: str) -> int:
     return reproduce.main(["--profile", "quick", "--out", out])
 
 
+_GENERATE = clfd._native.generate_defaults()  # the simulator's defaults, for the help only
+
+
+@dataclass
+class GenDemosArgs:
+    """``clfd gen-demos``'s flags (and ``--check``); a flag left unset takes the simulator's
+    default (:func:`clfd.data.generate_defaults`), which its help shows."""
+
+    out: str = ""
+    """data set directory (required, unless --check DIR)"""
+    demos: int | None = field(default=None, metadata={"shown": _GENERATE["demos"]})
+    """demos to generate"""
+    res: int | None = field(default=None, metadata={"shown": _GENERATE["resolution"]})
+    """image side in pixels"""
+    cameras: str = "all"
+    """all, or a comma-separated list"""
+    seed: int | None = field(default=None, metadata={"shown": _GENERATE["seed"]})
+    """seed of demo 0"""
+    jobs: int | None = field(default=None, metadata={"shown": "0 = one per core"})
+    """worker threads"""
+    shard: str | None = field(
+        default=None, metadata={"shown": "/".join(map(str, _GENERATE["shard"]))}
+    )
+    """i/n: generate every n-th demo from i"""
+    png: bool | None = field(default=None, metadata={"shown": _GENERATE["png"]})
+    """store PNG instead of raw RGB"""
+    splits: str | None = field(
+        default=None, metadata={"shown": "/".join(map(str, _GENERATE["splits"]))}
+    )
+    """train/val/test proportions"""
+    config: str = ""
+    """scene config (TOML)"""
+    robot_urdf: str = "auto"
+    """auto (the config's, CLFD_PANDA_URDF, example-robot-data's Panda, else the bundled one),
+    bundled, or a URDF path; recorded in the manifest"""
+
+
 def gen_demos(args: argparse.Namespace) -> int:
     """Generates (or resumes) a demo data set, or checks one with --check."""
     from clfd import data
 
+    settings = GenDemosArgs(**flags.given(args, GenDemosArgs))
     if args.check is not None:  # `--check DIR` or `--out DIR --check`, as clfd-gen-demos
-        target = args.out if args.check is True else args.check
+        target = settings.out if args.check is True else args.check
         if not target:
             raise clfd.InvalidInputError("--check needs a directory (--check DIR)")
         problems = data.verify(target)
@@ -47,33 +86,36 @@ def gen_demos(args: argparse.Namespace) -> int:
         demos = len(list(pathlib.Path(target).glob("demo_?????.mcap")))
         print(f"{target}: {demos} demo files, {len(problems)} problem(s)")
         return 1 if problems else 0
-    if not args.out:
+    if not settings.out:
         raise clfd.InvalidInputError("--out is required (or --check DIR)")
+    config = settings.config or None
     robot = data.resolve_robot(
-        None if args.robot_urdf == "bundled" else args.robot_urdf, args.config
+        None if settings.robot_urdf == "bundled" else settings.robot_urdf, config
     )
     info_ = clfd._native.robot_info(robot)
     print(f"robot: {info_['name']} ({info_['urdf'] or 'bundled low-poly Panda'})")
-    cameras = None if args.cameras == "all" else args.cameras.split(",")
-    shard = _ints("--shard", args.shard, 2, "i/n, e.g. 0/2") if args.shard else None
+    cameras = None if settings.cameras == "all" else settings.cameras.split(",")
+    shard = _ints("--shard", settings.shard, 2, "i/n, e.g. 0/2") if settings.shard else None
     splits = (
-        _ints("--splits", args.splits, 3, "train/val/test, e.g. 100/25/25") if args.splits else None
+        _ints("--splits", settings.splits, 3, "train/val/test, e.g. 100/25/25")
+        if settings.splits
+        else None
     )
     report = data.generate(
-        args.out,
-        demos=args.demos,
-        resolution=args.res,
+        settings.out,
+        demos=settings.demos,
+        resolution=settings.res,
         cameras=cameras,
-        seed=args.seed,
-        jobs=args.jobs,
+        seed=settings.seed,
+        jobs=settings.jobs,
         shard=shard,  # type: ignore[arg-type]
-        png=args.png,
+        png=settings.png,
         splits=splits,  # type: ignore[arg-type]
-        config=args.config,
+        config=config,
         robot_urdf=robot,
     )
     print(
-        f"{args.out}: wrote {report['written']} demos ({report['skipped']} already there), "
+        f"{settings.out}: wrote {report['written']} demos ({report['skipped']} already there), "
         f"{len(report['failed_seeds'])} failed seeds retried, {report['frames']} frames in "
         f"{report['seconds']:.1f} s"
     )
@@ -177,35 +219,7 @@ def main(argv: list[str] | None = None) -> int:
     demo_parser = commands.add_parser("demo", help=demo.__doc__)
     demo_parser.add_argument("--out", default="reports/quick", help="report directory")
     gen = commands.add_parser("gen-demos", help=gen_demos.__doc__)
-    # Unset flags stay None: the simulator's defaults apply, and are shown here.
-    defaults = clfd._native.generate_defaults()
-    shard, splits = defaults["shard"], defaults["splits"]
-    gen.add_argument("--out", default=None, help="data set directory")
-    gen.add_argument("--demos", type=int, help=f"demos to generate (default: {defaults['demos']})")
-    gen.add_argument(
-        "--res", type=int, help=f"image side in pixels (default: {defaults['resolution']})"
-    )
-    gen.add_argument("--cameras", default="all", help="all, or a comma-separated list")
-    gen.add_argument("--seed", type=int, help=f"seed of demo 0 (default: {defaults['seed']})")
-    gen.add_argument("--jobs", type=int, help="worker threads (default: 0 = one per core)")
-    gen.add_argument(
-        "--shard",
-        help=f"i/n: generate every n-th demo from i (default: {shard[0]}/{shard[1]})",
-    )
-    gen.add_argument(
-        "--png", action="store_true", default=None, help="store PNG instead of raw RGB"
-    )
-    gen.add_argument(
-        "--splits",
-        help=f"train/val/test proportions (default: {'/'.join(str(n) for n in splits)})",
-    )
-    gen.add_argument("--config", default=None, help="scene config (TOML)")
-    gen.add_argument(
-        "--robot-urdf",
-        default="auto",
-        help="auto (the config's, CLFD_PANDA_URDF, example-robot-data's Panda, else the "
-        "bundled one), bundled, or a URDF path; recorded in the manifest",
-    )
+    flags.add_arguments(gen, GenDemosArgs)  # unset flags stay None: the simulator's defaults
     gen.add_argument(
         "--check",
         nargs="?",

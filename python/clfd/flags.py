@@ -5,7 +5,9 @@ field says ``metadata={"required": True}``, its default otherwise. Fields with
 ``metadata={"cli": False}`` (values a program records, not settings) get no flag. A field that
 is itself a dataclass (a method's settings in :class:`clfd.config.TrainConfig`) gives a group
 of flags, one per field of it, each named by its ``metadata={"flag": ...}`` (flat:
-``--cmc-negatives``).
+``--cmc-negatives``). A field typed ``X | None`` (default ``None``: "not given", so that
+another default applies, a profile's or the simulator's) is a flag of type ``X``;
+``metadata={"shown": ...}`` is the default its help shows then.
 
 A flag left unset parses to ``None``, so that a config file's value (``clfd train --config``)
 or the field's default applies: :func:`given`. Checking the values is the dataclass's own
@@ -85,25 +87,28 @@ def add_arguments(parser: argparse.ArgumentParser | argparse._ArgumentGroup, cls
         text = docs.get(f.name, "")
         if f.metadata.get("required"):
             text += " (required)"
-        elif "(default" not in text:
-            shown = ("on" if default else "off") if isinstance(default, bool) else default
+        elif "(default" not in text and "(required" not in text:
+            shown = f.metadata.get("shown", default)
+            shown = ("on" if shown else "off") if isinstance(shown, bool) else shown
             shown = "none" if shown == "" else shown
             text += f" (default: {shown})"
         text = text.strip().replace("%", "%%")
         choices = f.metadata.get("choices")
         metavar = "{" + ",".join(choices) + "}" if choices else None
-        if f.type == "bool":
+        kind = str(f.type).removesuffix(" | None")  # None: "not given", as an unset flag
+        if kind == "bool":
             parser.add_argument(flag, action=argparse.BooleanOptionalAction, help=text)
-        elif f.type == "list[str]":
+        elif kind == "list[str]":
+            allowed = f" of {','.join(choices)}" if choices else ""
             parser.add_argument(
                 flag,
                 type=lambda s: [c for c in s.split(",") if c],
                 metavar="A,B,...",
-                help=f"comma-separated: {text}",
+                help=f"comma-separated{allowed}: {text}",
             )
         else:
-            kind = {"int": int, "float": float}.get(str(f.type), str)
-            parser.add_argument(flag, type=kind, metavar=metavar, help=text)
+            convert = {"int": int, "float": float}.get(kind, str)
+            parser.add_argument(flag, type=convert, metavar=metavar, help=text)
 
 
 def given(args: argparse.Namespace, cls: type) -> dict[str, Any]:
@@ -117,7 +122,11 @@ def check_choices(config: Any) -> None:
     for f in dataclasses.fields(config):
         allowed = f.metadata.get("choices")
         value = getattr(config, f.name)
-        if allowed is not None and value not in allowed:
-            raise InvalidInputError(
-                f"{flag_name(f)} must be one of {', '.join(allowed)}, got {value!r}"
-            )
+        if value is None:  # not given
+            continue
+        values = value if isinstance(value, list | tuple) else [value]  # a list field's items
+        for item in values:
+            if allowed is not None and item not in allowed:
+                raise InvalidInputError(
+                    f"{flag_name(f)} must be one of {', '.join(allowed)}, got {item!r}"
+                )

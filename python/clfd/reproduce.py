@@ -31,8 +31,7 @@ from typing import Any
 import numpy as np
 import torch
 
-import clfd
-from clfd import data, report, suite
+from clfd import data, flags, report, suite
 from clfd.config import METHODS, TrainConfig
 from clfd.embed import load_checkpoint
 from clfd.encoders import ProjectionHead, build_encoder
@@ -508,6 +507,48 @@ def train_agents(
     return rl_results
 
 
+@dataclass
+class ReproduceArgs:
+    """``clfd reproduce``'s flags: a profile, and what of it to override (unset: the
+    profile's)."""
+
+    profile: str = field(default="quick", metadata={"choices": tuple(PROFILES)})
+    """the profile: quick (a smoke test, ~11 min on 2 cores), standard (~1.5 h), paper (a GPU)"""
+    out: str = ""
+    """report directory (default: reports/PROFILE)"""
+    data: str = ""
+    """use this data set instead of generating one (default: generate it into OUT/data)"""
+    seeds: list[str] | None = None
+    """seeds of every run (default: the profile's)"""
+    epochs: int | None = None
+    """training epochs (default: the profile's)"""
+    methods: list[str] | None = field(default=None, metadata={"choices": METHODS})
+    """methods to train (default: the profile's)"""
+    suite: bool | None = None
+    """run the temporal evaluation suite on every run (default: the profile's; quick: no)"""
+    progress: bool = True
+    """progress bars and a line per stage"""
+    estimate: bool = True
+    """first print the timed estimate of the training time"""
+
+    def validate(self) -> None:
+        flags.check_choices(self)
+
+    def profile_to_run(self) -> Profile:
+        """The profile with the overrides given."""
+        profile = PROFILES[self.profile]
+        if self.seeds:
+            profile = dataclasses.replace(profile, seeds=tuple(int(s) for s in self.seeds))
+        if self.epochs:
+            settings = dataclasses.replace(profile.train, epochs=self.epochs)
+            profile = dataclasses.replace(profile, train=settings)
+        if self.methods:
+            profile = dataclasses.replace(profile, methods=tuple(self.methods))
+        if self.suite is not None:
+            profile = dataclasses.replace(profile, suite=self.suite)
+        return profile
+
+
 def main(argv: list[str] | None = None) -> int:
     parser = argparse.ArgumentParser(prog="clfd reproduce", description=__doc__.split("\n\n")[0])
     add_arguments(parser)
@@ -515,48 +556,16 @@ def main(argv: list[str] | None = None) -> int:
 
 
 def add_arguments(parser: argparse.ArgumentParser) -> None:
-    parser.add_argument("--profile", choices=sorted(PROFILES), default="quick")
-    parser.add_argument("--out", default=None, help="report directory (default reports/PROFILE)")
-    parser.add_argument("--data", default=None, help="use this data set instead of generating")
-    parser.add_argument("--seeds", default=None, help="comma-separated, overrides the profile")
-    parser.add_argument("--epochs", type=int, default=None, help="overrides the profile")
-    parser.add_argument(
-        "--methods",
-        default=None,
-        help=f"comma-separated, of {','.join(METHODS)}; overrides the profile",
-    )
-    parser.add_argument(
-        "--suite",
-        action=argparse.BooleanOptionalAction,
-        default=None,
-        help="run the temporal evaluation suite on every run (default: the profile's; quick: no)",
-    )
-    parser.add_argument("--no-progress", action="store_true")
-    parser.add_argument(
-        "--no-estimate", action="store_true", help="skip the timed estimate of training time"
-    )
+    flags.add_arguments(parser, ReproduceArgs)
 
 
 def run(args: argparse.Namespace) -> int:
-    profile = PROFILES[args.profile]
-    if args.seeds:
-        profile = dataclasses.replace(profile, seeds=tuple(int(s) for s in args.seeds.split(",")))
-    if args.epochs:
-        settings = dataclasses.replace(profile.train, epochs=args.epochs)
-        profile = dataclasses.replace(profile, train=settings)
-    if args.methods:
-        methods = tuple(m.strip() for m in args.methods.split(","))
-        unknown = sorted(set(methods) - set(METHODS))
-        if unknown:
-            raise clfd.InvalidInputError(
-                f"--methods: unknown {unknown}; choose from {list(METHODS)}"
-            )
-        profile = dataclasses.replace(profile, methods=methods)
-    if args.suite is not None:
-        profile = dataclasses.replace(profile, suite=args.suite)
-    out = args.out or f"reports/{profile.name}"
+    settings = ReproduceArgs(**flags.given(args, ReproduceArgs))
+    settings.validate()
+    profile = settings.profile_to_run()
+    out = settings.out or f"reports/{profile.name}"
     started = time.perf_counter()
-    if not args.no_estimate:
+    if settings.estimate:
         estimate = estimate_training_seconds(profile)
         rates = ", ".join(
             f"{e} {r['train']:.0f} img/s training, {r['inference']:.0f} inference"
@@ -569,7 +578,7 @@ def run(args: argparse.Namespace) -> int:
             file=sys.stderr,
             flush=True,
         )
-    path = reproduce(profile, out, data_dir=args.data, progress=not args.no_progress)
+    path = reproduce(profile, out, data_dir=settings.data or None, progress=settings.progress)
     print(f"\n{claims_table(path)}\n")
     print(f"report: {path} ({time.perf_counter() - started:.0f} s)")
     return 0
