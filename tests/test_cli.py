@@ -117,6 +117,35 @@ def test_train_and_rl_flags_all_have_help_choices_and_say_which_are_required():
     assert result.returncode == 0 and "--method {clfd,tcn,cmc,tcc}" in result.stdout
 
 
+def test_gen_demos_and_reproduce_flags_have_help_defaults_and_choices_too():
+    import argparse
+
+    from clfd import flags, reproduce
+    from clfd.cli import GenDemosArgs
+
+    gen = argparse.ArgumentParser()
+    flags.add_arguments(gen, GenDemosArgs)
+    rep = argparse.ArgumentParser()
+    reproduce.add_arguments(rep)
+    for parser in (gen, rep):
+        for flag, text in _help(parser).items():
+            if flag not in ("-h", "--help"):
+                assert "(default: " in text or "(required" in text, (flag, text)
+    defaults = clfd._native.generate_defaults()
+    assert _help(gen)["--demos"] == f"demos to generate (default: {defaults['demos']})"
+    assert _help(gen)["--out"].endswith("(required, unless --check DIR)")
+    assert flags.given(gen.parse_args([]), GenDemosArgs) == {}  # unset: the simulator's
+    usage = " ".join(rep.format_help().split())
+    assert "--profile {quick,standard,paper}" in usage and "--no-progress" in usage
+    args = rep.parse_args(["--profile", "standard", "--epochs", "3", "--methods", "clfd,tcc"])
+    profile = reproduce.ReproduceArgs(**flags.given(args, reproduce.ReproduceArgs))
+    chosen = profile.profile_to_run()
+    assert (chosen.name, chosen.train.epochs, chosen.methods) == ("standard", 3, ("clfd", "tcc"))
+    assert chosen.seeds == reproduce.PROFILES["standard"].seeds  # not given: the profile's
+    with pytest.raises(clfd.InvalidInputError, match="methods must be one of.*'simclr'"):
+        reproduce.ReproduceArgs(methods=["clfd", "simclr"]).validate()
+
+
 def test_rl_config_allows_the_values_the_environment_takes():
     choices = {f.name: f.metadata.get("choices") for f in dataclasses.fields(RLConfig)}
     for name, allowed in (("stage", env.STAGES), ("goal", env.GOALS), ("actions", env.ACTIONS),

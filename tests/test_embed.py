@@ -122,7 +122,7 @@ def test_runs_and_checkpoints_from_before_resolved_configs_still_resume_and_load
 
 def test_the_old_names_still_import_from_clfd_train_for_one_release(tiny_demos, run):
     from clfd import train as old
-    from clfd.datasets import Preprocess
+    from clfd.sampling import Preprocess
 
     assert old.load_checkpoint is load_checkpoint and old.TrainConfig is TrainConfig
     model, config = load_checkpoint(run / "best.pt")
@@ -168,3 +168,20 @@ def test_runs_and_checkpoints_with_the_flat_settings_of_before_17_still_resume_a
     # A changed setting of the run's own method is still "other settings", by its flag's name.
     with pytest.raises(clfd.DataError, match="other settings.*temperature: 0.5 -> 0.25"):
         train(TrainConfig.from_dict({**record, "out": str(old), "epochs": 3, "temperature": 0.25}))
+
+
+def test_the_names_17_moved_still_work_for_one_release_with_a_warning():
+    import importlib
+    import sys
+
+    from clfd import sampling
+
+    sys.modules.pop("clfd.datasets", None)
+    with pytest.warns(DeprecationWarning, match="clfd.datasets is deprecated"):
+        old = importlib.import_module("clfd.datasets")
+    assert old.EpochPlan is sampling.EpochPlan and old.Preprocess is sampling.Preprocess
+    config = TrainConfig(data="x", method="cmc")
+    with pytest.warns(DeprecationWarning, match="use TrainConfig.cmc.negatives"):
+        assert config.cmc_negatives == config.cmc.negatives == 1024
+    with pytest.raises(AttributeError):
+        config.no_such_setting  # noqa: B018

@@ -14,9 +14,9 @@ import torch
 import torchvision
 from clfd import DataError, data
 from clfd.config import CLfDSettings
-from clfd.datasets import EpochPlan, FrameIndex, Preprocess, ViewPairs
 from clfd.encoders import ProjectionHead, build_encoder
 from clfd.losses import CMCLoss, nt_xent, triplet_loss
+from clfd.sampling import EpochPlan, FrameIndex, Preprocess, ViewPairs
 from clfd.train import TrainConfig, load_checkpoint, load_config, train
 
 

@@ -108,7 +108,7 @@ def val_projection(encoder, store, cameras: list[str]):
     """The ``projection`` of :class:`TrainBoard` for a training run: the first validation
     demo seen from ``cameras``, embedded by ``encoder`` (a :class:`clfd.embed.Encoder` of the
     network in training)."""
-    from clfd.datasets import FrameIndex
+    from clfd.sampling import FrameIndex
 
     demos = FrameIndex(store, "val").demos
 

@@ -26,8 +26,8 @@ from tqdm import tqdm
 import clfd
 from clfd.config import TrainConfig
 from clfd.data import DemoStore
-from clfd.datasets import FrameIndex, Preprocess
 from clfd.encoders import build_encoder
+from clfd.sampling import FrameIndex, Preprocess
 
 log = logging.getLogger(__name__)
 

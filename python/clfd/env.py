@@ -67,8 +67,8 @@ from gymnasium import spaces
 
 from clfd import DataError, InvalidInputError, _native, data
 from clfd.data import DemoStore
-from clfd.datasets import FrameIndex
 from clfd.embed import Encoder
+from clfd.sampling import FrameIndex
 
 __all__ = [
     "ACTIONS",

@@ -29,9 +29,9 @@ from torch import nn
 from clfd import InvalidInputError, metrics
 from clfd.config import TrainConfig
 from clfd.data import DemoStore
-from clfd.datasets import FrameIndex, Preprocess
 from clfd.embed import Encoder, preprocess
 from clfd.plots import pyplot, save_curves
+from clfd.sampling import FrameIndex, Preprocess
 
 __all__ = [
     "STAGE_GROUPS",

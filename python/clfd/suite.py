@@ -54,9 +54,9 @@ import clfd
 from clfd import metrics
 from clfd.config import TrainConfig
 from clfd.data import DemoStore
-from clfd.datasets import FrameIndex
 from clfd.embed import Encoder, load_checkpoint
 from clfd.evaluate import classify, mean_interval, unit_rows
+from clfd.sampling import FrameIndex
 
 __all__ = [
     "LABEL_FRACTIONS",

@@ -51,7 +51,14 @@ from clfd import flags
 from clfd.board import TrainBoard, val_projection
 from clfd.config import METHODS, TrainConfig, load_config
 from clfd.data import DemoStore
-from clfd.datasets import (
+from clfd.embed import Encoder, device_named, load_checkpoint, read_checkpoint
+from clfd.embed import embed_split as embed_split
+from clfd.encoders import ProjectionHead, build_encoder
+from clfd.evaluate import alignment_error
+from clfd.evaluate import alignment_errors as alignment_errors
+from clfd.evaluate import unit_rows as unit_rows
+from clfd.losses import CMCLoss, nt_xent, tcc_loss, triplet_loss
+from clfd.sampling import (
     EpochPlan,
     FrameIndex,
     Preprocess,
@@ -61,13 +68,6 @@ from clfd.datasets import (
     batches,
     identity_collate,
 )
-from clfd.embed import Encoder, device_named, load_checkpoint, read_checkpoint
-from clfd.embed import embed_split as embed_split
-from clfd.encoders import ProjectionHead, build_encoder
-from clfd.evaluate import alignment_error
-from clfd.evaluate import alignment_errors as alignment_errors
-from clfd.evaluate import unit_rows as unit_rows
-from clfd.losses import CMCLoss, nt_xent, tcc_loss, triplet_loss
 
 # METHODS, TrainConfig, load_config (now in clfd.config), load_checkpoint, embed_split (now in
 # clfd.embed), alignment_errors and unit_rows (now in clfd.evaluate) stay importable from here

@@ -26,9 +26,9 @@ from torch.utils.flop_counter import FlopCounterMode
 
 from clfd import data, metrics
 from clfd.bench.metrics import LANES, cpu_clock_ghz
-from clfd.datasets import EpochPlan, FrameIndex, Preprocess, ViewPairs
 from clfd.encoders import ProjectionHead, build_encoder
 from clfd.losses import CMCLoss
+from clfd.sampling import EpochPlan, FrameIndex, Preprocess, ViewPairs
 from clfd.train import (
     Trainable,
     TrainConfig,
