@@ -1,6 +1,7 @@
 """Environment steps per second: with rendering and encoding (eager and frozen-graph encoder,
 1 and all torch threads), single and vectorised, against stepping the physics alone, all in
-this process, as ratios (the machine's load is printed with them).
+this process, as ratios (the machine's load is printed with them); then the single env again
+while another process keeps one core busy, to show whether it collapses under load.
 
     python -m clfd.bench.env [--data DIR] [--encoder CHECKPOINT] [--envs 4] [--seconds 5]
 
@@ -14,6 +15,8 @@ from __future__ import annotations
 import argparse
 import os
 import pathlib
+import subprocess
+import sys
 import time
 
 import numpy as np
@@ -65,9 +68,13 @@ def main() -> None:
         return rng.uniform(-1, 1, size=(n, dim)).astype(np.float32)
 
     sim = _native.Sim(robot_urdf=urdf, seed=0)
-    zero = np.zeros(8, np.float32)
-    physics = _rate(lambda: sim.step(zero), args.seconds)
-    rows: list[tuple[str, float]] = [("physics only (`Sim.step`, joint velocities)", physics)]
+    # Random actions, as the env rows step: holding exactly still with the gripper not fully
+    # open is 5x slower to simulate (about 180 against 1100 steps/s, measured), which made
+    # this baseline the slowest row before.
+    physics = _rate(lambda: sim.step(actions_of(1, 8)[0]), args.seconds)
+    rows: list[tuple[str, float]] = [
+        ("physics only (`Sim.step`, random joint velocities)", physics)
+    ]
     for actions in ("joint", "end_effector"):
         oracle = PandaPickPlaceEnv(path, goal="box", actions=actions, max_steps=10**9)
         oracle.reset(seed=0)
@@ -106,6 +113,28 @@ def main() -> None:
                 ),
             )
         )
+    # A busy neighbour: one process spinning on one core, as another job would, at normal
+    # priority even when this bench runs at real-time priority (chrt), which it would then
+    # starve: these rows mean something only for a bench run at normal priority.
+    spinner = subprocess.Popen(
+        [sys.executable, "-c", "while True: pass"],
+        preexec_fn=lambda: os.sched_setscheduler(0, os.SCHED_OTHER, os.sched_param(0)),
+    )
+    try:
+        for n in sorted({1, threads}):
+            torch.set_num_threads(n)
+            single = PandaPickPlaceEnv(path, encoder=encoder, camera=args.camera, max_steps=10**9)
+            single.reset(seed=0)
+            rows.append(
+                (
+                    f"env, render + encode (frozen graph, {n} torch threads), single, "
+                    "another process busy on one core",
+                    _rate(lambda e=single: e.step(actions_of(1, 5)[0]), args.seconds),
+                )
+            )
+    finally:
+        spinner.kill()
+        spinner.wait()
     torch.set_num_threads(threads)
 
     load = os.getloadavg()[0]
