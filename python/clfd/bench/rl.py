@@ -144,6 +144,9 @@ def main(argv: list[str] | None = None) -> dict[str, Any]:
     parser.add_argument("--actions", default="end_effector", choices=["end_effector", "joint"])
     parser.add_argument("--demo-episodes", type=int, default=100)
     parser.add_argument("--demo-cloning", type=float, default=1.0)
+    parser.add_argument(
+        "--action-noise", type=float, default=RLConfig.action_noise, help="exploration noise"
+    )
     parser.add_argument("--encoder", action="append", default=[], help="METHOD=CHECKPOINT")
     parser.add_argument("--encoder-epochs", type=int, default=10)
     parser.add_argument("--camera", default="front")
@@ -199,6 +202,7 @@ def main(argv: list[str] | None = None) -> dict[str, Any]:
                         eval_episodes=args.eval_episodes,
                         demo_episodes=demo_episodes,
                         demo_cloning=args.demo_cloning if demo_episodes else 0.0,
+                        action_noise=args.action_noise,
                         seed=seed,
                         progress=args.progress,
                     )
@@ -214,7 +218,8 @@ def main(argv: list[str] | None = None) -> dict[str, Any]:
     print(
         f"\n## DDPG + HER: {args.episodes} episodes x {args.seeds} seeds per agent, "
         f"{args.actions} actions, {args.scenes} scenes, demos setting: {args.demo_episodes} demo "
-        f"episodes, cloning {args.demo_cloning}; wall {results['wall_s'] / 60:.1f} min\n"
+        f"episodes, cloning {args.demo_cloning}; action noise {args.action_noise}; "
+        f"wall {results['wall_s'] / 60:.1f} min\n"
     )
     header = "| stage | setting | agent | held-out success (95 % CI) | per seed |"
     print(header + " training, last 100 | env steps/s |")
