@@ -86,17 +86,21 @@ def main() -> None:
             )
         )
     threads = torch.get_num_threads()
+
+    def single_env_rate(n: int, optimize: bool = True) -> float:
+        torch.set_num_threads(n)
+        single = PandaPickPlaceEnv(path, encoder=encoder, camera=args.camera, max_steps=10**9)
+        single.encoder.optimize = optimize
+        single.reset(seed=0)
+        return _rate(lambda: single.step(actions_of(1, 5)[0]), args.seconds)
+
     for optimize in (False, True):
+        what = "frozen graph" if optimize else "eager"
         for n in sorted({1, threads}):
-            torch.set_num_threads(n)
-            single = PandaPickPlaceEnv(path, encoder=encoder, camera=args.camera, max_steps=10**9)
-            single.encoder.optimize = optimize
-            single.reset(seed=0)
-            what = "frozen graph" if optimize else "eager"
             rows.append(
                 (
                     f"env, render + encode ({what}, {n} torch threads), single",
-                    _rate(lambda e=single: e.step(actions_of(1, 5)[0]), args.seconds),
+                    single_env_rate(n, optimize),
                 )
             )
     for n in sorted({1, threads}):
@@ -113,23 +117,24 @@ def main() -> None:
                 ),
             )
         )
+
     # A busy neighbour: one process spinning on one core, as another job would, at normal
     # priority even when this bench runs at real-time priority (chrt), which it would then
     # starve: these rows mean something only for a bench run at normal priority.
+    def normal_priority() -> None:
+        if hasattr(os, "sched_setscheduler"):  # Linux only
+            os.sched_setscheduler(0, os.SCHED_OTHER, os.sched_param(0))
+
     spinner = subprocess.Popen(
-        [sys.executable, "-c", "while True: pass"],
-        preexec_fn=lambda: os.sched_setscheduler(0, os.SCHED_OTHER, os.sched_param(0)),
+        [sys.executable, "-c", "while True: pass"], preexec_fn=normal_priority
     )
     try:
         for n in sorted({1, threads}):
-            torch.set_num_threads(n)
-            single = PandaPickPlaceEnv(path, encoder=encoder, camera=args.camera, max_steps=10**9)
-            single.reset(seed=0)
             rows.append(
                 (
                     f"env, render + encode (frozen graph, {n} torch threads), single, "
                     "another process busy on one core",
-                    _rate(lambda e=single: e.step(actions_of(1, 5)[0]), args.seconds),
+                    single_env_rate(n),
                 )
             )
     finally:
