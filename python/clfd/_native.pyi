@@ -15,6 +15,7 @@ __all__ = [
     "ClfdError",
     "DataError",
     "DemoStore",
+    "GENERATOR_VERSION",
     "generate_defaults",
     "generate_demos",
     "resolve_robot_urdf",
@@ -41,6 +42,9 @@ __version__: Final[str]
 PHASES: Final[tuple[str, ...]]
 """The scripted demonstrator's phases in order (``approach`` ... ``retreat``): the values of
 ``states()["phase"]`` index it."""
+GENERATOR_VERSION: Final[int]
+"""The revision of demo generation this build writes into a simulated data set's manifest
+(``generator_version``; 0 in data sets made before the goal-pad fix of #27)."""
 
 class ClfdError(Exception):
     """Root of every error raised by clfd."""
@@ -387,6 +391,16 @@ class Sim:
 
         Raises:
             InvalidInputError: an unknown camera (the message lists them) or resolution.
+            ClfdError: no graphics adapter.
+        """
+    def camera_calibrations(self, resolution: int) -> dict[str, dict[str, list[float]]]:
+        """Every camera's calibration now, as a data set records it: ``{name: {"K": 9 values,
+        row-major, "translation": [x, y, z], "rotation": [x, y, z, w]}}``, the optical frame
+        (x right, y down, z forward) in the world and the pinhole intrinsics of a
+        ``resolution`` x ``resolution`` image.
+
+        Raises:
+            InvalidInputError: a bad resolution.
             ClfdError: no graphics adapter.
         """
     def scripted_demo(self, seed: int) -> dict[str, object]:

@@ -150,11 +150,12 @@ def evaluate(args: argparse.Namespace) -> int:
     import pathlib
 
     from clfd import suite
-    from clfd.data import DemoStore
+    from clfd.data import DemoStore, check_generator
     from clfd.embed import Encoder
     from clfd.evaluate import alignment_error, mean_interval
 
     store = DemoStore(args.data)
+    check_generator(store)
     seen = args.seen.split(",") if args.seen else list(store.cameras[:3])
     try:
         seeds = [int(x) for x in args.seeds.split(",") if x.strip()]

@@ -19,6 +19,8 @@ from collections.abc import Sequence
 from typing import Any
 
 from clfd._native import (
+    GENERATOR_VERSION,
+    DataError,
     DemoStore,
     InvalidInputError,
     generate_defaults,
@@ -29,6 +31,7 @@ from clfd._native import (
 
 __all__ = [
     "DemoStore",
+    "check_generator",
     "generate",
     "generate_defaults",
     "manifest",
@@ -131,6 +134,46 @@ def generate(
 def manifest(store: DemoStore) -> dict[str, Any]:
     """The data set's manifest (cameras, resolution, splits, format version, ...)."""
     return json.loads(store.manifest_json())
+
+
+ALLOW_STALE_DATA = "CLFD_ALLOW_STALE_DATA"
+"""Set to 1 to train, evaluate or run the env on a data set made by an older generator."""
+
+
+def check_generator(store: DemoStore) -> None:
+    """Refuses a simulated data set made by another revision of demo generation than this
+    build's (:data:`clfd._native.GENERATOR_VERSION`, recorded in the manifest as
+    ``generator_version``; 0 before it was recorded): those made before the goal-pad fix (#27)
+    show the pad at one place in every demo, not where the box is put down. Imported video and
+    LeRobot data sets are not simulated and pass. ``CLFD_ALLOW_STALE_DATA=1`` overrides, for
+    someone reproducing an old figure.
+
+    Raises:
+        DataError: one line saying why and how to regenerate.
+    """
+    recorded = manifest(store)
+    if recorded.get("source") != "clfd-sim" or os.environ.get(ALLOW_STALE_DATA) == "1":
+        return
+    version = recorded.get("generator_version", 0)
+    if version == GENERATOR_VERSION:
+        return
+    if version < GENERATOR_VERSION:
+        why = (
+            "its images show the goal pad at the first demo's goal in every demo (#27)"
+            if version == 0
+            else "its demos differ from what this build generates"
+        )
+        hint = (
+            f"regenerate it: clfd gen-demos --out NEW_DIR --demos {recorded['demos']} "
+            f"--res {recorded['width']}"
+        )
+    else:
+        why = "this build is older than the one that made it"
+        hint = "upgrade clfd"
+    raise DataError(
+        f"{store.path}: made by demo generator version {version}, this build's is "
+        f"{GENERATOR_VERSION}: {why}; {hint} (or set {ALLOW_STALE_DATA}=1 to use it anyway)"
+    )
 
 
 def verify(path: str | os.PathLike[str]) -> list[tuple[str, str]]:

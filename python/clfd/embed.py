@@ -25,7 +25,7 @@ from tqdm import tqdm
 
 import clfd
 from clfd.config import TrainConfig
-from clfd.data import DemoStore
+from clfd.data import DemoStore, check_generator
 from clfd.encoders import build_encoder
 from clfd.sampling import FrameIndex, Preprocess
 
@@ -300,6 +300,7 @@ def embed_split(
     encoder = Encoder.load(checkpoint, "auto")
     encoder.batch_size = batch_size
     store = DemoStore(os.fspath(data))
+    check_generator(store)
     cameras = list(cameras or store.cameras)
     missing = sorted(set(cameras) - set(store.cameras))
     if missing:

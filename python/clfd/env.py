@@ -66,7 +66,7 @@ import numpy as np
 from gymnasium import spaces
 
 from clfd import DataError, InvalidInputError, _native, data
-from clfd.data import DemoStore
+from clfd.data import DemoStore, check_generator
 from clfd.embed import Encoder
 from clfd.sampling import FrameIndex
 
@@ -274,6 +274,7 @@ class PandaPickPlaceEnv(gym.Env):
         if goal == "embedding" and encoder is None:
             raise InvalidInputError("goal='embedding' needs an encoder checkpoint (encoder=PATH)")
         self.store = DemoStore(os.fspath(demos))
+        check_generator(self.store)
         if camera not in self.store.cameras:
             raise InvalidInputError(
                 f"camera {camera!r} is not in {demos} (it has {', '.join(self.store.cameras)})"

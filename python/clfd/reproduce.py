@@ -291,6 +291,7 @@ def reproduce(
     start = time.perf_counter()
     data_path = make_data(profile, out, data_dir, say=say, progress=progress)
     store = data.DemoStore(str(data_path))
+    data.check_generator(store)
     seen = [c for c in profile.seen_cameras if c in store.cameras]
     if len(seen) < 2:
         seen = list(store.cameras[:3])

@@ -50,7 +50,7 @@ import clfd
 from clfd import flags
 from clfd.board import TrainBoard, val_projection
 from clfd.config import METHODS, TrainConfig, load_config
-from clfd.data import DemoStore
+from clfd.data import DemoStore, check_generator
 from clfd.embed import Encoder, device_named, load_checkpoint, read_checkpoint
 from clfd.embed import embed_split as embed_split
 from clfd.encoders import ProjectionHead, build_encoder
@@ -321,6 +321,7 @@ def train(config: TrainConfig) -> TrainResult:
     bf16 = resolve_bf16(config, device)
     run_dir = config.run_dir()
     store = DemoStore(config.data)
+    check_generator(store)
     config = config.resolved(store)  # what config.json records and checkpoints carry
     cameras, eval_cameras = config.cameras, config.eval_cameras
     missing = sorted(set(cameras + eval_cameras) - set(store.cameras))

@@ -72,6 +72,11 @@ pub struct Manifest {
     /// The scene config the demos were made with (the simulator's `SceneConfig`, as JSON).
     #[serde(default, skip_serializing_if = "Option::is_none")]
     pub scene: Option<serde_json::Value>,
+    /// Which revision of the simulator's demo generation made a simulated data set
+    /// (`clfd_sim::GENERATOR_VERSION`); 0 for imported data sets and for simulated ones made
+    /// before it was recorded, whose images show the goal pad at one place in every demo (#27).
+    #[serde(default)]
+    pub generator_version: u32,
 }
 
 /// Which robot a data set was made with: enough to load the same one again and to notice
@@ -119,6 +124,7 @@ impl Manifest {
             time_origin_ns: 0,
             robot: None,
             scene: None,
+            generator_version: 0,
         }
     }
 
@@ -269,11 +275,17 @@ impl DemoStore {
                 "format_version",
                 "robot",
                 "scene",
+                "generator_version",
             ]
             .iter()
             .filter(|k| old.get(**k) != new.get(**k))
             .map(|k| match *k {
                 "scene" => "scene config differs".to_owned(),
+                "generator_version" => format!(
+                    "made by generator version {}, this build makes version {}: its demos \
+                     would differ from the ones already there",
+                    old[*k], new[*k]
+                ),
                 _ => format!("{k}: {} -> {}", old[*k], new[*k]),
             })
             .collect();

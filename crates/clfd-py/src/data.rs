@@ -394,6 +394,7 @@ fn render_throughput<'py>(
 
 pub(crate) fn register(m: &Bound<'_, PyModule>) -> PyResult<()> {
     m.add_function(wrap_pyfunction!(render_throughput, m)?)?;
+    m.add("GENERATOR_VERSION", clfd_sim::GENERATOR_VERSION)?;
     m.add_class::<DemoStore>()?;
     m.add_function(wrap_pyfunction!(generate_demos, m)?)?;
     m.add_function(wrap_pyfunction!(generate_defaults, m)?)?;

@@ -227,6 +227,48 @@ impl Sim {
         flat.reshape([images.len(), side, side, 3])
     }
 
+    /// Every camera's calibration now, as a data set records it: `{name: {"K": [9 values,
+    /// row-major], "translation": [x, y, z], "rotation": [x, y, z, w]}}`, the optical frame
+    /// (x right, y down, z forward) in the world and the pinhole intrinsics of a `resolution`
+    /// x `resolution` image (pixel centres at integers). Makes the renderer if needed.
+    fn camera_calibrations<'py>(
+        &mut self,
+        py: Python<'py>,
+        resolution: u32,
+    ) -> PyResult<Bound<'py, PyDict>> {
+        if resolution == 0 || resolution > clfd_sim::MAX_RESOLUTION {
+            return Err(Error::from(clfd_sim::SimError::Resolution {
+                width: resolution,
+                height: resolution,
+                max: clfd_sim::MAX_RESOLUTION,
+            })
+            .into());
+        }
+        let world = &self.world;
+        let renderer = &mut self.renderer;
+        py.detach(|| -> Result<(), clfd_sim::SimError> {
+            if renderer.is_none() {
+                *renderer = Some(clfd_sim::Renderer::new(world)?);
+            }
+            Ok(())
+        })
+        .map_err(Error::from)?;
+        let renderer = self.renderer.as_ref().expect("created above");
+        let out = PyDict::new(py);
+        for (name, frame) in renderer.camera_frames(world) {
+            let k = renderer
+                .camera_intrinsics(name, resolution, resolution)
+                .expect("a camera the renderer lists");
+            let (t, r) = (frame.translation, frame.rotation);
+            let camera = PyDict::new(py);
+            camera.set_item("K", [k.fx, 0.0, k.cx, 0.0, k.fy, k.cy, 0.0, 0.0, 1.0])?;
+            camera.set_item("translation", [t.x, t.y, t.z])?;
+            camera.set_item("rotation", [r.x, r.y, r.z, r.w])?;
+            out.set_item(name, camera)?;
+        }
+        Ok(out)
+    }
+
     /// Runs the scripted demonstrator from the reset of `seed` to its end, without cameras
     /// (what `clfd gen-demos` records, minus the images): returns a dict with `states` (the
     /// arrays `DemoStore.states` gives for a demo), `seed`, `success`, `steps`,

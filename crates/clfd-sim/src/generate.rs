@@ -17,6 +17,13 @@ use crate::{record_demo, Action, Renderer, SceneConfig, SimError, Stage, State, 
 /// Seeds tried for one demo before it is given up.
 const MAX_ATTEMPTS: u64 = 10;
 
+/// The revision of demo generation, recorded in each simulated data set's manifest
+/// (`generator_version`). Bumped when a change alters what generated demos show or record, so
+/// that data sets made before it are recognised and refused by the tools that would learn or
+/// measure on them. 1: the goal pad is drawn at each demo's goal (#27; before, at the first
+/// seed's goal in every demo of a worker, and such data sets have no version: 0).
+pub const GENERATOR_VERSION: u32 = 1;
+
 /// What to generate. [`GenerateOptions::default`] holds the defaults of every front end
 /// (`clfd-gen-demos`, `clfd gen-demos`, `clfd.data.generate`): set `out` and what differs,
 /// `GenerateOptions { out, demos: 6, ..Default::default() }`.
@@ -282,6 +289,7 @@ fn new_manifest(options: &GenerateOptions) -> Result<Manifest, SimError> {
     );
     manifest.time_origin_ns = time_origin_ns()?;
     manifest.robot = Some(robot);
+    manifest.generator_version = GENERATOR_VERSION;
     manifest.scene =
         Some(serde_json::to_value(&scene).map_err(|e| SimError::Config(format!("scene: {e}")))?);
     Ok(manifest)

@@ -22,7 +22,7 @@ pub use config::{
 };
 pub use demonstrator::{record_demo, DemoSummary, Demonstrator, Phase};
 pub use error::SimError;
-pub use generate::{generate, GenerateOptions, GenerateReport};
+pub use generate::{generate, GenerateOptions, GenerateReport, GENERATOR_VERSION};
 pub use render::{
     contact_sheet, ensure_runtime_dir, Image, PendingFrame, Renderer, MAX_RESOLUTION,
 };

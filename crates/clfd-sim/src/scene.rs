@@ -42,8 +42,11 @@ pub enum Lod {
 /// What a visual moves with.
 #[derive(Debug, Clone, Copy, PartialEq, Eq)]
 pub enum Attachment {
-    /// Fixed in the world.
+    /// Fixed in the world for every seed (the table).
     World,
+    /// The goal plane, which every reset moves: its pose is read from the world each frame,
+    /// never stored in the scene (the scene is built once per renderer, the goal per seed).
+    Goal,
     /// The box.
     Cube,
     /// Robot link `n` (in the order of the loaded robot's links).
@@ -89,8 +92,8 @@ impl crate::World {
             },
             Visual {
                 name: "goal".into(),
-                attachment: Attachment::World,
-                local: self.goal_pose(),
+                attachment: Attachment::Goal,
+                local: Pose::IDENTITY,
                 shape: VisualShape::Cuboid {
                     half_extents: [c.goal.size / 2.0, c.goal.size / 2.0, c.goal.thickness / 2.0],
                 },
@@ -131,6 +134,7 @@ impl crate::World {
             .iter()
             .map(|v| match v.attachment {
                 Attachment::World => v.local,
+                Attachment::Goal => self.goal_pose() * v.local,
                 Attachment::Cube => self.box_pose() * v.local,
                 Attachment::RobotLink(i) => self.robot_link_pose(i) * v.local,
             })
