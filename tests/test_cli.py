@@ -162,4 +162,38 @@ def test_no_progress_hides_the_bars_but_not_the_epoch_lines(tiny_demos, tmp_path
     assert result.returncode == 0, result.stderr
     lines = [line for line in result.stderr.splitlines() if "] epoch " in line]
     assert [line.split("] epoch ")[1].split(":")[0] for line in lines] == ["0", "1"], lines
+    # Epoch 0 is the untrained encoder: it says so, not "loss nan, 0 img/s" (#31).
+    assert ": untrained, val AE " in lines[0] and "nan" not in lines[0], lines
+    assert "img/s" in lines[1]
     assert "\r" not in result.stderr and "it/s" not in result.stderr  # no tqdm bar
+
+
+@pytest.mark.parametrize(
+    "command",
+    ["info", "demo", "gen-demos", "train", "embed", "evaluate", "reproduce", "import-videos",
+     "export-lerobot", "rl"],
+)  # fmt: skip
+def test_every_subcommand_help_renders(command, capsys):
+    # Regression test for #31: a "%" in evaluate's docstring made `clfd -h` print a dict.
+    from clfd.cli import main
+
+    with pytest.raises(SystemExit) as exit_:
+        main([command, "-h"])
+    assert exit_.value.code == 0
+    assert capsys.readouterr().out.startswith("usage: ")
+    with pytest.raises(SystemExit):
+        main(["-h"])
+    top = capsys.readouterr().out
+    assert "{'" not in top and "evaluate" in top and "10/50/100 % labels" in top
+
+
+def test_a_small_data_set_gives_every_split_a_demo(tmp_path):
+    # Regression test for #31: 4 demos at the default 100/25/25 were split 3/0/1 and could not
+    # be trained ("no demos in split 'val'").
+    from clfd import data
+
+    out = tmp_path / "four"
+    data.generate(out, demos=4, resolution=8, cameras=["front"], robot_urdf=None, progress=False)
+    store = data.DemoStore(str(out))
+    assert data.manifest(store)["splits"] == [2, 1, 1]
+    assert sorted(d["split"] for d in store.demos()) == ["test", "train", "train", "val"]

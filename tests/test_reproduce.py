@@ -8,7 +8,14 @@ import re
 import numpy as np
 import pytest
 from clfd import data
-from clfd.evaluate import StageSet, classify, compare, mean_interval, wilson_interval
+from clfd.evaluate import (
+    StageSet,
+    classify,
+    compare,
+    demo_bootstrap,
+    mean_interval,
+    wilson_interval,
+)
 from clfd.reproduce import (
     PROFILES,
     STEPS_PER_DEMO,
@@ -62,6 +69,19 @@ def test_stage_classifier_separates_separable_features_and_is_at_chance_on_shuff
         assert lo - 2 < 50 < hi + 2, (correct, lo, hi)  # chance, allowing for the draw
 
 
+def test_the_demo_bootstrap_counts_demos_not_images():
+    # Regression test for #27: 1000 test images from 4 demos, two all right and two all wrong,
+    # are evidence of 4 draws, not 1000; the Wilson interval of the pooled images says 50 +- 3.
+    by_demo = [{"0": [250, 250], "1": [250, 250], "2": [0, 250], "3": [0, 250]}]
+    lo, hi = demo_bootstrap(by_demo)
+    wilson = wilson_interval(500, 1000)
+    assert lo <= 25 and hi >= 75 and wilson[1] - wilson[0] < 7, (lo, hi, wilson)
+    # Agreement across demos gives a tight interval; two seeds pool their images per demo.
+    same = {str(d): [240, 250] for d in range(4)}
+    lo, hi = demo_bootstrap([same, same])
+    assert lo == hi == 96.0
+
+
 def test_intervals_and_verdicts():
     lo, hi = wilson_interval(50, 100)
     assert lo == pytest.approx(40.4, abs=0.1) and hi == pytest.approx(59.6, abs=0.1)
@@ -113,7 +133,17 @@ def test_reproduce_runs_the_whole_chain_and_resumes(tiny_demos, tmp_path):
     ]
     assert all(cell.match(c) for r in alignment for c in r[3:]), alignment
     stage = _table_rows(report, "| encoder | method | seen | seen+unseen | unseen | seen->unseen")
-    assert len(stage) == 8 and all(cell.match(c) for r in stage for c in r[2:]), stage
+    assert len(stage) == 8 + 4 and all(cell.match(c) for r in stage for c in r[2:]), stage
+    # Beside the trained encoders, the baselines (#27), in both classifiers' tables.
+    assert [r[1] for r in stage[8:12]] == [
+        "*untrained resnet18*", "*untrained tcn*", "*raw pixels, 16x16*", "*time only (ceiling)*"
+    ]  # fmt: skip
+    phases = _table_rows(report, "| features | approach")
+    assert len(phases) == 8 + 4 and all(r[1] != "-" for r in phases), phases
+    assert "Per phase, MLP, *seen->unseen*" in report
+    assert sorted(p.name for p in (out / "eval").glob("baselines-*.json")) == [
+        "baselines-s0.json", "baselines-s1.json"
+    ]  # fmt: skip
     assert "Seen: front, top; unseen: wrist" in report
     rl = _table_rows(report, "| agent | seeds")
     assert [r[0] for r in rl] == ["clfd", "tcn", "cmc", "tcc", "oracle"]

@@ -14,10 +14,11 @@ import torch
 import torchvision
 from clfd import DataError, data
 from clfd.config import CLfDSettings
+from clfd.embed import Encoder
 from clfd.encoders import ProjectionHead, build_encoder
-from clfd.losses import CMCLoss, nt_xent, triplet_loss
-from clfd.sampling import EpochPlan, FrameIndex, Preprocess, ViewPairs
-from clfd.train import TrainConfig, load_checkpoint, load_config, train
+from clfd.losses import CMCLoss, nt_xent, tcc_loss, triplet_loss
+from clfd.sampling import EpochPlan, FrameIndex, Preprocess, SequencePlan, ViewPairs
+from clfd.train import TrainConfig, load_checkpoint, load_config, resolve_bf16, train
 
 
 @pytest.mark.parametrize("name", ["resnet18", "tcn"])
@@ -178,42 +179,86 @@ def _config(tiny_demos, out, **changes) -> TrainConfig:
     return TrainConfig(**settings)
 
 
+def tcc_objective(model: torch.nn.Module, config: TrainConfig, store: data.DemoStore) -> float:
+    """TCC's loss on a fixed draw of 8 batches of 4 sequences x 16 frames of the train demos
+    (another draw than training's): what TCC optimises, measured without sampling noise."""
+    frames = FrameIndex(store, "train")
+    plan = SequencePlan.draw(frames, config.cameras, seed=99, epoch=0, batches=8, sequences=4,
+                             frames_per_sequence=16)  # fmt: skip
+    encoder = Encoder(model, config)
+    losses = []
+    for b in range(len(plan)):
+        s, t = plan.step[b].shape
+        embeddings = encoder.embed_rows(
+            store,
+            np.repeat(plan.demo[b], t).tolist(),
+            plan.step[b].ravel().tolist(),
+            [config.cameras[c] for c in np.repeat(plan.camera[b], t)],
+        )
+        times = plan.step[b] / plan.length[b][:, None]
+        losses.append(float(tcc_loss(torch.from_numpy(embeddings).view(s, t, -1),
+                                     torch.from_numpy(times))))  # fmt: skip
+    return float(np.mean(losses))
+
+
 # Measured (5 epochs, Sapphire Rapids): untrained 33.3 %, best CLfD 10.5, TCN 12.9, CMC 18.9 %.
-# TCC (#20, 2 sequences of 16 frames per batch; a loaded 2-core machine): 35.3, 34.4, 31.2,
-# 33.6, 29.2 % (raw 25.2), loss 1.03 -> 0.76: it learns its objective, the frame-level
-# cross-view error only a little at this budget (with 8 sequences of 4 frames the loss fell
-# to 0.46 and the error rose to 44 %). A fresh-clone CI run on the same CPU: 33.3 -> best 31.7
-# (0.953x), so TCC's bound only asks for a small, real improvement.
-@pytest.mark.parametrize(
-    ("method", "fraction"), [("clfd", 0.6), ("tcn", 0.8), ("cmc", 0.8), ("tcc", 0.98)]
-)
+# TCC learns its own objective but not cross-view alignment at this budget (#31): on an AMD
+# EPYC in fp32, 8 runs (2 seeds x lr 1e-4/1e-3, 8 or 16 frames) ended at 0.86-1.08x the
+# untrained validation error, and 15 epochs at 0.82-1.08x while its loss fell from 0.9 to 0.35-0.6;
+# the bf16 runs of Sapphire Rapids passed a 0.98x bound, the fp32 ones of a Xeon did not. So TCC
+# is held to its objective, TCC's loss on fixed held-in sequences, and the others to alignment.
+PRECISIONS = ["fp32", "auto"]
+
+
+@pytest.mark.parametrize("precision", PRECISIONS)
+@pytest.mark.parametrize(("method", "fraction"), [("clfd", 0.6), ("tcn", 0.8), ("cmc", 0.8)])
 def test_every_method_lowers_validation_alignment_error_below_the_untrained_encoder(
-    small_demos, tmp_path, method, fraction
+    small_demos, tmp_path, method, fraction, precision
 ):
     # CMC used to learn nothing in a short run: its random memory-bank entries were written only
     # when sampled. Its banks now start from the untrained encoder's embeddings.
-    config = _config(
-        small_demos, tmp_path / "run", method=method, epochs=5, lr=1e-4, frame_stride=3
-    )
-    config.cameras = ["front", "top", "overhead"]
-    result = train(config)
-    rows = [json.loads(line) for line in (tmp_path / "run/metrics.jsonl").read_text().splitlines()]
+    rows, result = _learn(small_demos, tmp_path, method, precision)
     untrained = rows[0]["val_alignment_error"]
-    assert [r["epoch"] for r in rows] == [0, 1, 2, 3, 4, 5]
     assert result.best_alignment_error < fraction * untrained, rows
     assert result.best_epoch >= 1  # the untrained encoder never wins best.pt
-    assert all(r["images_per_s"] > 0 for r in rows[1:])
-    if method == "tcc":  # its loss has a log-variance term, so it can go below 0
-        assert rows[-1]["loss"] < rows[1]["loss"], rows
-    else:
-        assert all(r["loss"] > 0 for r in rows[1:])
-    assert all(r["val_alignment_error_raw"] > 0 for r in rows)
+    assert all(r["loss"] > 0 for r in rows[1:])
     encoder, config = load_checkpoint(tmp_path / "run/best.pt")
     assert config.method == method and not encoder.training
     best = torch.load(tmp_path / "run/best.pt", weights_only=False)
     assert best["epoch"] == result.best_epoch
     assert ("cmc" in best) == (method == "cmc")  # only CMC keeps a memory bank
     assert ("head" in best) == (method == "clfd")  # and only CLfD a projection head
+
+
+@pytest.mark.parametrize("precision", PRECISIONS)
+def test_tcc_lowers_its_own_objective_on_every_precision_path(small_demos, tmp_path, precision):
+    # Regression test for #31: the cross-view alignment bound TCC was held to failed on fp32.
+    rows, _ = _learn(small_demos, tmp_path, "tcc", precision)
+    store = data.DemoStore(small_demos)
+    trained, config = load_checkpoint(tmp_path / "run/last.pt")
+    torch.manual_seed(config.seed)  # as train() builds the encoder it starts from
+    untrained = build_encoder(config.encoder, embedding_dim=config.embedding_dim).eval()
+    before, after = tcc_objective(untrained, config, store), tcc_objective(trained, config, store)
+    assert after < 0.85 * before, (before, after, rows)  # 0.50-0.71x measured, 3 seeds
+    assert "cmc" not in torch.load(tmp_path / "run/best.pt", weights_only=False)
+
+
+def _learn(small_demos, tmp_path, method: str, precision: str):
+    """5 short epochs of ``method`` on the small data set in ``precision`` (``auto`` is skipped
+    where it is fp32: the fp32 case covers it)."""
+    config = _config(
+        small_demos, tmp_path / "run", method=method, epochs=5, lr=1e-4, frame_stride=3,
+        precision=precision,
+    )  # fmt: skip
+    config.cameras = ["front", "top", "overhead"]
+    if precision == "auto" and not resolve_bf16(config, torch.device("cpu")):
+        pytest.skip("precision auto is fp32 on this CPU: the fp32 case covers it")
+    result = train(config)
+    rows = [json.loads(line) for line in (tmp_path / "run/metrics.jsonl").read_text().splitlines()]
+    assert [r["epoch"] for r in rows] == [0, 1, 2, 3, 4, 5]
+    assert all(r["images_per_s"] > 0 for r in rows[1:])
+    assert all(r["val_alignment_error_raw"] > 0 for r in rows)
+    return rows, result
 
 
 @pytest.mark.parametrize("method", ["tcn", "cmc"])

@@ -75,6 +75,8 @@ def test_each_layout_imports_with_its_frames_and_pixels(tmp_path, layout):
     assert [d["steps"] for d in demos] == [FRAMES] * 5
     assert sorted(d["split"] for d in demos) == ["test", "train", "train", "train", "val"]
     assert not any(d["has_robot_state"] for d in demos)
+    # Logged from the import, not from 1970, so Foxglove shows a real date (#31).
+    assert data.manifest(store)["time_origin_ns"] > 1_700_000_000 * 10**9
     for t in (0, FRAMES // 2, FRAMES - 1):
         for view in (0, 1):
             got = store.read_frame(0, t, f"view{view}").astype(int)

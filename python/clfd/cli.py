@@ -195,6 +195,12 @@ def evaluate(args: argparse.Namespace) -> int:
     return 0
 
 
+def _help(command: object) -> str:
+    """A command's docstring as argparse help, whose ``%`` would start a format (``clfd -h``
+    printed a dict for evaluate's "10/50/100 % labels", #31)."""
+    return (getattr(command, "__doc__", None) or "").replace("%", "%%")
+
+
 def _log_to_stderr() -> None:
     """Conditions worth telling (views trimmed on import, TensorBoard off) as one line each,
     ``clfd.video: sequence 3: views have [24, 23] frames; trimmed to 23``, not as warnings with
@@ -216,10 +222,10 @@ def main(argv: list[str] | None = None) -> int:
     parser = argparse.ArgumentParser(prog="clfd", description=__doc__)
     parser.add_argument("--version", action="version", version=f"clfd {clfd.__version__}")
     commands = parser.add_subparsers(dest="command", required=True)
-    commands.add_parser("info", help=info.__doc__)
-    demo_parser = commands.add_parser("demo", help=demo.__doc__)
+    commands.add_parser("info", help=_help(info))
+    demo_parser = commands.add_parser("demo", help=_help(demo))
     demo_parser.add_argument("--out", default="reports/quick", help="report directory")
-    gen = commands.add_parser("gen-demos", help=gen_demos.__doc__)
+    gen = commands.add_parser("gen-demos", help=_help(gen_demos))
     flags.add_arguments(gen, GenDemosArgs)  # unset flags stay None: the simulator's defaults
     gen.add_argument(
         "--check",
@@ -230,13 +236,13 @@ def main(argv: list[str] | None = None) -> int:
         help="verify the data set DIR (or --out), as clfd-gen-demos --check DIR",
     )
     commands.add_parser("train", help="train an encoder (CLfD, TCN, CMC or TCC); see clfd train -h")
-    emb = commands.add_parser("embed", help=embed.__doc__)
+    emb = commands.add_parser("embed", help=_help(embed))
     emb.add_argument("--checkpoint", required=True, help="best.pt or last.pt of a run")
     emb.add_argument("--data", required=True, help="data set directory")
     emb.add_argument("--split", default="test", help="train, val, test or all")
     emb.add_argument("--cameras", default=None, help="comma-separated (default: all)")
     emb.add_argument("--out", default=None, help="output .npz (default: beside the checkpoint)")
-    ev = commands.add_parser("evaluate", help=evaluate.__doc__)
+    ev = commands.add_parser("evaluate", help=_help(evaluate))
     ev.add_argument("--checkpoint", required=True, nargs="+", help="best.pt of one or more runs")
     ev.add_argument("--data", required=True, help="data set directory")
     ev.add_argument("--suite", action="store_true", help="also run the temporal suite")

@@ -26,10 +26,11 @@ import numpy as np
 import torch
 from torch import nn
 
-from clfd import InvalidInputError, metrics
+from clfd import PHASES, InvalidInputError, metrics
 from clfd.config import TrainConfig
 from clfd.data import DemoStore
 from clfd.embed import Encoder, preprocess
+from clfd.encoders import build_encoder
 from clfd.plots import pyplot, save_curves
 from clfd.sampling import FrameIndex, Preprocess
 
@@ -39,13 +40,18 @@ __all__ = [
     "alignment_errors",
     "StageSet",
     "classify",
+    "classify_stages",
     "compare",
+    "demo_bootstrap",
     "mean_interval",
     "plot_alignment_curves",
     "plot_embedding_projection",
     "plot_nearest_neighbours",
+    "pixel_rows",
     "preprocess_for",
+    "stage_baselines",
     "stage_classification",
+    "time_rows",
     "split_alignment_error",
     "unit_rows",
     "wilson_interval",
@@ -268,23 +274,105 @@ def stage_classification(
     hidden: int = 64,
     seed: int = 0,
 ) -> dict[str, dict[str, dict[str, Any]]]:
-    """Pick/place accuracy on frozen embeddings, ``result[classifier][group]`` for the MLP
-    (``mlp``) and a linear probe (``linear``) and every group of :data:`STAGE_GROUPS`: a
-    classifier per group, fitted on the group's training rows and scored on its test rows.
-    Each cell holds ``accuracy`` (percent), ``correct``, ``n`` (test images) and ``ci95`` (Wilson);
+    """Pick/place accuracy on an encoder's frozen embeddings: :func:`classify_stages` of
+    them."""
+    inference = Encoder(encoder, config)
+    train_x = _embed_rows(inference, store, stages.train, stages.cameras)
+    test_x = _embed_rows(inference, store, stages.test, stages.cameras)
+    return classify_stages(
+        train_x, test_x, store, stages, seen=seen, epochs=epochs, hidden=hidden, seed=seed
+    )
+
+
+PIXEL_SIDE = 16
+"""The raw-pixel baseline's features: frames averaged down to 16 x 16 x 3."""
+
+
+def pixel_rows(store: DemoStore, rows: np.ndarray, cameras: Sequence[str]) -> np.ndarray:
+    """``N x 768``: the frames of :class:`StageSet` rows averaged down to
+    :data:`PIXEL_SIDE` pixels a side, as floats in [0, 1] (:func:`classify` standardises)."""
+    chunks = []
+    for start in range(0, len(rows), 256):
+        part = rows[start : start + 256]
+        frames = store.read_batch(
+            part[:, 0].tolist(), part[:, 1].tolist(), [cameras[c] for c in part[:, 2]]
+        )
+        x = torch.from_numpy(frames).permute(0, 3, 1, 2).float() / 255
+        chunks.append(nn.functional.adaptive_avg_pool2d(x, PIXEL_SIDE).flatten(1).numpy())
+    return np.concatenate(chunks)
+
+
+def time_rows(store: DemoStore, rows: np.ndarray) -> np.ndarray:
+    """``N x 1``: how far through its demo each row's frame is (0 first, 1 last): the input of
+    the time-only ceiling, which knows when but not what."""
+    lengths = np.array([d["steps"] for d in store.demos()])
+    return (rows[:, 1] / np.maximum(lengths[rows[:, 0]] - 1, 1))[:, None].astype(np.float32)
+
+
+def stage_baselines(
+    store: DemoStore,
+    stages: StageSet,
+    configs: Mapping[str, TrainConfig],
+    *,
+    seen: Sequence[str],
+    epochs: int = 500,
+    hidden: int = 64,
+    seed: int = 0,
+) -> dict[str, dict[str, dict[str, dict[str, Any]]]]:
+    """:func:`classify_stages` of what a trained encoder is measured against, by name:
+    ``untrained-<encoder>`` (each of ``configs``, an encoder name -> the config of a run with
+    it, randomly initialised from ``seed``), ``pixels`` (the frames averaged down to 16 x 16,
+    standardised) and ``time`` (only how far through its demo a frame is: a ceiling for
+    features that tell time without seeing the scene)."""
+    out = {}
+    for name, config in configs.items():
+        torch.manual_seed(seed)
+        model = build_encoder(config.encoder, embedding_dim=config.embedding_dim).eval()
+        out[f"untrained-{name}"] = stage_classification(
+            model, config, store, stages, seen=seen, epochs=epochs, hidden=hidden, seed=seed
+        )
+    for name, features in (
+        ("pixels", lambda rows: pixel_rows(store, rows, stages.cameras)),
+        ("time", lambda rows: time_rows(store, rows)),
+    ):
+        out[name] = classify_stages(
+            features(stages.train), features(stages.test), store, stages,
+            seen=seen, epochs=epochs, hidden=hidden, seed=seed,
+        )  # fmt: skip
+    return out
+
+
+def classify_stages(
+    train_x: np.ndarray,
+    test_x: np.ndarray,
+    store: DemoStore,
+    stages: StageSet,
+    *,
+    seen: Sequence[str],
+    epochs: int = 500,
+    hidden: int = 64,
+    seed: int = 0,
+) -> dict[str, dict[str, dict[str, Any]]]:
+    """Pick/place accuracy of features of the :class:`StageSet` rows (``train_x``,
+    ``test_x``), ``result[classifier][group]`` for the MLP (``mlp``) and a linear probe
+    (``linear``) and every group of :data:`STAGE_GROUPS`: a classifier per group, fitted on the
+    group's training rows and scored on its test rows. Each cell holds ``accuracy``
+    (percent), ``correct``, ``n`` (test images), ``ci95`` (Wilson, as if the images were
+    independent), ``by_demo`` (``[correct, n]`` per test demo position, for a bootstrap over
+    demos) and ``by_phase`` (``[correct, n]`` per demonstrator phase, :data:`clfd.PHASES`);
     groups with no camera (no unseen cameras) are left out."""
     unknown = sorted(set(seen) - set(stages.cameras))
     if unknown:
         raise InvalidInputError(f"seen cameras {unknown} are not in the data set {stages.cameras}")
-    inference = Encoder(encoder, config)
-    train_x = _embed_rows(inference, store, stages.train, stages.cameras)
-    test_x = _embed_rows(inference, store, stages.test, stages.cameras)
     seen_idx = [stages.cameras.index(c) for c in seen]
     cameras = {
         "seen": (np.isin(stages.train[:, 2], seen_idx), np.isin(stages.test[:, 2], seen_idx)),
         "all": (np.ones(len(stages.train), bool), np.ones(len(stages.test), bool)),
     }
     cameras["unseen"] = (~cameras["seen"][0], ~cameras["seen"][1])
+    phase_of = {d: store.states(int(d))["phase"] for d in np.unique(stages.test[:, 0])}
+    names = (*PHASES, "unknown")  # -1: files written before phases were recorded
+    test_phases = np.array([phase_of[d][t] for d, t in stages.test[:, :2]], dtype=np.int64)
     result: dict[str, dict[str, dict[str, Any]]] = {"mlp": {}, "linear": {}}
     for group, (train_on, test_on) in STAGE_GROUPS.items():
         rows, test_rows = cameras[train_on][0], cameras[test_on][1]
@@ -299,15 +387,42 @@ def stage_classification(
                 epochs=epochs,
                 seed=seed,
             )
-            correct = int((predicted == stages.test[test_rows, 3]).sum())
-            n = int(test_rows.sum())
+            right = predicted == stages.test[test_rows, 3]
+            correct, n = int(right.sum()), int(test_rows.sum())
+
+            def counts(keys: np.ndarray, label: Any, right: np.ndarray = right) -> dict:
+                return {
+                    label(k): [int(right[keys == k].sum()), int((keys == k).sum())]
+                    for k in np.unique(keys)
+                }
+
             result[name][group] = {
                 "accuracy": 100 * correct / n,
                 "correct": correct,
                 "n": n,
                 "ci95": list(wilson_interval(correct, n)),
+                "by_demo": counts(stages.test[test_rows, 0], str),
+                "by_phase": counts(test_phases[test_rows], lambda k: names[k]),
             }
     return result
+
+
+def demo_bootstrap(
+    by_demo: Sequence[Mapping[str, Sequence[int]]], *, reps: int = 2000, seed: int = 0
+) -> tuple[float, float]:
+    """The 95 % percentile interval (percent) of an accuracy pooled over runs whose test
+    images come from the same few test demos: the demos are resampled with replacement (the
+    same draw for every run), so images of one demo count as one draw, not many. ``by_demo``:
+    per run, ``{demo: [correct, n]}``."""
+    demos = sorted({d for run in by_demo for d in run})
+    counts = np.array(
+        [[sum(run.get(d, (0, 0))[k] for run in by_demo) for k in (0, 1)] for d in demos], float
+    )
+    rng = np.random.default_rng(seed)
+    draws = rng.integers(len(demos), size=(reps, len(demos)))
+    correct, n = counts[draws, 0].sum(1), counts[draws, 1].sum(1)
+    rates = 100 * correct / np.maximum(n, 1)
+    return (float(np.percentile(rates, 2.5)), float(np.percentile(rates, 97.5)))
 
 
 # ----------------------------------------------------------------------------------------------

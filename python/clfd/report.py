@@ -14,12 +14,13 @@ from typing import TYPE_CHECKING, Any
 import numpy as np
 
 import clfd
-from clfd import data, metrics
+from clfd import PHASES, data, metrics
 from clfd.embed import Encoder
 from clfd.evaluate import (
     STAGE_GROUPS,
     StageSet,
     compare,
+    demo_bootstrap,
     mean_interval,
     plot_alignment_curves,
     plot_embedding_projection,
@@ -164,17 +165,54 @@ def _alignment_summaries(
     return {k: mean_interval([r[k] for r in rows], bounds=(0.0, 100.0)) for k in keys}
 
 
+def _demo_proportion(cells: list[dict[str, Any]]) -> dict[str, Any]:
+    """An accuracy over seeds whose test images come from the same few test demos: the mean
+    over seeds, with the bootstrap interval over test demos (:func:`demo_bootstrap`) widened
+    to the t-interval over seeds; the Wilson interval, which takes every image as an
+    independent draw, would be far too narrow."""
+    rates = [100 * c["correct"] / c["n"] for c in cells]
+    summary = mean_interval(rates, bounds=(0.0, 100.0))
+    lo, hi = demo_bootstrap([c["by_demo"] for c in cells])
+    if summary["ci95"] is not None:
+        lo, hi = min(lo, summary["ci95"][0]), max(hi, summary["ci95"][1])
+    summary["ci95"] = [lo, hi]
+    summary["images"] = sum(c["n"] for c in cells)
+    summary["demos"] = len({d for c in cells for d in c["by_demo"]})
+    summary["by_phase"] = {
+        phase: [sum(c["by_phase"].get(phase, (0, 0))[k] for c in cells) for k in (0, 1)]
+        for phase in dict.fromkeys(p for c in cells for p in c["by_phase"])
+    }
+    return summary
+
+
+def _summaries(rows: list[dict[str, Any]]) -> dict[str, dict[str, dict[str, Any]]]:
+    """``out[classifier][group]``: :func:`_demo_proportion` over the seeds' stage results."""
+    return {k: {g: _demo_proportion([r[k][g] for r in rows]) for g in rows[0][k]} for k in rows[0]}
+
+
 def _stage_summary(
     profile: Profile, results: dict[str, dict[str, Any]], encoder: str, method: str
 ) -> dict[str, dict[str, dict[str, Any]]]:
-    """``out[classifier][group]``: :func:`_proportion` over seeds."""
-    rows = [results[run_name(method, encoder, s)]["stage"] for s in profile.seeds]
+    """``out[classifier][group]`` of a method's runs over seeds."""
+    return _summaries([results[run_name(method, encoder, s)]["stage"] for s in profile.seeds])
+
+
+BASELINE_LABELS = {
+    "pixels": "raw pixels, 16x16",
+    "time": "time only (ceiling)",
+}
+
+
+def _baseline_summaries(
+    baselines: dict[int, dict[str, Any]],
+) -> dict[str, dict[str, dict[str, dict[str, Any]]]]:
+    """``out[label][classifier][group]`` of every baseline over seeds, untrained encoders
+    first."""
+    seeds = sorted(baselines)
+    names = sorted(baselines[seeds[0]], key=lambda n: (not n.startswith("untrained"), n))
     return {
-        k: {
-            g: _proportion([r[k][g]["correct"] for r in rows], [r[k][g]["n"] for r in rows])
-            for g in rows[0][k]
-        }
-        for k in rows[0]
+        BASELINE_LABELS.get(n, n.replace("-", " ")): _summaries([baselines[s][n] for s in seeds])
+        for n in names
     }
 
 
@@ -266,6 +304,43 @@ def _claims(
     return lines
 
 
+def _phase_table(
+    profile: Profile,
+    results: dict[str, dict[str, Any]],
+    baseline: dict[str, dict[str, dict[str, dict[str, Any]]]],
+    group: str,
+) -> list[str]:
+    """Accuracy per demonstrator phase (``states()["phase"]``) of the MLP in ``group``,
+    pooled over seeds: which moments of the task a classifier confuses."""
+    rows = {
+        f"{encoder} {method.upper()}": _stage_summary(profile, results, encoder, method)
+        for encoder in profile.encoders
+        for method in profile.methods
+    } | {f"*{label}*": s for label, s in baseline.items()}
+    phases = [p for p in (*PHASES, "unknown") if any(
+        p in r["mlp"][group]["by_phase"] for r in rows.values() if group in r["mlp"]
+    )]  # fmt: skip
+    lines = [
+        f"Per phase, MLP, *{group}* (percent correct and test images, pooled over seeds; the "
+        "stage switches from pick to place during *lift*):",
+        "",
+        "| features | " + " | ".join(phases) + " |",
+        "|---|" + "---|" * len(phases),
+    ]
+    for label, summary in rows.items():
+        if group not in summary["mlp"]:
+            continue
+        by_phase = summary["mlp"][group]["by_phase"]
+        cells = [
+            f"{100 * by_phase[p][0] / by_phase[p][1]:.0f} ({by_phase[p][1]})"
+            if by_phase.get(p, [0, 0])[1]
+            else "-"
+            for p in phases
+        ]
+        lines.append(f"| {label} | " + " | ".join(cells) + " |")
+    return lines + [""]
+
+
 def write_report(
     profile: Profile,
     out: pathlib.Path,
@@ -279,6 +354,7 @@ def write_report(
     wall: dict[str, float],
     stage_sets: dict[int, StageSet],
     rl_results: dict[str, list[dict[str, Any]]],
+    baselines: dict[int, dict[str, Any]],
 ) -> pathlib.Path:
     manifest = data.manifest(store)
     source = manifest.get("source", "clfd-sim")
@@ -301,8 +377,11 @@ def write_report(
         "",
         "- Cells are `mean [95 % interval]` over seeds. Alignment errors: Student's t-interval "
         "of the mean over seeds (none with one seed: `(1 seed)`, and no verdict). "
-        "Accuracies and success rates: the Wilson interval of the counts pooled over seeds, "
-        "widened to the t-interval over seeds where n >= 2.",
+        "Stage accuracies: a bootstrap over the test demos (2000 resamples of the demos, the "
+        "same for every seed, pooled over seeds: every seed's test images come from the same "
+        "few demos, so they are not independent draws), widened to the t-interval over seeds "
+        "where n >= 2. RL success rates: the Wilson interval of the episodes pooled over "
+        "seeds (each held-out episode is its own scene), widened the same way.",
         "- Every random choice of a run follows its seed: training, the stage-classification "
         "draw and classifiers, and the RL agent.",
         "- Alignment error is measured on L2-normalised embeddings (nearest neighbours by "
@@ -362,7 +441,12 @@ def write_report(
         first = stage_sets[seeds[0]]
         groups = [g for g in STAGE_GROUPS if unseen or g == "seen"]
         sample = _stage_summary(profile, results, profile.encoders[0], profile.methods[0])["mlp"]
-        counts = ", ".join(f"{g} {sample[g]['images']}" for g in groups if g in sample)
+        counts = ", ".join(
+            f"{g} {sample[g]['images']} from {sample[g]['demos']} demos"
+            for g in groups
+            if g in sample
+        )
+        baseline = _baseline_summaries(baselines)
         lines += [
             "",
             "## Stage classification (Table 2)",
@@ -374,7 +458,10 @@ def write_report(
             "(*seen*, *seen+unseen*, *unseen*); *seen->unseen* is trained on the seen cameras "
             "only and tested on the unseen ones: the test of viewpoint invariance. "
             f"{profile.stage.epochs} full-batch epochs. Seen: {', '.join(seen)}; unseen: "
-            f"{', '.join(unseen)}. Test images per cell, pooled over seeds: {counts}.",
+            f"{', '.join(unseen)}. Test images per cell, pooled over seeds: {counts}. "
+            "Beside the trained encoders, what they are measured against: the same "
+            "architectures untrained (random init), the raw pixels averaged down to 16x16, and "
+            "a ceiling that sees only how far through its demo a frame is.",
             "",
         ]
         for classifier, title in (
@@ -392,7 +479,14 @@ def write_report(
                     summary = _stage_summary(profile, results, encoder, method)[classifier]
                     cells = [_cell(summary[g]) if g in summary else "-" for g in groups]
                     lines.append(f"| {encoder} | {method.upper()} | " + " | ".join(cells) + " |")
+            for label, summaries in baseline.items():
+                summary = summaries[classifier]
+                cells = [_cell(summary[g]) if g in summary else "-" for g in groups]
+                lines.append(f"| - | *{label}* | " + " | ".join(cells) + " |")
             lines.append("")
+        lines += _phase_table(profile, results, baseline, "seen")
+        if unseen:
+            lines += _phase_table(profile, results, baseline, "seen->unseen")
         lines += [
             "The paper's Table 2 (CLfD, TCN encoder; **paper's numbers**): "
             + ", ".join(f"{k} {v}" for k, v in PAPER_STAGE.items())

@@ -38,6 +38,7 @@ from clfd.encoders import ProjectionHead, build_encoder
 from clfd.evaluate import (
     StageSet,
     split_alignment_error,
+    stage_baselines,
     stage_classification,
 )
 from clfd.report import PAPER_ALIGNMENT as PAPER_ALIGNMENT
@@ -267,7 +268,7 @@ def _timed_rates(
 
 
 # Bump when an evaluation row changes shape: cached rows of another format are recomputed.
-EVAL_FORMAT = 2
+EVAL_FORMAT = 3  # 3: stage cells carry by_demo and by_phase counts (#27)
 
 
 Say = Callable[[str], None]
@@ -304,7 +305,7 @@ def reproduce(
     wall["training"] = time.perf_counter() - start
 
     start = time.perf_counter()
-    results, stage_sets = evaluate_encoders(profile, out, store, runs, seen, say=say)
+    results, stage_sets, baselines = evaluate_encoders(profile, out, store, runs, seen, say=say)
     wall["evaluation"] = time.perf_counter() - start
 
     start = time.perf_counter()
@@ -328,6 +329,7 @@ def reproduce(
         wall,
         stage_sets,
         rl_results,
+        baselines,
     )
     rl_rows = {
         label: [{k: v for k, v in r.items() if k != "rewards"} for r in agent_runs]
@@ -337,7 +339,9 @@ def reproduce(
         say("[5/5] temporal evaluation suite")
         suites = suite.evaluate_runs(out, store, runs, seen=seen, seeds=profile.seeds, say=say)
         suite.add_to_report(path, suite.report_section(suites))
-    (out / "results.json").write_text(json.dumps({"runs": results, "rl": rl_rows}, indent=2))
+    (out / "results.json").write_text(
+        json.dumps({"runs": results, "stage_baselines": baselines, "rl": rl_rows}, indent=2)
+    )
     return path
 
 
@@ -404,10 +408,13 @@ def evaluate_encoders(
     seen: list[str],
     *,
     say: Say,
-) -> tuple[dict[str, dict[str, Any]], dict[int, StageSet]]:
+) -> tuple[dict[str, dict[str, Any]], dict[int, StageSet], dict[int, dict[str, Any]]]:
     """Stage 3: each run's best checkpoint evaluated (test-split alignment error, stage
     classification where the demos have robot state), each row cached in
-    ``out/eval/<run>.json``; returns the rows by run name and the stage sets by seed."""
+    ``out/eval/<run>.json``, and per seed the stage classification of the baselines
+    (:func:`clfd.evaluate.stage_baselines`: untrained encoders, raw pixels, time only), cached
+    in ``out/eval/baselines-s<seed>.json``; returns the rows by run name, the stage sets by
+    seed and the baselines by seed."""
     has_stages = all(d["has_robot_state"] for d in store.demos())
     stage_sets: dict[int, StageSet] = {}
     if has_stages:  # one draw per seed: the seed follows every random choice of a run
@@ -459,7 +466,25 @@ def evaluate_encoders(
         cached.parent.mkdir(exist_ok=True)
         cached.write_text(json.dumps(row, indent=2))
         results[name] = row
-    return results, stage_sets
+    baselines: dict[int, dict[str, Any]] = {}
+    for seed in stage_sets:
+        cached = out / "eval" / f"baselines-s{seed}.json"
+        if cached.exists():
+            row = json.loads(cached.read_text())
+            if row.get("format") == EVAL_FORMAT:
+                baselines[seed] = row["stage"]
+                continue
+        say(f"[3/5] stage classification baselines, seed {seed}")
+        configs = {
+            e: load_checkpoint(out / "runs" / run_name(m, e, s) / "best.pt")[1]
+            for m, e, s in runs
+            if s == seed
+        }
+        baselines[seed] = stage_baselines(
+            store, stage_sets[seed], configs, seen=seen, epochs=profile.stage.epochs, seed=seed
+        )
+        cached.write_text(json.dumps({"format": EVAL_FORMAT, "stage": baselines[seed]}, indent=2))
+    return results, stage_sets, baselines
 
 
 def train_agents(

@@ -420,10 +420,15 @@ def train(config: TrainConfig) -> TrainResult:
             board.epoch(row, optimizer.param_groups[0]["lr"])
             # One line per logged epoch, with or without progress bars.
             ae = row.get("val_alignment_error")
+            done = (  # epoch 0 is the untrained encoder: no loss, no speed to tell (#31)
+                "untrained"
+                if row["epoch"] == 0
+                else f"loss {row.get('loss', float('nan')):.4f}, "
+                f"{row.get('images_per_s', 0):.0f} img/s"
+            )
             print(
                 f"[{config.method}/{config.encoder} s{config.seed}] epoch {row['epoch']}: "
-                f"loss {row.get('loss', float('nan')):.4f}, val AE "
-                f"{ae if ae is None else f'{ae:.2f} %'}, {row.get('images_per_s', 0):.0f} img/s",
+                f"{done}, val AE {ae if ae is None else f'{ae:.2f} %'}",
                 file=sys.stderr,
             )
 

@@ -23,7 +23,10 @@ mod writer;
 pub use error::DataError;
 pub use messages::{ImageEncoding, TaskState, Topics, PHASES};
 pub use reader::{DemoFile, DemoMetadata, DemoStates};
-pub use store::{demo_file_name, DemoInfo, DemoStore, Manifest, RobotInfo, Split, FORMAT_VERSION};
+pub use store::{
+    demo_file_name, time_origin_now, DemoInfo, DemoStore, Manifest, RobotInfo, Split,
+    FORMAT_VERSION,
+};
 pub use writer::{CameraIntrinsics, DemoWriter, FramePose, RobotRecord, StepRecord};
 
 /// The largest image side a data set may declare. Sizes come from files: a manifest of

@@ -108,6 +108,18 @@ impl Manifest {
         let total: usize = ratios.iter().sum::<usize>().max(1);
         let train = (demos * ratios[0] + total / 2) / total;
         let val = ((demos * (ratios[0] + ratios[1]) + total / 2) / total).saturating_sub(train);
+        let mut splits = [train, val, demos - train - val];
+        // Every split asked for gets a demo when there are enough: 4 demos at 100/25/25 gave
+        // 3/0/1, and training refused "no demos in split 'val'" (#31).
+        if demos >= ratios.iter().filter(|&&r| r > 0).count() {
+            for k in 0..3 {
+                if ratios[k] > 0 && splits[k] == 0 {
+                    let largest = (0..3).max_by_key(|&j| splits[j]).unwrap_or(0);
+                    splits[largest] -= 1;
+                    splits[k] += 1;
+                }
+            }
+        }
         Self {
             format: FORMAT.into(),
             format_version: FORMAT_VERSION,
@@ -117,7 +129,7 @@ impl Manifest {
             image_encoding,
             control_hz,
             demos,
-            splits: [train, val, demos - train - val],
+            splits,
             seed,
             source: source.into(),
             software: format!("clfd {}", env!("CARGO_PKG_VERSION")),
@@ -145,7 +157,7 @@ impl Manifest {
             )));
         }
         let demos = splits.iter().sum();
-        Ok(Self::new(
+        let mut manifest = Self::new(
             cameras,
             width,
             height,
@@ -155,7 +167,10 @@ impl Manifest {
             splits,
             0,
             source,
-        ))
+        );
+        // Logged from the import, not from 1970 (#31): Foxglove shows when it was made.
+        manifest.time_origin_ns = time_origin_now()?;
+        Ok(manifest)
     }
 
     /// Why a data set with this manifest could not be read, if it could not: an image size
@@ -184,6 +199,28 @@ impl Manifest {
             Split::Test
         }
     }
+}
+
+/// The log time origin of a new data set: `SOURCE_DATE_EPOCH` (seconds, the reproducible-
+/// builds convention) when set, else now.
+pub fn time_origin_now() -> Result<u64, DataError> {
+    if let Some(text) = std::env::var_os("SOURCE_DATE_EPOCH") {
+        let text = text.to_string_lossy();
+        return text
+            .trim()
+            .parse::<u64>()
+            .ok()
+            .and_then(|s| s.checked_mul(1_000_000_000))
+            .ok_or_else(|| {
+                DataError::InvalidInput(format!(
+                    "SOURCE_DATE_EPOCH={text}: expected whole seconds since 1970"
+                ))
+            });
+    }
+    std::time::SystemTime::now()
+        .duration_since(std::time::UNIX_EPOCH)
+        .map(|d| d.as_nanos() as u64)
+        .map_err(|e| DataError::InvalidInput(format!("the system clock is before 1970: {e}")))
 }
 
 /// One completed demo of a data set.

@@ -83,28 +83,6 @@ pub struct GenerateReport {
     pub seconds: f64,
 }
 
-/// The log time origin of a new data set: `SOURCE_DATE_EPOCH` (seconds, the reproducible-
-/// builds convention) when set, else now.
-fn time_origin_ns() -> Result<u64, SimError> {
-    if let Some(text) = std::env::var_os("SOURCE_DATE_EPOCH") {
-        let text = text.to_string_lossy();
-        return text
-            .trim()
-            .parse::<u64>()
-            .ok()
-            .and_then(|s| s.checked_mul(1_000_000_000))
-            .ok_or_else(|| {
-                SimError::Config(format!(
-                    "SOURCE_DATE_EPOCH={text}: expected whole seconds since 1970"
-                ))
-            });
-    }
-    std::time::SystemTime::now()
-        .duration_since(std::time::UNIX_EPOCH)
-        .map(|d| d.as_nanos() as u64)
-        .map_err(|e| SimError::Config(format!("the system clock is before 1970: {e}")))
-}
-
 /// A pose as a `/tf` entry under `world`.
 fn frame(name: &str, pose: &crate::Pose) -> FramePose {
     let (t, r) = (pose.translation, pose.rotation);
@@ -287,7 +265,7 @@ fn new_manifest(options: &GenerateOptions) -> Result<Manifest, SimError> {
         options.seed,
         "clfd-sim",
     );
-    manifest.time_origin_ns = time_origin_ns()?;
+    manifest.time_origin_ns = clfd_data::time_origin_now()?;
     manifest.robot = Some(robot);
     manifest.generator_version = GENERATOR_VERSION;
     manifest.scene =

@@ -27,8 +27,8 @@ pub use render::{
     contact_sheet, ensure_runtime_dir, Image, PendingFrame, Renderer, MAX_RESOLUTION,
 };
 pub use robot::{
-    bundled_panda_urdf, python_site_packages, resolve_robot_urdf, robot_info, ARM_JOINTS,
-    EXAMPLE_ROBOT_DATA_PANDA,
+    bundled_panda_urdf, python_site_packages, resolve_robot_urdf, robot_choice, robot_info,
+    ARM_JOINTS, EXAMPLE_ROBOT_DATA_PANDA,
 };
 pub use scene::{Attachment, Lod, Scene, Visual, VisualShape};
 pub use world::{Action, Snapshot, Stage, State, World, LIFT_CLEARANCE};

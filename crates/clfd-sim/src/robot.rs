@@ -169,12 +169,45 @@ pub fn resolve_robot_urdf(
                 .map(|dir| dir.join(EXAMPLE_ROBOT_DATA_PANDA))
                 .find(|p| p.is_file())
         }),
-        path => Some(PathBuf::from(path)),
+        path => Some(std::path::absolute(path).unwrap_or_else(|_| PathBuf::from(path))),
+    }
+}
+
+/// Why [`resolve_robot_urdf`] chose what it chose, in words for the line a front end prints.
+pub fn robot_choice(requested: Option<&str>, config: &RobotConfig, search: &[PathBuf]) -> String {
+    match requested.unwrap_or("auto") {
+        "bundled" => "asked for the bundled one".into(),
+        "auto" | "" => {
+            if config.urdf.is_some() {
+                "auto: the scene config's [robot] urdf".into()
+            } else if std::env::var_os("CLFD_PANDA_URDF").is_some() {
+                "auto: CLFD_PANDA_URDF".into()
+            } else if let Some(dir) = search
+                .iter()
+                .find(|dir| dir.join(EXAMPLE_ROBOT_DATA_PANDA).is_file())
+            {
+                format!("auto: example-robot-data in {}", dir.display())
+            } else {
+                let searched: Vec<String> =
+                    search.iter().map(|d| d.display().to_string()).collect();
+                format!(
+                    "auto: no example-robot-data in {}",
+                    if searched.is_empty() {
+                        "any Python environment (none found: no $VIRTUAL_ENV, no ./.venv)".into()
+                    } else {
+                        searched.join(", ")
+                    }
+                )
+            }
+        }
+        _ => "asked for by path".into(),
     }
 }
 
 /// The `site-packages` folders of the Python environments a command line started from
-/// could mean: `$VIRTUAL_ENV`'s, then `./.venv`'s (the checkout's, made by `make build`).
+/// could mean: `$VIRTUAL_ENV`'s, then `./.venv`'s (the checkout's, made by `make build`), as
+/// absolute paths: a URDF found under a relative `.venv` had its meshes looked up from `/`
+/// (#31).
 pub fn python_site_packages() -> Vec<PathBuf> {
     let mut roots: Vec<PathBuf> = std::env::var_os("VIRTUAL_ENV")
         .map(PathBuf::from)
@@ -182,7 +215,10 @@ pub fn python_site_packages() -> Vec<PathBuf> {
         .collect();
     roots.push(PathBuf::from(".venv"));
     let mut found = Vec::new();
-    for root in roots {
+    for root in roots
+        .into_iter()
+        .filter_map(|r| std::path::absolute(r).ok())
+    {
         let Ok(entries) = std::fs::read_dir(root.join("lib")) else {
             continue;
         };

@@ -40,7 +40,7 @@ fn the_manifest_records_the_robot_the_scene_and_the_time_origin_and_both_check_f
     let (ok, text) = gen_demos(&flags);
     assert!(ok, "{text}");
     assert!(
-        text.contains("robot: panda_lowpoly (bundled low-poly Panda)"),
+        text.contains("robot: panda_lowpoly (bundled low-poly Panda; asked for the bundled one)"),
         "{text}"
     );
     let manifest: serde_json::Value =

@@ -16,7 +16,8 @@ use std::process::ExitCode;
 
 use clfd_data::{DemoStore, ImageEncoding};
 use clfd_sim::{
-    generate, python_site_packages, resolve_robot_urdf, robot_info, GenerateOptions, SceneConfig,
+    generate, python_site_packages, resolve_robot_urdf, robot_choice, robot_info, GenerateOptions,
+    SceneConfig,
 };
 
 fn usage() -> String {
@@ -125,14 +126,13 @@ fn run() -> Result<ExitCode, String> {
         });
     }
     options.out = out.ok_or(format!("--out is required\n{}", usage()))?;
-    options.scene.robot.urdf = resolve_robot_urdf(
-        robot_urdf.as_deref(),
-        &options.scene.robot,
-        &python_site_packages(),
-    );
+    let search = python_site_packages();
+    let why = robot_choice(robot_urdf.as_deref(), &options.scene.robot, &search);
+    options.scene.robot.urdf =
+        resolve_robot_urdf(robot_urdf.as_deref(), &options.scene.robot, &search);
     let robot = robot_info(options.scene.robot.urdf.as_deref()).map_err(|e| e.to_string())?;
     println!(
-        "robot: {} ({})",
+        "robot: {} ({}; {why})",
         robot.name,
         robot.urdf.as_deref().unwrap_or("bundled low-poly Panda")
     );
