@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import dataclasses
+import json
 import re
 
 import numpy as np
@@ -144,6 +145,12 @@ def test_reproduce_runs_the_whole_chain_and_resumes(tiny_demos, tmp_path):
     assert sorted(p.name for p in (out / "eval").glob("baselines-*.json")) == [
         "baselines-s0.json", "baselines-s1.json"
     ]  # fmt: skip
+    baseline = json.loads((out / "eval/baselines-s0.json").read_text())["stage"]
+    assert sorted(baseline) == ["pixels", "time", "untrained-resnet18", "untrained-tcn"]
+    for cell in (baseline["time"]["mlp"]["seen"], baseline["pixels"]["linear"]["seen->unseen"]):
+        for counts in ("by_demo", "by_phase"):  # every test image counted once
+            assert sum(n for _, n in cell[counts].values()) == cell["n"], cell
+            assert sum(c for c, _ in cell[counts].values()) == cell["correct"], cell
     assert "Seen: front, top; unseen: wrist" in report
     rl = _table_rows(report, "| agent | seeds")
     assert [r[0] for r in rl] == ["clfd", "tcn", "cmc", "tcc", "oracle"]
@@ -201,3 +208,23 @@ def test_training_time_estimate_follows_the_profile():
         for m in tiny.methods
     )
     assert one["seconds"] == pytest.approx(expected)
+
+
+def test_a_training_budget_cuts_epochs_once_and_a_resume_keeps_the_cut(tmp_path):
+    # Regression test for #31: make demo took 36 minutes on a CPU without fast bf16.
+    from clfd.reproduce import fit_to_budget
+
+    quick = PROFILES["quick"]
+    assert quick.training_budget_s is not None and quick.train.epochs == 4
+    fitted, note = fit_to_budget(quick, 2 * quick.training_budget_s, tmp_path)
+    assert fitted.train.epochs == 2 and note and "from 4 to 2" in note
+    assert note in fitted.notes
+    # A resume trains what the first run chose, whatever the new estimate says.
+    again, _ = fit_to_budget(quick, 0.1, tmp_path)
+    assert again.train.epochs == 2
+    # Within budget, or without one, nothing changes; never below one epoch.
+    same, none = fit_to_budget(quick, 1.0, tmp_path / "fast")
+    assert same == quick and none is None
+    assert fit_to_budget(quick, 1e9, tmp_path / "slow")[0].train.epochs == 1
+    standard = PROFILES["standard"]
+    assert fit_to_budget(standard, 1e9, tmp_path / "std") == (standard, None)

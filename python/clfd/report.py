@@ -317,9 +317,8 @@ def _phase_table(
         for encoder in profile.encoders
         for method in profile.methods
     } | {f"*{label}*": s for label, s in baseline.items()}
-    phases = [p for p in (*PHASES, "unknown") if any(
-        p in r["mlp"][group]["by_phase"] for r in rows.values() if group in r["mlp"]
-    )]  # fmt: skip
+    present = {p for r in rows.values() if group in r["mlp"] for p in r["mlp"][group]["by_phase"]}
+    phases = [p for p in (*PHASES, "unknown") if p in present]
     lines = [
         f"Per phase, MLP, *{group}* (percent correct and test images, pooled over seeds; the "
         "stage switches from pick to place during *lift*):",

@@ -103,6 +103,9 @@ class Profile:
     rl_methods: tuple[str, ...] | None = None  # embedding agents (None: the profile's methods)
     suite: bool = True  # the temporal evaluation suite (clfd.suite) on every run
     notes: tuple[str, ...] = field(default_factory=tuple)
+    # Training seconds the profile may take on the machine it runs on: where the timed
+    # estimate says more, `clfd reproduce` trains fewer epochs (at least 1) and says so.
+    training_budget_s: float | None = None
 
 
 PROFILES = {
@@ -121,6 +124,8 @@ PROFILES = {
         rl=RLConfig(episodes=10, eval_episodes=10, demo_episodes=40, demo_cloning=1.0),
         rl_seeds=(0,),
         rl_methods=("clfd",),  # and the oracle; the claims row needs TCN and CMC agents too
+        # make demo's 15 minutes on the slowest CPU seen: data, evaluation and RL take the rest.
+        training_budget_s=6 * 60,
         notes=(
             "quick profile: a smoke-sized run of the whole chain on a 2-core CPU (10 demos at "
             "64 px, 4 short epochs on every 3rd step, 2 seeds; RL: the CLfD and oracle agents, "
@@ -585,13 +590,45 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     flags.add_arguments(parser, ReproduceArgs)
 
 
+def fit_to_budget(
+    profile: Profile, estimate_s: float, out: pathlib.Path
+) -> tuple[Profile, str | None]:
+    """The profile with as many epochs as its ``training_budget_s`` allows by the timed
+    estimate (at least 1), and a sentence saying so; unchanged (and None) without a budget or
+    within it. The choice is kept in ``out/budget.json``, so that a resumed run trains the
+    epochs the first one chose."""
+    budget = profile.training_budget_s
+    if budget is None:
+        return profile, None
+    record = out / "budget.json"
+    if record.exists():
+        chosen = json.loads(record.read_text())
+    else:
+        epochs = profile.train.epochs
+        fitted = max(1, min(epochs, math.floor(epochs * budget / max(estimate_s, 1e-9))))
+        chosen = {"epochs": fitted, "estimate_s": estimate_s, "budget_s": budget}
+        out.mkdir(parents=True, exist_ok=True)
+        record.write_text(json.dumps(chosen, indent=2))
+    if chosen["epochs"] == profile.train.epochs:
+        return profile, None
+    note = (
+        f"epochs cut from {profile.train.epochs} to {chosen['epochs']} on this machine: the "
+        f"timed estimate of the training was {chosen['estimate_s'] / 60:.1f} min against the "
+        f"profile's budget of {chosen['budget_s'] / 60:.0f} min (out/budget.json)"
+    )
+    train = dataclasses.replace(profile.train, epochs=chosen["epochs"])
+    return dataclasses.replace(profile, train=train, notes=(*profile.notes, note)), note
+
+
 def run(args: argparse.Namespace) -> int:
     settings = ReproduceArgs(**flags.given(args, ReproduceArgs))
     settings.validate()
     profile = settings.profile_to_run()
     out = settings.out or f"reports/{profile.name}"
     started = time.perf_counter()
-    if settings.estimate:
+    if settings.epochs:  # asked for: no budget applies
+        profile = dataclasses.replace(profile, training_budget_s=None)
+    if settings.estimate or profile.training_budget_s is not None:
         estimate = estimate_training_seconds(profile)
         rates = ", ".join(
             f"{e} {r['train']:.0f} img/s training, {r['inference']:.0f} inference"
@@ -604,6 +641,9 @@ def run(args: argparse.Namespace) -> int:
             file=sys.stderr,
             flush=True,
         )
+        profile, note = fit_to_budget(profile, estimate["seconds"], pathlib.Path(out))
+        if note:
+            print(f"clfd reproduce: {note}", file=sys.stderr, flush=True)
     path = reproduce(profile, out, data_dir=settings.data or None, progress=settings.progress)
     print(f"\n{claims_table(path)}\n")
     print(f"report: {path} ({time.perf_counter() - started:.0f} s)")
