@@ -147,10 +147,10 @@ def test_reproduce_runs_the_whole_chain_and_resumes(tiny_demos, tmp_path):
     ]  # fmt: skip
     baseline = json.loads((out / "eval/baselines-s0.json").read_text())["stage"]
     assert sorted(baseline) == ["pixels", "time", "untrained-resnet18", "untrained-tcn"]
-    for cell in (baseline["time"]["mlp"]["seen"], baseline["pixels"]["linear"]["seen->unseen"]):
+    for group in (baseline["time"]["mlp"]["seen"], baseline["pixels"]["linear"]["seen->unseen"]):
         for counts in ("by_demo", "by_phase"):  # every test image counted once
-            assert sum(n for _, n in cell[counts].values()) == cell["n"], cell
-            assert sum(c for c, _ in cell[counts].values()) == cell["correct"], cell
+            assert sum(n for _, n in group[counts].values()) == group["n"], group
+            assert sum(c for c, _ in group[counts].values()) == group["correct"], group
     assert "Seen: front, top; unseen: wrist" in report
     rl = _table_rows(report, "| agent | seeds")
     assert [r[0] for r in rl] == ["clfd", "tcn", "cmc", "tcc", "oracle"]
