@@ -12,7 +12,11 @@ pictures of the report.
 Stage classification follows the paper and its authors' code: one classifier per camera group,
 trained and tested within it (``seen``, ``seen+unseen``, ``unseen``). The column that tests
 viewpoint invariance is ``seen->unseen``: trained on the seen cameras only, tested on the
-unseen ones. Every accuracy comes with its test count and a 95 % Wilson interval.
+unseen ones. Every accuracy comes with its test count, a 95 % Wilson interval and its counts
+per test demo (for :func:`demo_bootstrap`, the interval the report uses: test images of one demo
+are not independent) and per demonstrator phase. :func:`stage_baselines` classifies the same
+rows from what a trained encoder is measured against: untrained encoders, raw pixels and the
+frame's time alone.
 """
 
 from __future__ import annotations

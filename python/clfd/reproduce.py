@@ -614,7 +614,7 @@ def fit_to_budget(
     note = (
         f"epochs cut from {profile.train.epochs} to {chosen['epochs']} on this machine: the "
         f"timed estimate of the training was {chosen['estimate_s'] / 60:.1f} min against the "
-        f"profile's budget of {chosen['budget_s'] / 60:.0f} min (out/budget.json)"
+        f"profile's budget of {chosen['budget_s'] / 60:.0f} min (kept in {record})"
     )
     train = dataclasses.replace(profile.train, epochs=chosen["epochs"])
     return dataclasses.replace(profile, train=train, notes=(*profile.notes, note)), note
