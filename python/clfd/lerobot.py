@@ -321,7 +321,8 @@ def _video_info(path: pathlib.Path) -> dict[str, Any]:
             "video.codec": stream.codec_context.codec.canonical_name,
             "video.pix_fmt": stream.pix_fmt,
             "video.is_depth_map": False,
-            "video.fps": int(stream.base_rate),
+            # round(float()): PyAV 19 gives an AVRational, which has no __int__ (its Fraction did).
+            "video.fps": round(float(stream.base_rate)),
             "video.channels": 3,
             "has_audio": False,
         }
