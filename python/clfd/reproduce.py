@@ -480,10 +480,10 @@ def evaluate_encoders(
                 baselines[seed] = row["stage"]
                 continue
         say(f"[3/5] stage classification baselines, seed {seed}")
+        first = {e: m for m, e, s in reversed(runs) if s == seed}  # one run per encoder
         configs = {
-            e: load_checkpoint(out / "runs" / run_name(m, e, s) / "best.pt")[1]
-            for m, e, s in runs
-            if s == seed
+            e: load_checkpoint(out / "runs" / run_name(m, e, seed) / "best.pt")[1]
+            for e, m in first.items()
         }
         baselines[seed] = stage_baselines(
             store, stage_sets[seed], configs, seen=seen, epochs=profile.stage.epochs, seed=seed
