@@ -389,7 +389,7 @@ def test_rl_killed_after_its_last_checkpoint_could_never_finish(small_demos, tmp
     monkeypatch.setattr(clfd.rl, "evaluate_policy", killed)
     with pytest.raises(KeyboardInterrupt):
         train_agent(config)
-    assert (tmp_path / "run/checkpoint.zip").exists()
+    assert (tmp_path / "run/checkpoint.pt").exists()
     monkeypatch.undo()
     result = train_agent(config)
     assert result["episodes"] == 2 and (tmp_path / "run/result.json").exists()

@@ -13,7 +13,6 @@ from __future__ import annotations
 import logging
 import os
 import pathlib
-import pickle
 import warnings
 from collections.abc import Sequence
 from typing import Any
@@ -24,6 +23,7 @@ from torch import nn
 from tqdm import tqdm
 
 import clfd
+from clfd import rundir
 from clfd.config import TrainConfig
 from clfd.data import DemoStore, check_generator
 from clfd.encoders import build_encoder
@@ -57,17 +57,7 @@ def read_checkpoint(path: str | os.PathLike[str]) -> dict[str, Any]:
         FileNotFoundError: no such file.
         DataError: the file is truncated, corrupt or not a clfd checkpoint.
     """
-    try:
-        state = torch.load(path, map_location="cpu", weights_only=True)
-    except FileNotFoundError:
-        raise
-    except pickle.UnpicklingError as e:
-        raise clfd.DataError(
-            f"checkpoint {os.fspath(path)} holds objects other than tensors and plain data; "
-            f"refused without running them (a clfd checkpoint never does): {e}"
-        ) from None
-    except Exception as e:  # torch raises several types for truncated or foreign files
-        raise clfd.DataError(f"checkpoint {os.fspath(path)} is unreadable ({e})") from None
+    state = rundir.load_tensors(path)
     if not isinstance(state, dict) or "encoder" not in state or "config" not in state:
         raise clfd.DataError(f"checkpoint {os.fspath(path)} is not a clfd training checkpoint")
     return state

@@ -45,7 +45,7 @@ from typing import Any
 
 import numpy as np
 
-from clfd import DataError, InvalidInputError
+from clfd import DataError, InvalidInputError, rundir
 
 __all__ = ["CODEBASE_VERSION", "DEFAULT_TASK", "export", "find_episodes"]
 
@@ -118,133 +118,151 @@ def export(
     cameras = list(store.cameras)
 
     tmp = out.with_name(out.name + ".partial")
-    if tmp.exists():
-        shutil.rmtree(tmp)  # a killed export's leftovers
-    for path in ("meta/episodes/chunk-000", "data/chunk-000"):
-        (tmp / path).mkdir(parents=True)
-    writers = {}
-    for camera in cameras:
-        path = tmp / VIDEO_PATH.format(video_key=IMAGE_PREFIX + camera, chunk_index=0, file_index=0)
-        path.parent.mkdir(parents=True)
-        container = av.open(str(path), "w")
-        stream = container.add_stream("libx264", rate=fps, options={"g": "2", "crf": str(crf)})
-        stream.width, stream.height, stream.pix_fmt = store.width, store.height, "yuv420p"
-        writers[camera] = (container, stream)
-
-    columns: dict[str, list[np.ndarray]] = {}
-    episodes: list[dict[str, Any]] = []
-    image_samples: dict[str, list[np.ndarray]] = {c: [] for c in cameras}
-    total = 0
-    for episode, (position, demo) in enumerate(tqdm(demos, desc="export", disable=not progress)):
-        steps = int(demo["steps"])
-        frame = {
-            "timestamp": (np.arange(steps) / fps).astype(np.float32),
-            "frame_index": np.arange(steps, dtype=np.int64),
-            "episode_index": np.full(steps, episode, dtype=np.int64),
-            "index": np.arange(total, total + steps, dtype=np.int64),
-            "task_index": np.zeros(steps, dtype=np.int64),
-        }
-        if with_state:
-            s = store.states(position)
-            frame["observation.state"] = np.concatenate(
-                [s["joint_positions"], s["finger_positions"]], axis=1
-            )
-            frame["observation.environment_state"] = np.concatenate(
-                [s["box_position"], s["box_rotation"], s["goal_position"]], axis=1
-            )
-            frame["action"] = np.concatenate([s["action"][1:], s["action"][-1:]])
-        for key, value in frame.items():
-            columns.setdefault(key, []).append(np.asarray(value, dtype=_numpy_dtype(value)))
-        start = total / fps
-        record: dict[str, Any] = {
-            "episode_index": episode,
-            "tasks": [task],
-            "length": steps,
-            "data/chunk_index": 0,
-            "data/file_index": 0,
-            "dataset_from_index": total,
-            "dataset_to_index": total + steps,
-        }
-        for camera in cameras:
-            container, stream = writers[camera]
-            images = store.read_batch([position] * steps, list(range(steps)), [camera] * steps)
-            for t, image in enumerate(images):
-                video_frame = av.VideoFrame.from_ndarray(image, format="rgb24")
-                video_frame.pts, video_frame.time_base = total + t, Fraction(1, fps)
-                container.mux(stream.encode(video_frame))
-            image_samples[camera].append(images[:: max(1, steps // 20)])
-            key = IMAGE_PREFIX + camera
-            record[f"videos/{key}/chunk_index"] = 0
-            record[f"videos/{key}/file_index"] = 0
-            record[f"videos/{key}/from_timestamp"] = start
-            record[f"videos/{key}/to_timestamp"] = (total + steps) / fps
-        record.update(
-            {
-                "meta/episodes/chunk_index": 0,
-                "meta/episodes/file_index": 0,
-                "split": str(demo["split"]),
-                "seed": int(demo["seed"]),
-                "success": bool(demo["success"]),
-            }
+    if tmp.exists() and not (tmp / rundir.LOCK_NAME).is_file():
+        raise InvalidInputError(
+            f"{tmp} exists and is not what a killed clfd export-lerobot leaves; move it away "
+            "or choose another --out"
         )
-        episodes.append(record)
-        total += steps
-    for container, stream in writers.values():
-        container.mux(stream.encode())
-        container.close()
+    with rundir.exclusive(tmp, "clfd export-lerobot"):
+        for leftover in tmp.iterdir():  # a killed export's, which held the same lock
+            if leftover.name == rundir.LOCK_NAME:
+                continue
+            if leftover.is_dir() and not leftover.is_symlink():
+                shutil.rmtree(leftover)
+            else:
+                leftover.unlink()
+        for path in ("meta/episodes/chunk-000", "data/chunk-000"):
+            (tmp / path).mkdir(parents=True)
+        writers = {}
+        for camera in cameras:
+            path = tmp / VIDEO_PATH.format(
+                video_key=IMAGE_PREFIX + camera, chunk_index=0, file_index=0
+            )
+            path.parent.mkdir(parents=True)
+            container = av.open(str(path), "w")
+            stream = container.add_stream("libx264", rate=fps, options={"g": "2", "crf": str(crf)})
+            stream.width, stream.height, stream.pix_fmt = store.width, store.height, "yuv420p"
+            writers[camera] = (container, stream)
 
-    arrays = {key: np.concatenate(parts) for key, parts in columns.items()}
-    table = pa.table({key: _arrow_column(value) for key, value in arrays.items()})
-    pq.write_table(table, tmp / DATA_PATH.format(chunk_index=0, file_index=0))
-    pq.write_table(
-        pa.Table.from_pylist(episodes), tmp / EPISODES_PATH.format(chunk_index=0, file_index=0)
-    )
-    _write_tasks(tmp / "meta/tasks.parquet", [task])
+        columns: dict[str, list[np.ndarray]] = {}
+        episodes: list[dict[str, Any]] = []
+        image_samples: dict[str, list[np.ndarray]] = {c: [] for c in cameras}
+        total = 0
+        for episode, (position, demo) in enumerate(
+            tqdm(demos, desc="export", disable=not progress)
+        ):
+            steps = int(demo["steps"])
+            frame = {
+                "timestamp": (np.arange(steps) / fps).astype(np.float32),
+                "frame_index": np.arange(steps, dtype=np.int64),
+                "episode_index": np.full(steps, episode, dtype=np.int64),
+                "index": np.arange(total, total + steps, dtype=np.int64),
+                "task_index": np.zeros(steps, dtype=np.int64),
+            }
+            if with_state:
+                s = store.states(position)
+                frame["observation.state"] = np.concatenate(
+                    [s["joint_positions"], s["finger_positions"]], axis=1
+                )
+                frame["observation.environment_state"] = np.concatenate(
+                    [s["box_position"], s["box_rotation"], s["goal_position"]], axis=1
+                )
+                frame["action"] = np.concatenate([s["action"][1:], s["action"][-1:]])
+            for key, value in frame.items():
+                columns.setdefault(key, []).append(np.asarray(value, dtype=_numpy_dtype(value)))
+            start = total / fps
+            record: dict[str, Any] = {
+                "episode_index": episode,
+                "tasks": [task],
+                "length": steps,
+                "data/chunk_index": 0,
+                "data/file_index": 0,
+                "dataset_from_index": total,
+                "dataset_to_index": total + steps,
+            }
+            for camera in cameras:
+                container, stream = writers[camera]
+                images = store.read_batch([position] * steps, list(range(steps)), [camera] * steps)
+                for t, image in enumerate(images):
+                    video_frame = av.VideoFrame.from_ndarray(image, format="rgb24")
+                    video_frame.pts, video_frame.time_base = total + t, Fraction(1, fps)
+                    container.mux(stream.encode(video_frame))
+                image_samples[camera].append(images[:: max(1, steps // 20)])
+                key = IMAGE_PREFIX + camera
+                record[f"videos/{key}/chunk_index"] = 0
+                record[f"videos/{key}/file_index"] = 0
+                record[f"videos/{key}/from_timestamp"] = start
+                record[f"videos/{key}/to_timestamp"] = (total + steps) / fps
+            record.update(
+                {
+                    "meta/episodes/chunk_index": 0,
+                    "meta/episodes/file_index": 0,
+                    "split": str(demo["split"]),
+                    "seed": int(demo["seed"]),
+                    "success": bool(demo["success"]),
+                }
+            )
+            episodes.append(record)
+            total += steps
+        for container, stream in writers.values():
+            container.mux(stream.encode())
+            container.close()
 
-    features: dict[str, Any] = {}
-    for key, value in arrays.items():
-        names = {
-            "observation.state": STATE_NAMES,
-            "observation.environment_state": ENV_NAMES,
-            "action": ACTION_NAMES,
-        }.get(key)
-        features[key] = {
-            "dtype": str(value.dtype),
-            "shape": list(value.shape[1:]) or [1],
-            "names": names,
+        arrays = {key: np.concatenate(parts) for key, parts in columns.items()}
+        table = pa.table({key: _arrow_column(value) for key, value in arrays.items()})
+        pq.write_table(table, tmp / DATA_PATH.format(chunk_index=0, file_index=0))
+        pq.write_table(
+            pa.Table.from_pylist(episodes), tmp / EPISODES_PATH.format(chunk_index=0, file_index=0)
+        )
+        _write_tasks(tmp / "meta/tasks.parquet", [task])
+
+        features: dict[str, Any] = {}
+        for key, value in arrays.items():
+            names = {
+                "observation.state": STATE_NAMES,
+                "observation.environment_state": ENV_NAMES,
+                "action": ACTION_NAMES,
+            }.get(key)
+            features[key] = {
+                "dtype": str(value.dtype),
+                "shape": list(value.shape[1:]) or [1],
+                "names": names,
+            }
+        for camera in cameras:
+            path = tmp / VIDEO_PATH.format(
+                video_key=IMAGE_PREFIX + camera, chunk_index=0, file_index=0
+            )
+            features[IMAGE_PREFIX + camera] = {
+                "dtype": "video",
+                "shape": [store.height, store.width, 3],
+                "names": ["height", "width", "channels"],
+                "info": _video_info(path),
+            }
+        ranges: dict[str, list[int]] = {}
+        for episode, (_, demo) in enumerate(demos):
+            ranges.setdefault(str(demo["split"]), [episode, episode])[1] = episode + 1
+        info = {
+            "codebase_version": CODEBASE_VERSION,
+            "robot_type": meta.get("robot", {}).get("name"),
+            "total_episodes": len(episodes),
+            "total_frames": total,
+            "total_tasks": 1,
+            "chunks_size": 1000,
+            "data_files_size_in_mb": 100,
+            "video_files_size_in_mb": 200,
+            "fps": fps,
+            "splits": {split: f"{a}:{b}" for split, (a, b) in ranges.items()},
+            "data_path": DATA_PATH,
+            "video_path": VIDEO_PATH,
+            "features": features,
         }
-    for camera in cameras:
-        path = tmp / VIDEO_PATH.format(video_key=IMAGE_PREFIX + camera, chunk_index=0, file_index=0)
-        features[IMAGE_PREFIX + camera] = {
-            "dtype": "video",
-            "shape": [store.height, store.width, 3],
-            "names": ["height", "width", "channels"],
-            "info": _video_info(path),
-        }
-    ranges: dict[str, list[int]] = {}
-    for episode, (_, demo) in enumerate(demos):
-        ranges.setdefault(str(demo["split"]), [episode, episode])[1] = episode + 1
-    info = {
-        "codebase_version": CODEBASE_VERSION,
-        "robot_type": meta.get("robot", {}).get("name"),
-        "total_episodes": len(episodes),
-        "total_frames": total,
-        "total_tasks": 1,
-        "chunks_size": 1000,
-        "data_files_size_in_mb": 100,
-        "video_files_size_in_mb": 200,
-        "fps": fps,
-        "splits": {split: f"{a}:{b}" for split, (a, b) in ranges.items()},
-        "data_path": DATA_PATH,
-        "video_path": VIDEO_PATH,
-        "features": features,
-    }
-    (tmp / "meta/info.json").write_text(json.dumps(info, indent=4))
-    stats = {key: _stats(value) for key, value in arrays.items()}
-    for camera, samples in image_samples.items():
-        stats[IMAGE_PREFIX + camera] = _image_stats(np.concatenate(samples))
-    (tmp / "meta/stats.json").write_text(json.dumps(stats, indent=4))
-    os.replace(tmp, out)
+        (tmp / "meta/info.json").write_text(json.dumps(info, indent=4))
+        stats = {key: _stats(value) for key, value in arrays.items()}
+        for camera, samples in image_samples.items():
+            stats[IMAGE_PREFIX + camera] = _image_stats(np.concatenate(samples))
+        (tmp / "meta/stats.json").write_text(json.dumps(stats, indent=4))
+        os.replace(tmp, out)
+        (out / rundir.LOCK_NAME).unlink()
     return {"episodes": len(episodes), "frames": total, "cameras": cameras, "path": str(out)}
 
 

@@ -14,7 +14,7 @@ from typing import TYPE_CHECKING, Any
 import numpy as np
 
 import clfd
-from clfd import PHASES, data, metrics
+from clfd import PHASES, data, metrics, rundir
 from clfd.embed import Encoder
 from clfd.evaluate import (
     STAGE_GROUPS,
@@ -48,7 +48,19 @@ def run_name(method: str, encoder: str, seed: int) -> str:
 
 
 def read_jsonl(path: pathlib.Path) -> list[dict[str, Any]]:
-    return [json.loads(x) for x in path.read_text().splitlines() if x.strip()]
+    """A run's metrics.jsonl; a line that is not a JSON object is refused, naming the file."""
+    rows = []
+    for line in rundir.read_text(path).splitlines():
+        if not line.strip():
+            continue
+        try:
+            row = json.loads(line)
+        except json.JSONDecodeError:
+            row = None
+        if not isinstance(row, dict):
+            raise clfd.DataError(f"{path} has a line that is not a clfd log row: {line[:80]!r}")
+        rows.append(row)
+    return rows
 
 
 def _cell(summary: dict[str, Any], unit: str = "") -> str:
@@ -592,7 +604,7 @@ def write_report(
     lines += ["", "## Environment", "", f"- rendering adapter: {_adapter()}"]
     lines += [f"- {k}: {v}" for k, v in _versions().items()]
     first = run_name(*runs[0])
-    config = json.loads((out / "runs" / first / "config.json").read_text())
+    config = rundir.read_json(out / "runs" / first / "config.json")
     lines += [
         "",
         "## Configs",

@@ -31,7 +31,7 @@ from typing import Any
 import numpy as np
 import torch
 
-from clfd import data, flags, report, suite
+from clfd import DataError, data, flags, report, rundir, suite
 from clfd.config import METHODS, TrainConfig
 from clfd.embed import load_checkpoint
 from clfd.encoders import ProjectionHead, build_encoder
@@ -287,9 +287,19 @@ def reproduce(
     data_dir: str | os.PathLike[str] | None = None,
     progress: bool = True,
 ) -> pathlib.Path:
-    """Runs (or resumes) the chain and returns the path of ``report.md``."""
-    out = pathlib.Path(out)
-    out.mkdir(parents=True, exist_ok=True)
+    """Runs (or resumes) the chain and returns the path of ``report.md``. ``out`` is held
+    while it runs (:func:`clfd.rundir.exclusive`): a second reproduction into it is refused."""
+    with rundir.exclusive(out, "clfd reproduce"):
+        return _reproduce(profile, pathlib.Path(out), data_dir=data_dir, progress=progress)
+
+
+def _reproduce(
+    profile: Profile,
+    out: pathlib.Path,
+    *,
+    data_dir: str | os.PathLike[str] | None,
+    progress: bool,
+) -> pathlib.Path:
     (out / "profile.json").write_text(json.dumps(dataclasses.asdict(profile), indent=2))
     wall: dict[str, float] = {}
     say = (lambda msg: print(msg, file=sys.stderr, flush=True)) if progress else (lambda m: None)
@@ -433,8 +443,8 @@ def evaluate_encoders(
         cached = out / "eval" / f"{name}.json"
         best = out / "runs" / name / "best.pt"
         if cached.exists() and cached.stat().st_mtime >= best.stat().st_mtime:
-            row = json.loads(cached.read_text())
-            if row.get("format") == EVAL_FORMAT:
+            row = rundir.read_cache(cached, EVAL_FORMAT)
+            if row is not None:
                 results[name] = row
                 continue
         say(f"[3/5] evaluating {name}")
@@ -469,16 +479,15 @@ def evaluate_encoders(
                 seed=seed,
             )
         cached.parent.mkdir(exist_ok=True)
-        cached.write_text(json.dumps(row, indent=2))
+        rundir.write_json(cached, row)
         results[name] = row
     baselines: dict[int, dict[str, Any]] = {}
     for seed in stage_sets:
         cached = out / "eval" / f"baselines-s{seed}.json"
-        if cached.exists():
-            row = json.loads(cached.read_text())
-            if row.get("format") == EVAL_FORMAT:
-                baselines[seed] = row["stage"]
-                continue
+        row = rundir.read_cache(cached, EVAL_FORMAT)
+        if row is not None and isinstance(row.get("stage"), dict):
+            baselines[seed] = row["stage"]
+            continue
         say(f"[3/5] stage classification baselines, seed {seed}")
         first = {e: m for m, e, s in reversed(runs) if s == seed}  # one run per encoder
         configs = {
@@ -488,7 +497,7 @@ def evaluate_encoders(
         baselines[seed] = stage_baselines(
             store, stage_sets[seed], configs, seen=seen, epochs=profile.stage.epochs, seed=seed
         )
-        cached.write_text(json.dumps({"format": EVAL_FORMAT, "stage": baselines[seed]}, indent=2))
+        rundir.write_json(cached, {"format": EVAL_FORMAT, "stage": baselines[seed]})
     return results, stage_sets, baselines
 
 
@@ -602,13 +611,25 @@ def fit_to_budget(
         return profile, None
     record = out / "budget.json"
     if record.exists():
-        chosen = json.loads(record.read_text())
+        chosen = rundir.read_json(record)
+        if (
+            not all(
+                isinstance(chosen.get(k), (int, float))
+                for k in ("epochs", "estimate_s", "budget_s")
+            )
+            or not isinstance(chosen["epochs"], int)
+            or chosen["epochs"] < 1
+        ):
+            raise DataError(
+                f"{record} is not the budget clfd reproduce writes (epochs, estimate_s, "
+                "budget_s); delete it to estimate again"
+            )
     else:
         epochs = profile.train.epochs
         fitted = max(1, min(epochs, math.floor(epochs * budget / max(estimate_s, 1e-9))))
         chosen = {"epochs": fitted, "estimate_s": estimate_s, "budget_s": budget}
         out.mkdir(parents=True, exist_ok=True)
-        record.write_text(json.dumps(chosen, indent=2))
+        rundir.write_json(record, chosen)
     if chosen["epochs"] == profile.train.epochs:
         return profile, None
     note = (
@@ -625,6 +646,11 @@ def run(args: argparse.Namespace) -> int:
     settings.validate()
     profile = settings.profile_to_run()
     out = settings.out or f"reports/{profile.name}"
+    with rundir.exclusive(out, "clfd reproduce"):
+        return _run(settings, profile, out)
+
+
+def _run(settings: ReproduceArgs, profile: Profile, out: str) -> int:
     started = time.perf_counter()
     if settings.epochs:  # asked for: no budget applies
         profile = dataclasses.replace(profile, training_budget_s=None)

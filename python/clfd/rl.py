@@ -20,10 +20,14 @@ directory holds::
     episodes.csv     episode, steps, accumulated reward, success (the paper's curve), scene seed
     tensorboard/     SB3's logger: rollout/ep_rew_mean, rollout/success_rate, train/* losses
     rewards.png      accumulated reward per episode
-    checkpoint.zip   policy + replay buffer every checkpoint_every episodes (resume after a kill)
+    checkpoint.pt    networks, optimisers and replay buffer every checkpoint_every episodes
+                     (resume after a kill): tensors only, read with weights_only
     demos.npz        the demo episodes' observations and expert actions (the cloning set)
-    policy.zip       the final policy
+    policy.pt        the final actor and critic (tensors only; :func:`load_agent` rebuilds it)
     result.json      success over the last 100 training episodes and in evaluation
+
+Nothing in a run directory is a pickle: a run directory someone sent you cannot run code when
+you resume or load it (:mod:`clfd.rundir`), and one process writes it at a time.
 """
 
 from __future__ import annotations
@@ -41,10 +45,10 @@ from typing import Any
 
 import numpy as np
 
-from clfd import DataError, InvalidInputError, flags
+from clfd import DataError, InvalidInputError, flags, rundir
 from clfd.board import sb3_logger
 
-__all__ = ["RLConfig", "evaluate_policy", "train_agent"]
+__all__ = ["RLConfig", "evaluate_policy", "load_agent", "train_agent"]
 
 
 def _choice(default: str, choices: tuple[str, ...]) -> Any:
@@ -145,8 +149,8 @@ class RLConfig:
             )
 
 
-# Settings a rerun may change without making it another run.
-RESUMABLE_CHANGES = {"progress", "checkpoint_every", "episodes", "tensorboard"}
+# Settings a rerun may change without making it another run (a run directory may be moved).
+RESUMABLE_CHANGES = {"progress", "checkpoint_every", "episodes", "tensorboard", "out"}
 
 
 def _check_resumable(run_dir: pathlib.Path, config: RLConfig) -> None:
@@ -158,7 +162,7 @@ def _check_resumable(run_dir: pathlib.Path, config: RLConfig) -> None:
     # (joint velocities before end-effector actions came) and the scenes (the test demos
     # before scripted scenes came).
     saved = {**dataclasses.asdict(RLConfig()), "actions": "joint", "scenes": "demos"}
-    saved.update(json.loads(saved_path.read_text()))
+    saved.update(rundir.read_json(saved_path))
     mine = dataclasses.asdict(config)
     changed = {
         k: (saved.get(k), v)
@@ -381,28 +385,17 @@ def add_demo_episodes(
     return stacked, np.stack([t[5] for t in transitions])
 
 
-def _episode_logger(path: pathlib.Path, total: int, progress: bool):
+def _episode_logger(path: pathlib.Path, total: int, progress: bool, rows: list[dict[str, Any]]):
     from stable_baselines3.common.callbacks import BaseCallback
     from tqdm import tqdm
 
     class EpisodeLog(BaseCallback):
-        """Appends one row per finished episode to episodes.csv; saves checkpoints."""
+        """Appends one row per finished episode to episodes.csv; saves checkpoints, which
+        carry the rows too (a kill between the two files loses no episode's row)."""
 
         def __init__(self) -> None:
             super().__init__()
-            self.rows: list[dict[str, Any]] = []
-            if path.exists():
-                with open(path) as f:
-                    self.rows = [
-                        {
-                            "episode": int(r["episode"]),
-                            "steps": int(r["steps"]),
-                            "reward": float(r["reward"]),
-                            "success": int(r["success"]),
-                            "scene_seed": int(r.get("scene_seed") or -1),
-                        }
-                        for r in csv.DictReader(f)
-                    ]
+            self.rows: list[dict[str, Any]] = rows
             self.reward: np.ndarray | None = None  # per environment, the running episode's
             self.steps: np.ndarray | None = None
             self.bar = tqdm(
@@ -452,16 +445,142 @@ def _episode_logger(path: pathlib.Path, total: int, progress: bool):
                 writer.writeheader()
                 writer.writerows(self.rows)
             if self.checkpoint is not None:
-                self.model.save(self.checkpoint.with_suffix(".partial.zip"))
-                self.model.save_replay_buffer(self.checkpoint.with_name("replay.partial.pkl"))
-                os.replace(self.checkpoint.with_suffix(".partial.zip"), self.checkpoint)
-                os.replace(
-                    self.checkpoint.with_name("replay.partial.pkl"),
-                    self.checkpoint.with_name("replay.pkl"),
-                )
+                _save_tensors({**_agent_state(self.model), "episodes": self.rows}, self.checkpoint)
             os.replace(tmp, path)
 
     return EpisodeLog()
+
+
+def _checkpointed_episodes(state: dict[str, Any], path: pathlib.Path) -> list[dict[str, Any]]:
+    """The episode rows a checkpoint carries; anything but the numbers clfd writes is refused."""
+    try:
+        return [
+            {
+                "episode": int(r["episode"]),
+                "steps": int(r["steps"]),
+                "reward": float(r["reward"]),
+                "success": int(r["success"]),
+                "scene_seed": int(r["scene_seed"]),
+            }
+            for r in state["episodes"]
+        ]
+    except (KeyError, TypeError, ValueError) as e:
+        raise DataError(f"{path} is not a checkpoint of this run ({e!r})") from None
+
+
+# ----------------------------------------------------------------------------------------------
+# The agent's state as tensors: no pickle is written or read (SB3's own save files are pickles,
+# and a crafted one runs code on load).
+
+_REPLAY_ARRAYS = ("actions", "rewards", "dones", "timeouts", "ep_start", "ep_length")
+
+
+def _agent_state(model) -> dict[str, Any]:
+    """Everything a resume needs: networks, optimisers, counters and the replay buffer."""
+    import torch
+
+    buffer = model.replay_buffer
+    replay: dict[str, Any] = {k: torch.from_numpy(getattr(buffer, k)) for k in _REPLAY_ARRAYS}
+    for group in ("observations", "next_observations"):
+        replay[group] = {k: torch.from_numpy(v) for k, v in getattr(buffer, group).items()}
+    replay["current_ep_start"] = torch.from_numpy(buffer._current_ep_start)
+    replay["pos"], replay["full"] = int(buffer.pos), bool(buffer.full)
+    return {
+        "policy": model.policy.state_dict(),
+        "actor_optimizer": model.actor.optimizer.state_dict(),
+        "critic_optimizer": model.critic.optimizer.state_dict(),
+        "num_timesteps": int(model.num_timesteps),
+        "n_updates": int(model._n_updates),
+        "episode_num": int(model._episode_num),
+        "replay": replay,
+    }
+
+
+def _restore_agent(model, state: dict[str, Any], path: pathlib.Path) -> None:
+    """Loads :func:`_agent_state` into a model built with the run's settings; a file of
+    another run (other shapes) or a crafted one (other keys or types) is refused by name."""
+    try:
+        model.policy.load_state_dict(state["policy"])
+        model.actor.optimizer.load_state_dict(state["actor_optimizer"])
+        model.critic.optimizer.load_state_dict(state["critic_optimizer"])
+        model.num_timesteps = int(state["num_timesteps"])
+        model._n_updates = int(state["n_updates"])
+        model._episode_num = int(state["episode_num"])
+        replay, buffer = state["replay"], model.replay_buffer
+        targets = {k: getattr(buffer, k) for k in _REPLAY_ARRAYS}
+        targets["_current_ep_start"] = buffer._current_ep_start
+        saved = {k: replay[k] for k in _REPLAY_ARRAYS}
+        saved["_current_ep_start"] = replay["current_ep_start"]
+        for group in ("observations", "next_observations"):
+            if set(replay[group]) != set(getattr(buffer, group)):
+                raise ValueError(f"replay {group} keys {sorted(replay[group])}")
+            for k, target in getattr(buffer, group).items():
+                targets[f"{group}/{k}"], saved[f"{group}/{k}"] = target, replay[group][k]
+        for name, target in targets.items():
+            array = saved[name].numpy()
+            if array.shape != target.shape or array.dtype != target.dtype:
+                raise ValueError(
+                    f"replay {name} is {array.dtype}{list(array.shape)}, this run's "
+                    f"{target.dtype}{list(target.shape)}"
+                )
+            target[...] = array
+        pos = int(replay["pos"])
+        if not 0 <= pos < buffer.buffer_size:
+            raise ValueError(f"replay position {pos} outside the buffer")
+        buffer.pos, buffer.full = pos, bool(replay["full"])
+    except (KeyError, TypeError, ValueError, AttributeError, RuntimeError, IndexError) as e:
+        raise DataError(f"{path} is not a checkpoint of this run ({rundir.one_line(e)})") from None
+
+
+def _save_tensors(state: dict[str, Any], path: pathlib.Path) -> None:
+    """torch.save to a temporary file, then rename: a kill never leaves a half file."""
+    import torch
+
+    tmp = path.with_name(path.name + ".partial")
+    with open(tmp, "wb") as f:
+        torch.save(state, f)
+        f.flush()
+        os.fsync(f.fileno())
+    os.replace(tmp, path)
+
+
+def _replay_rows(state: dict[str, Any], path: pathlib.Path) -> int:
+    """The saved replay buffer's length per environment (a resume may have raised
+    ``episodes``, which sizes a new buffer: the resumed one keeps its own size)."""
+    try:
+        return int(state["replay"]["rewards"].shape[0])
+    except (KeyError, TypeError, AttributeError, IndexError) as e:
+        raise DataError(f"{path} is not a checkpoint of this run ({e!r})") from None
+
+
+def load_agent(run_dir: str | os.PathLike[str]):
+    """The trained agent of a finished run (its ``policy.pt`` in a model built from its
+    ``config.json``), for :func:`evaluate_policy` or ``model.predict``; the run's data set and
+    encoder must be where the config says.
+
+    Raises:
+        FileNotFoundError: the run has no ``policy.pt`` (not finished).
+        DataError: the files are not the run's (crafted, truncated, another run's).
+    """
+    run_dir = pathlib.Path(run_dir)
+    saved = rundir.read_json(run_dir / "config.json")
+    known = {f.name for f in dataclasses.fields(RLConfig)}
+    try:
+        config = RLConfig(**{k: v for k, v in saved.items() if k in known})
+        config.validate()
+    except (TypeError, ValueError) as e:
+        raise DataError(f"{run_dir / 'config.json'} is not a clfd rl config ({e})") from None
+    config.progress = False
+    env = make_env(config)
+    model = _build_model(config, env, env.max_steps, buffer_size=1)
+    state = rundir.load_tensors(run_dir / "policy.pt")
+    try:
+        model.policy.load_state_dict(state["policy"])
+    except (KeyError, TypeError, RuntimeError) as e:
+        raise DataError(
+            f"{run_dir / 'policy.pt'} is not this run's policy ({rundir.one_line(e)})"
+        ) from None
+    return model
 
 
 def evaluate_policy(model, env, episodes: int, seed: int) -> dict[str, float]:
@@ -509,70 +628,105 @@ def train_agent(config: RLConfig) -> dict[str, Any]:
         torch.set_num_threads(threads)
 
 
-def _train_agent(config: RLConfig) -> dict[str, Any]:
+def _build_model(config: RLConfig, env, max_steps: int, buffer_size: int):
+    """A fresh DDPG + HER agent of ``config`` on ``env`` with a replay buffer of
+    ``buffer_size`` transitions (new runs, resumes and :func:`load_agent` all build it here,
+    then load state into it)."""
     from stable_baselines3 import HerReplayBuffer
     from stable_baselines3.common.noise import NormalActionNoise
 
+    action_dim = env.action_space.shape[0]
+    return demo_cloning_ddpg()(
+        "MultiInputPolicy",
+        env,
+        replay_buffer_class=HerReplayBuffer,
+        replay_buffer_kwargs={
+            "n_sampled_goal": config.her_goals,
+            "goal_selection_strategy": "future",
+        },
+        buffer_size=buffer_size,  # transitions over all environments
+        gamma=0.99,
+        learning_rate=config.learning_rate,
+        batch_size=config.batch_size,
+        # HER samples whole episodes: without demos in the buffer, wait for the first.
+        learning_starts=(
+            config.learning_starts
+            if config.demo_episodes
+            else max(config.learning_starts, config.envs * max_steps + 1)
+        ),
+        # One gradient step per transition, however many environments make them.
+        train_freq=(config.train_every, "step"),
+        gradient_steps=config.envs,
+        action_noise=NormalActionNoise(
+            np.zeros(action_dim), config.action_noise * np.ones(action_dim)
+        ),
+        policy_kwargs={"net_arch": [config.hidden, config.hidden]},
+        seed=config.seed,
+        device="cpu",
+        verbose=0,
+    )
+
+
+def _refuse_pickled_checkpoints(run_dir: pathlib.Path) -> None:
+    """A run of a clfd before #32 checkpointed with SB3's pickles: refused, never loaded."""
+    old = [name for name in ("checkpoint.zip", "replay.pkl") if (run_dir / name).exists()]
+    if old:
+        raise DataError(
+            f"{run_dir} holds {' and '.join(old)}, an older clfd's checkpoint (pickles, which "
+            "clfd no longer loads: they can run code); delete them and episodes.csv to start "
+            "the run over, or use another --out"
+        )
+
+
+def _train_agent(config: RLConfig) -> dict[str, Any]:
     config.validate()
     run_dir = config.run_dir()
     _check_resumable(run_dir, config)
     if (run_dir / "result.json").exists():
-        return json.loads((run_dir / "result.json").read_text())
+        return _read_result(run_dir / "result.json")
     # Refuses bad data, encoder or camera before anything is written.
     single = make_env(config)  # demo episodes run in it; with --envs it is the first of them
     env = single if config.envs == 1 else sb3_vector_env(config, first=single)
     # Evaluation (demo scenes: the val demos) must be possible: find out now, not after training.
     eval_env = make_env(config, evaluation=True)
-    run_dir.mkdir(parents=True, exist_ok=True)
+    with rundir.exclusive(run_dir, "clfd rl"):
+        _check_resumable(run_dir, config)  # again: another writer may have been before us
+        if (run_dir / "result.json").exists():
+            return _read_result(run_dir / "result.json")
+        return _train_holding_the_run(config, run_dir, single, env, eval_env)
+
+
+def _read_result(path: pathlib.Path) -> dict[str, Any]:
+    result = rundir.read_json(path)
+    numbers = ("episodes", "train_success_last_100", "eval_success_rate", "eval_episodes")
+    if not all(isinstance(result.get(k), (int, float)) for k in numbers):
+        raise DataError(f"{path} is not the result clfd rl writes (it needs {', '.join(numbers)})")
+    return result
+
+
+def _train_holding_the_run(config: RLConfig, run_dir: pathlib.Path, single, env, eval_env):
     (run_dir / "config.json").write_text(json.dumps(dataclasses.asdict(config), indent=2))
     started = time.perf_counter()
-    action_dim = single.action_space.shape[0]
 
-    checkpoint = run_dir / "checkpoint.zip"
-    log = _episode_logger(run_dir / "episodes.csv", config.episodes, config.progress)
-    log.save_every, log.checkpoint = config.checkpoint_every, checkpoint
-    DDPG = demo_cloning_ddpg()
-    if checkpoint.exists() and (run_dir / "replay.pkl").exists():
-        model = DDPG.load(checkpoint, env=env, device="cpu")
-        model.load_replay_buffer(run_dir / "replay.pkl")
+    checkpoint = run_dir / "checkpoint.pt"
+    _refuse_pickled_checkpoints(run_dir)
+    episodes: list[dict[str, Any]] = []
+    if checkpoint.exists():
+        state = rundir.load_tensors(checkpoint)
+        episodes = _checkpointed_episodes(state, checkpoint)
+        rows = _replay_rows(state, checkpoint)  # per environment
+        model = _build_model(config, env, single.max_steps, rows * config.envs)
+        _restore_agent(model, state, checkpoint)
         if config.demo_cloning:  # the demos are in the replay buffer, the cloning set here
-            with np.load(run_dir / "demos.npz") as saved:
-                obs = {k.removeprefix("obs/"): saved[k] for k in saved if k.startswith("obs/")}
-                model.set_demos(obs, saved["actions"], config.demo_cloning)
+            saved = rundir.load_arrays(run_dir / "demos.npz")
+            obs = {k.removeprefix("obs/"): v for k, v in saved.items() if k.startswith("obs/")}
+            if "actions" not in saved or not obs:
+                raise DataError(f"{run_dir / 'demos.npz'} holds no demo actions and observations")
+            model.set_demos(obs, saved["actions"], config.demo_cloning)
     else:
-        log.rows = []
-        model = DDPG(
-            "MultiInputPolicy",
-            env,
-            replay_buffer_class=HerReplayBuffer,
-            replay_buffer_kwargs={
-                "n_sampled_goal": config.her_goals,
-                "goal_selection_strategy": "future",
-            },
-            # The whole run fits (SB3's default of 1e6 transitions costs seconds to allocate).
-            buffer_size=min(
-                10**6, (config.episodes + config.demo_episodes + config.envs) * single.max_steps
-            ),
-            gamma=0.99,
-            learning_rate=config.learning_rate,
-            batch_size=config.batch_size,
-            # HER samples whole episodes: without demos in the buffer, wait for the first.
-            learning_starts=(
-                config.learning_starts
-                if config.demo_episodes
-                else max(config.learning_starts, config.envs * single.max_steps + 1)
-            ),
-            # One gradient step per transition, however many environments make them.
-            train_freq=(config.train_every, "step"),
-            gradient_steps=config.envs,
-            action_noise=NormalActionNoise(
-                np.zeros(action_dim), config.action_noise * np.ones(action_dim)
-            ),
-            policy_kwargs={"net_arch": [config.hidden, config.hidden]},
-            seed=config.seed,
-            device="cpu",
-            verbose=0,
-        )
+        # The whole run fits (SB3's default of 1e6 transitions costs seconds to allocate).
+        rows = (config.episodes + config.demo_episodes + config.envs) * single.max_steps
+        model = _build_model(config, env, single.max_steps, min(10**6, rows))
         if config.demo_episodes:
             obs, actions = add_demo_episodes(
                 model, single, config.demo_episodes, config.demo_noise, config.seed
@@ -581,6 +735,8 @@ def _train_agent(config: RLConfig) -> dict[str, Any]:
             tmp = run_dir / "demos.partial.npz"
             np.savez(tmp, actions=actions, **{f"obs/{k}": v for k, v in obs.items()})
             os.replace(tmp, run_dir / "demos.npz")
+    log = _episode_logger(run_dir / "episodes.csv", config.episodes, config.progress, episodes)
+    log.save_every, log.checkpoint = config.checkpoint_every, checkpoint
     remaining = config.episodes - len(log.rows)
     board = sb3_logger(run_dir, config.tensorboard)
     model.set_logger(board)
@@ -595,7 +751,7 @@ def _train_agent(config: RLConfig) -> dict[str, Any]:
     # else: killed after its last checkpoint, which holds every episode: nothing to redo (the
     # logger, never started, used to fail here on every rerun).
     board.close()
-    model.save(run_dir / "policy.zip")
+    _save_tensors({"policy": model.policy.state_dict()}, run_dir / "policy.pt")
     train_seconds = time.perf_counter() - started
 
     evaluation = evaluate_policy(model, eval_env, config.eval_episodes, seed=10_000)
@@ -625,8 +781,8 @@ def _train_agent(config: RLConfig) -> dict[str, Any]:
     )
     plot_rewards({label: rewards}, run_dir / "rewards.png", f"{config.stage} stage")
     (run_dir / "result.json").write_text(json.dumps(result, indent=2))
-    for leftover in (checkpoint, run_dir / "replay.pkl", run_dir / "demos.npz"):
-        leftover.unlink(missing_ok=True)  # the run is complete: policy.zip is what stays
+    for leftover in (checkpoint, run_dir / "demos.npz"):
+        leftover.unlink(missing_ok=True)  # the run is complete: policy.pt is what stays
     return result
 
 
@@ -645,10 +801,13 @@ def main(argv: list[str] | None = None) -> int:
         parser.error("--data DIR is required (the demos the goals come from)")
     try:
         config.validate()
-        _check_resumable(config.run_dir(), config)
     except ValueError as e:
         parser.error(str(e))
-    result = train_agent(config)
+    try:
+        result = train_agent(config)
+    except DataError as e:  # the data set or the run directory: one line, no usage
+        print(f"clfd rl: error: {e}", file=sys.stderr)
+        return 2
     print(
         f"{config.run_dir()}: {result['episodes']} episodes, success over the last 100: "
         f"{100 * result['train_success_last_100']:.0f} %, evaluation on "

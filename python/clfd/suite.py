@@ -43,6 +43,7 @@ from __future__ import annotations
 
 import json
 import math
+import os
 import pathlib
 from collections.abc import Mapping, Sequence
 from typing import Any
@@ -51,7 +52,7 @@ import numpy as np
 from torch import nn
 
 import clfd
-from clfd import metrics
+from clfd import metrics, rundir
 from clfd.config import TrainConfig
 from clfd.data import DemoStore
 from clfd.embed import Encoder, load_checkpoint
@@ -568,9 +569,7 @@ def evaluate_runs(
         cached = out / "eval" / f"suite-{name}.json"
         result = None
         if cached.exists() and cached.stat().st_mtime >= best.stat().st_mtime:
-            result = json.loads(cached.read_text())
-            if result.get("format") != SUITE_FORMAT:
-                result = None
+            result = rundir.read_cache(cached, SUITE_FORMAT)
         if result is None:
             if say:
                 say(f"[3/5] temporal suite: {name}")
@@ -580,7 +579,10 @@ def evaluate_runs(
                 **run_suite(encoder, config, store, seen=seen, seeds=seeds),
             }
             cached.parent.mkdir(parents=True, exist_ok=True)
-            cached.write_text(dumps(result))
+            partial = cached.with_name(cached.name + ".partial")
+            partial.unlink(missing_ok=True)
+            partial.write_text(dumps(result))
+            os.replace(partial, cached)  # a kill never leaves half a cache
         grouped.setdefault(f"{method}/{encoder_name}", []).append(_nan_from_null(result))
     return grouped
 

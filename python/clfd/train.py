@@ -47,7 +47,7 @@ from torch import nn
 from tqdm import tqdm
 
 import clfd
-from clfd import flags
+from clfd import flags, rundir
 from clfd.board import TrainBoard, val_projection
 from clfd.config import METHODS, TrainConfig, load_config
 from clfd.data import DemoStore, check_generator
@@ -236,10 +236,7 @@ def _check_resumable(run_dir: pathlib.Path, config: TrainConfig, store: DemoStor
     saved_path = run_dir / "config.json"
     if not saved_path.exists():
         return
-    try:
-        saved = json.loads(saved_path.read_text())
-    except json.JSONDecodeError as e:
-        raise clfd.DataError(f"{saved_path} is unreadable ({e})") from None
+    saved = rundir.read_json(saved_path)
     # A setting added after the run was made is absent from its config.json: it ran with the
     # default (so a run from before TCC's settings existed still resumes); one since removed
     # is ignored. A run from before config.json recorded resolved values has [] and 0 where
@@ -289,11 +286,13 @@ def _read_history(run_dir: pathlib.Path, upto_epoch: int) -> list[dict[str, Any]
     if not path.exists():
         return []
     rows = []
-    for line in path.read_text().splitlines():
+    for line in rundir.read_text(path).splitlines():
         try:
             row = json.loads(line)
         except json.JSONDecodeError:
             continue  # a line cut by a kill
+        if not isinstance(row, dict) or not isinstance(row.get("epoch"), int):
+            raise clfd.DataError(f"{path} has a line that is not a clfd log row: {line[:80]!r}")
         if row["epoch"] <= upto_epoch:
             rows.append(row)
     path.write_text("".join(json.dumps(r) + "\n" for r in rows))
@@ -314,8 +313,17 @@ class TrainResult:
 
 
 def train(config: TrainConfig) -> TrainResult:
-    """Trains (or resumes) one run; returns its best validation alignment error."""
+    """Trains (or resumes) one run; returns its best validation alignment error. The run
+    directory is held while it trains (:func:`clfd.rundir.exclusive`): a second ``clfd
+    train`` on it is refused."""
     config.validate()
+    if int(os.environ.get("RANK", "0")) != 0:  # DDP: rank 0 writes, and holds the directory
+        return _train(config)
+    with rundir.exclusive(config.run_dir(), "clfd train"):
+        return _train(config)
+
+
+def _train(config: TrainConfig) -> TrainResult:
     device = resolve_device(config)
     rank, world = _init_distributed(device)
     bf16 = resolve_bf16(config, device)
@@ -375,15 +383,21 @@ def train(config: TrainConfig) -> TrainResult:
     last_path, best_path = run_dir / "last.pt", run_dir / "best.pt"
     if last_path.exists():
         state = read_checkpoint(last_path)
-        encoder.load_state_dict(state["encoder"])
-        if trainable.head is not None:
-            trainable.head.load_state_dict(state["head"])
-        optimizer.load_state_dict(state["optimizer"])
-        if cmc is not None:
-            cmc.load_state_dict(state["cmc"])
-            cmc.sampler.set_state(state["cmc_sampler"])
-        torch.set_rng_state(state["torch_rng"])
-        start_epoch, best_error, best_epoch = state["epoch"], state["best"], state["best_epoch"]
+        try:
+            encoder.load_state_dict(state["encoder"])
+            if trainable.head is not None:
+                trainable.head.load_state_dict(state["head"])
+            optimizer.load_state_dict(state["optimizer"])
+            if cmc is not None:
+                cmc.load_state_dict(state["cmc"])
+                cmc.sampler.set_state(state["cmc_sampler"])
+            torch.set_rng_state(state["torch_rng"])
+            start_epoch, best_error = int(state["epoch"]), float(state["best"])
+            best_epoch = int(state["best_epoch"])
+        except (KeyError, TypeError, ValueError, RuntimeError) as e:
+            raise clfd.DataError(
+                f"{last_path} is not a checkpoint of this run ({rundir.one_line(e)})"
+            ) from None
         history = _read_history(run_dir, upto_epoch=start_epoch)
     elif cmc is not None:
         # A bank entry is written only when its (camera, step) is sampled: at small budgets most

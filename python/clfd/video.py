@@ -27,18 +27,17 @@ Cameras are named ``view0``, ``view1``, ... (``lerobot``: after the video keys).
 from __future__ import annotations
 
 import argparse
-import json
 import logging
-import os
 import pathlib
 import re
 import sys
 from collections.abc import Iterator, Sequence
 from dataclasses import dataclass
+from typing import Any
 
 import numpy as np
 
-from clfd import DataError, InvalidInputError, _native
+from clfd import DataError, InvalidInputError, _native, rundir
 
 __all__ = ["LAYOUTS", "Recording", "find_sequences", "import_videos"]
 
@@ -247,8 +246,6 @@ def import_videos(
         DataError: unreadable videos or images, no sequences, mismatched view counts, views
             whose lengths differ by more than ``tolerance`` (all naming the file or sequence).
     """
-    from tqdm import tqdm
-
     src, out = pathlib.Path(src), pathlib.Path(out)
     if not 1 <= resolution <= 4096:
         raise InvalidInputError(f"resolution must be in 1..4096, got {resolution}")
@@ -264,20 +261,37 @@ def import_videos(
         from clfd import lerobot
 
         cameras, rate = lerobot.camera_names(src), fps or lerobot.fps_of(src)
-    _check_resumable_import(
-        out,
-        {
-            "src": str(src.resolve()),
-            "layout": layout,
-            "resolution": resolution,
-            "fps": rate,
-            "seed": seed,
-            "splits": list(splits),
-            "tolerance": tolerance,
-            "png": png,
-            "sequences": [[s.name, s.split or "train"] for s in sequences],
-        },
-    )
+    settings = {
+        "src": str(src.resolve()),
+        "layout": layout,
+        "resolution": resolution,
+        "fps": rate,
+        "seed": seed,
+        "splits": list(splits),
+        "tolerance": tolerance,
+        "png": png,
+        "sequences": [[s.name, s.split or "train"] for s in sequences],
+    }
+    with rundir.exclusive(out, "clfd import-videos"):
+        _check_resumable_import(out, settings)
+        return _write_store(out, sequences, cameras, counts, settings, fps, progress)
+
+
+def _write_store(
+    out: pathlib.Path,
+    sequences: list[Recording],
+    cameras: list[str],
+    counts: list[int],
+    settings: dict[str, Any],
+    fps: float | None,
+    progress: bool,
+) -> dict[str, object]:
+    """Writes every sequence not yet in ``out`` (the import's ``settings``; ``fps``: the rate
+    asked for, None to keep the videos')."""
+    from tqdm import tqdm
+
+    resolution, tolerance = settings["resolution"], settings["tolerance"]
+    n_views = len(cameras)
     _native.create_image_dataset(
         str(out),
         cameras=cameras,
@@ -285,9 +299,9 @@ def import_videos(
         height=resolution,
         demos=len(sequences),
         splits=tuple(counts),
-        fps=float(rate),
-        source=f"import:{layout}:{src.name}",
-        png=png,
+        fps=float(settings["fps"]),
+        source=f"import:{settings['layout']}:{pathlib.Path(settings['src']).name}",
+        png=settings["png"],
     )
     frames_written, trimmed, skipped = 0, [], 0
     for index, seq in enumerate(tqdm(sequences, desc="import", disable=not progress)):
@@ -335,9 +349,9 @@ def _check_resumable_import(out: pathlib.Path, settings: dict[str, object]) -> N
     path = out / IMPORT_SETTINGS
     if path.exists():
         try:
-            saved = json.loads(path.read_text())
-        except (OSError, json.JSONDecodeError) as e:
-            raise DataError(f"{path} is unreadable ({e}): delete {out} to import again") from None
+            saved = rundir.read_json(path)
+        except DataError as e:
+            raise DataError(f"{e}: delete {out} to import again") from None
         changed = [k for k in settings if saved.get(k) != settings[k]]
         if changed:
             detail = ", ".join(
@@ -353,9 +367,7 @@ def _check_resumable_import(out: pathlib.Path, settings: dict[str, object]) -> N
     if out.exists() and any(out.glob("demo_*.mcap")):
         return  # an import from before settings were recorded: nothing to compare against
     out.mkdir(parents=True, exist_ok=True)
-    tmp = path.with_name(path.name + ".partial")
-    tmp.write_text(json.dumps(settings, indent=2))
-    os.replace(tmp, path)
+    rundir.write_json(path, settings)
 
 
 def add_arguments(parser: argparse.ArgumentParser) -> None:
