@@ -160,7 +160,7 @@ def _broken_copy(exported: pathlib.Path, tmp_path: pathlib.Path) -> pathlib.Path
     ("damage", "message"),
     [
         ("no info", "no meta/info.json"),
-        ("info not json", "info.json: unreadable"),
+        ("info not json", "info.json is not JSON"),
         ("version 2.1", "codebase_version 'v2.1'"),
         ("truncated episodes", "file-000.parquet: unreadable parquet"),
         ("truncated video", "file-000.mp4"),

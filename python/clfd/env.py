@@ -273,6 +273,14 @@ class PandaPickPlaceEnv(gym.Env):
             )
         if goal == "embedding" and encoder is None:
             raise InvalidInputError("goal='embedding' needs an encoder checkpoint (encoder=PATH)")
+        steps = {"ee_step": ee_step, "yaw_step": yaw_step, "max_speed": max_speed}
+        if threshold is not None:
+            steps["threshold"] = threshold
+        for name, value in steps.items():  # a NaN was accepted until the first step
+            if isinstance(value, bool) or not (
+                isinstance(value, (int, float)) and math.isfinite(value) and value > 0
+            ):
+                raise InvalidInputError(f"{name} must be a positive number, got {value!r}")
         self.store = DemoStore(os.fspath(demos))
         check_generator(self.store)
         if camera not in self.store.cameras:
@@ -509,7 +517,12 @@ class PandaPickPlaceEnv(gym.Env):
 
     def _advance(self, action: np.ndarray) -> None:
         """Checks and scales one action and steps the physics with it."""
-        action = np.asarray(action, dtype=np.float32)
+        try:
+            action = np.asarray(action, dtype=np.float32)
+        except (TypeError, ValueError):
+            raise InvalidInputError(
+                f"action must be {self.action_dim} numbers, got {str(action)[:80]!r}"
+            ) from None
         if action.shape != (self.action_dim,):
             raise InvalidInputError(
                 f"action must have shape ({self.action_dim},), got {action.shape}"
@@ -748,8 +761,12 @@ def _make_vector(num_envs: int = 1, **kwargs: Any) -> VectorPandaEnv:
     return make_vector_env(kwargs.pop("demos"), num_envs, **kwargs)
 
 
+# Gymnasium's passive checker is off: a refused first reset (``seed=-1``) left it without the
+# reset's data, and every later step then failed inside it with "cannot unpack non-iterable
+# NoneType" (a Gymnasium bug). The env passes gymnasium's and SB3's full checkers (tested).
 gym.register(
     ENV_ID,
     entry_point="clfd.env:PandaPickPlaceEnv",
     vector_entry_point="clfd.env:_make_vector",
+    disable_env_checker=True,
 )

@@ -45,7 +45,7 @@ from typing import Any
 
 import numpy as np
 
-from clfd import DataError, InvalidInputError, rundir
+from clfd import DataError, InvalidInputError, inputs, rundir
 
 __all__ = ["CODEBASE_VERSION", "DEFAULT_TASK", "export", "find_episodes"]
 
@@ -53,6 +53,8 @@ CODEBASE_VERSION = "v3.0"
 DEFAULT_TASK = "pick the red box and place it on the green goal"
 CHUNK_FILE = "chunk-{chunk_index:03d}/file-{file_index:03d}"
 DATA_PATH = "data/" + CHUNK_FILE + ".parquet"
+_MAX_INFO_BYTES = 16 << 20
+_MAX_SECONDS = 1e7  # about 116 days of video in one file
 VIDEO_PATH = "videos/{video_key}/" + CHUNK_FILE + ".mp4"
 EPISODES_PATH = "meta/episodes/" + CHUNK_FILE + ".parquet"
 IMAGE_PREFIX = "observation.images."
@@ -382,7 +384,7 @@ def find_episodes(src: pathlib.Path) -> list[Any]:
         DataError: no or a malformed ``meta/info.json``, another format version, no video
             features, unreadable or inconsistent episode metadata (naming the file).
     """
-    from clfd.video import Recording
+    from clfd.video import Recording, video_duration
 
     info = _read_info(src)
     keys = [k for k, f in info["features"].items() if f.get("dtype") == "video"]
@@ -394,22 +396,31 @@ def find_episodes(src: pathlib.Path) -> list[Any]:
     rows = _read_episodes(src, keys)
     splits = _episode_splits(info, len(rows), src)
     recordings = []
+    lengths: dict[pathlib.Path, tuple[float | None, float | None]] = {}
     for row in rows:
         views, spans = [], []
         for key in keys:
-            try:
-                relative = info["video_path"].format(
-                    video_key=key,
-                    chunk_index=row[f"videos/{key}/chunk_index"],
-                    file_index=row[f"videos/{key}/file_index"],
-                )
-            except (KeyError, IndexError, ValueError, AttributeError) as e:
-                raise DataError(f"{src}/meta/info.json: bad video_path template ({e})") from None
-            path = src / relative
-            if not path.is_file():
+            fields = {
+                "video_key": key,
+                "chunk_index": row[f"videos/{key}/chunk_index"],
+                "file_index": row[f"videos/{key}/file_index"],
+            }
+            relative = inputs.fill_template(info["video_path"], fields, src / "meta/info.json")
+            path = inputs.inside(src, relative, src / "meta/info.json")
+            if not path.exists():
                 raise DataError(f"{path}: missing (episode {row['episode_index']}, {key})")
-            views.append(path)
-            spans.append((row[f"videos/{key}/from_timestamp"], row[f"videos/{key}/to_timestamp"]))
+            views.append(inputs.regular_file(path))
+            span = (row[f"videos/{key}/from_timestamp"], row[f"videos/{key}/to_timestamp"])
+            if path not in lengths:
+                lengths[path] = video_duration(path)
+            duration, rate = lengths[path]
+            # A span past the file's end reads another file's worth of nothing, or overlaps.
+            if duration is not None and span[1] > duration + 2 / (rate or 30.0):
+                raise DataError(
+                    f"{path}: episode {row['episode_index']}'s span ({span[0]:g}, {span[1]:g}) s "
+                    f"ends after the video's {duration:g} s"
+                )
+            spans.append(span)
         name = f"episode_{row['episode_index']:06d}"
         recordings.append(Recording(name, views, splits[row["episode_index"]], spans))
     return recordings
@@ -430,23 +441,27 @@ def fps_of(src: pathlib.Path) -> float:
 
 def _read_info(src: pathlib.Path) -> dict[str, Any]:
     path = src / "meta" / "info.json"
-    if not path.is_file():
+    if not path.exists():
         raise DataError(f"{src}: not a LeRobotDataset (no meta/info.json)")
-    try:
-        info = json.loads(path.read_text())
-    except (OSError, UnicodeDecodeError, json.JSONDecodeError) as e:
-        raise DataError(f"{path}: unreadable ({e})") from None
-    if not isinstance(info, dict):
-        raise DataError(f"{path}: not a JSON object")
+    inputs.regular_file(path)
+    if path.stat().st_size > _MAX_INFO_BYTES:
+        raise DataError(f"{path}: {path.stat().st_size} bytes; a LeRobot info.json is far smaller")
+    info = rundir.read_json(path)
     version = info.get("codebase_version")
     if not isinstance(version, str) or not version.startswith("v3."):
         raise DataError(
             f"{path}: codebase_version {version!r}; only LeRobotDataset v3.x is read (convert "
             "v2.1 with lerobot's convert_dataset_v21_to_v30)"
         )
-    for field, kind in (("features", dict), ("fps", (int, float)), ("video_path", str)):
+    for field, kind in (("features", dict), ("video_path", str)):
         if not isinstance(info.get(field), kind):
             raise DataError(f"{path}: no valid {field!r}")
+    inputs.number(info.get("fps"), "fps", path, low=1e-3, high=10_000)
+    for key, feature in info["features"].items():
+        if not isinstance(feature, dict):
+            raise DataError(f"{path}: feature {str(key)[:80]!r} is not an object")
+    if not isinstance(info.get("splits", {}), dict):
+        raise DataError(f"{path}: 'splits' is not an object of 'start:end' ranges")
     return info
 
 
@@ -474,16 +489,41 @@ def _read_episodes(src: pathlib.Path, keys: list[str]) -> list[dict[str, Any]]:
             if isinstance(e, DataError):
                 raise
             raise DataError(f"{f}: unreadable parquet ({e})") from None
+    where = src / "meta" / "episodes"
+    for r in rows:
+        inputs.number(r["episode_index"], "episode_index", where, low=0, high=1e7, integer=True)
     rows.sort(key=lambda r: r["episode_index"])
     if [r["episode_index"] for r in rows] != list(range(len(rows))):
-        raise DataError(f"{src}/meta/episodes: episode indices are not 0..{len(rows) - 1}")
+        raise DataError(f"{where}: episode indices are not 0..{len(rows) - 1}")
+    spans: dict[tuple[str, int, int], list[tuple[float, float, int]]] = {}
     for r in rows:
+        episode = f"episode {r['episode_index']}"
         for key in keys:
-            a, b = r[f"videos/{key}/from_timestamp"], r[f"videos/{key}/to_timestamp"]
-            if a is None or b is None or not 0 <= a < b:
+            for field in ("chunk_index", "file_index"):
+                column = f"videos/{key}/{field}"
+                what = f"{episode}'s {column}"
+                inputs.number(r[column], what, where, low=0, high=1e6, integer=True)
+            a, b = (
+                inputs.number(
+                    r[f"videos/{key}/{end}"],
+                    f"{episode}'s {key} {end}",
+                    where,
+                    low=0,
+                    high=_MAX_SECONDS,
+                )  # fmt: skip
+                for end in ("from_timestamp", "to_timestamp")
+            )
+            if not a < b:
+                raise DataError(f"{where}: {episode} has an empty {key} span ({a}, {b})")
+            file = (key, r[f"videos/{key}/chunk_index"], r[f"videos/{key}/file_index"])
+            spans.setdefault(file, []).append((a, b, r["episode_index"]))
+    for (key, chunk, file), ranges in spans.items():  # episodes share files, never frames
+        ranges.sort()
+        for (_, end, first), (start, _, second) in zip(ranges, ranges[1:], strict=False):
+            if start < end - 1e-6:
                 raise DataError(
-                    f"{src}/meta/episodes: episode {r['episode_index']} has a bad {key} span "
-                    f"({a}, {b})"
+                    f"{where}: episodes {first} and {second} overlap in {key} chunk {chunk} "
+                    f"file {file} ({end:g} s > {start:g} s)"
                 )
     return rows
 
@@ -492,7 +532,7 @@ def _episode_splits(info: dict[str, Any], n: int, src: pathlib.Path) -> list[str
     """Each episode's split from ``info["splits"]`` (``"start:end"`` episode ranges) when it
     names a val or test split; otherwise ``None`` (drawn at import)."""
     splits: list[str | None] = [None] * n
-    given = info.get("splits") or {}
+    given = info.get("splits") or {}  # an object: _read_info checked
     named = {_SPLIT_NAMES.get(str(k).lower()): v for k, v in given.items()}
     if not {"val", "test"} & set(named):
         return splits

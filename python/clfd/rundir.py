@@ -28,7 +28,7 @@ from typing import Any
 
 import numpy as np
 
-from clfd import DataError
+from clfd import DataError, inputs
 
 __all__ = [
     "LOCK_NAME",
@@ -234,6 +234,6 @@ def one_line(error: BaseException) -> str:
 
 def _check_regular(path: pathlib.Path) -> None:
     """Refuses FIFOs, devices and directories before opening (a FIFO would hang the read)."""
-    mode = path.stat().st_mode  # FileNotFoundError for a missing file, as open() would raise
-    if not stat.S_ISREG(mode):
-        raise DataError(f"{path} is not a regular file")
+    if not path.exists():
+        raise FileNotFoundError(errno.ENOENT, "No such file or directory", str(path))
+    inputs.regular_file(path)

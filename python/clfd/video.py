@@ -31,13 +31,14 @@ import logging
 import pathlib
 import re
 import sys
+import warnings
 from collections.abc import Iterator, Sequence
 from dataclasses import dataclass
 from typing import Any
 
 import numpy as np
 
-from clfd import DataError, InvalidInputError, _native, rundir
+from clfd import DataError, InvalidInputError, _native, inputs, rundir
 
 __all__ = ["LAYOUTS", "Recording", "find_sequences", "import_videos"]
 
@@ -142,28 +143,37 @@ def _square(frame: np.ndarray, side: int) -> np.ndarray:
 
 def _read_view(
     path: pathlib.Path, side: int, fps: float | None, span: tuple[float, float] | None = None
-) -> list[np.ndarray]:
-    """All frames of one view (a video file, its ``span`` in seconds, or a folder of images),
-    squared to ``side``."""
+) -> Iterator[np.ndarray]:
+    """The frames of one view (a video file, its ``span`` in seconds, or a folder of images),
+    squared to ``side``, one at a time."""
     if path.is_dir():
         files = sorted(f for f in path.iterdir() if f.suffix.lower() in IMAGE_SUFFIXES)
         if not files:
             raise DataError(f"{path}: no images ({', '.join(IMAGE_SUFFIXES)})")
-        import matplotlib.image
+        return (_read_image(f, side) for f in files)
+    inputs.regular_file(path)  # a FIFO would hang av.open
+    return _decode_video(path, side, fps, span)
 
-        frames = []
-        for f in files:
-            try:
-                image = matplotlib.image.imread(f)
-            except Exception as e:
-                raise DataError(f"{f}: unreadable image ({e})") from None
-            if image.dtype != np.uint8:  # PNGs come back as floats in [0, 1]
-                image = (np.clip(image, 0, 1) * 255).round().astype(np.uint8)
-            if image.ndim == 2:
-                image = np.repeat(image[:, :, None], 3, axis=2)
-            frames.append(_square(image, side))
-        return frames
-    return list(_decode_video(path, side, fps, span))
+
+def _read_image(path: pathlib.Path, side: int) -> np.ndarray:
+    """One image squared to ``side``; its size is read from the header and bounded before
+    anything is decoded (a 445 KB PNG can claim 12000 x 12000 pixels)."""
+    from PIL import Image
+
+    inputs.regular_file(path)
+    try:
+        with warnings.catch_warnings():  # PIL's own bomb warning: ours is the error below
+            warnings.simplefilter("ignore", Image.DecompressionBombWarning)
+            with Image.open(path) as image:
+                inputs.check_image_size(image.size, path)
+                image = np.array(image.convert("RGB"))
+    except DataError:
+        raise
+    except Image.DecompressionBombError as e:
+        raise DataError(f"{path}: {e}") from None
+    except Exception as e:  # PIL raises its own types per format
+        raise DataError(f"{path}: unreadable image ({e})") from None
+    return _square(image, side)
 
 
 def _decode_video(
@@ -210,6 +220,31 @@ def _video_fps(path: pathlib.Path) -> float | None:
             return float(rate) if rate else None
     except Exception:
         return None
+
+
+def video_duration(path: pathlib.Path) -> tuple[float | None, float | None]:
+    """(seconds, frame rate) of a video file's first video stream, from its header (None
+    where the file does not say).
+
+    Raises:
+        DataError: not a regular file, or not a readable video.
+    """
+    import av
+
+    inputs.regular_file(path)
+    try:
+        with av.open(str(path)) as container:
+            if not container.streams.video:
+                raise DataError(f"{path}: no video stream")
+            stream = container.streams.video[0]
+            rate = float(stream.average_rate) if stream.average_rate else None
+            if stream.duration is not None:
+                return float(stream.duration * stream.time_base), rate
+            return (container.duration / 1e6 if container.duration else None), rate
+    except DataError:
+        raise
+    except Exception as e:  # PyAV raises its own error types per failure
+        raise DataError(f"{path}: unreadable video ({e})") from None
 
 
 def _assign_splits(sequences: list[Recording], ratios: Sequence[int], seed: int) -> None:
@@ -310,13 +345,26 @@ def _write_store(
             continue
         spans = seq.spans or [None] * len(seq.views)
         views = [
-            _read_view(v, resolution, fps, span) for v, span in zip(seq.views, spans, strict=True)
+            iter(_read_view(v, resolution, fps, span))
+            for v, span in zip(seq.views, spans, strict=True)
         ]
-        lengths = [len(v) for v in views]
+        # Streamed: one frame per view is in memory at a time, however long the recording.
+        writer = _native.ImageDemoWriter(str(out), index)
+        lengths = [0] * n_views
+        while True:
+            step = [next(view, None) for view in views]
+            for i, frame in enumerate(step):
+                lengths[i] += frame is not None
+            if any(frame is None for frame in step):
+                break
+            writer.write_step(np.ascontiguousarray(np.stack(step)))
+        for i, view in enumerate(views):  # what the longer views hold past the shortest
+            lengths[i] += sum(1 for _ in view)
         if min(lengths) == 0:
-            empty = seq.views[lengths.index(0)]
-            raise DataError(f"{empty}: no frames")
+            del writer  # unfinished: its partial file goes
+            raise DataError(f"{seq.views[lengths.index(0)]}: no frames")
         if max(lengths) - min(lengths) > tolerance * max(lengths):
+            del writer
             raise DataError(
                 f"sequence {seq.name}: its views have {lengths} frames, more than "
                 f"{tolerance:.0%} apart (raise --tolerance to trim them to the shortest)"
@@ -326,9 +374,6 @@ def _write_store(
                 "sequence %s: views have %s frames; trimmed to %d", seq.name, lengths, min(lengths)
             )
             trimmed.append(seq.name)
-        writer = _native.ImageDemoWriter(str(out), index)
-        for t in range(min(lengths)):
-            writer.write_step(np.ascontiguousarray(np.stack([v[t] for v in views])))
         writer.finish(seq.split or "train")
         frames_written += min(lengths) * n_views
     return {

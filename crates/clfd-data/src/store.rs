@@ -42,6 +42,20 @@ impl Split {
     }
 }
 
+/// The most demos a data set may plan (a manifest's count is input, bounded before use).
+pub const MAX_DEMOS: usize = 1_000_000;
+/// The largest manifest read; a real one is a few KiB.
+const MAX_MANIFEST_BYTES: u64 = 16 << 20;
+
+/// Whether `name` (a camera's) is safe as a file and topic name: letters, digits, `_`, `.`
+/// and `-`, at most 64, not starting with `.` or `-`.
+pub fn is_safe_name(name: &str) -> bool {
+    let mut chars = name.chars();
+    matches!(chars.next(), Some(c) if c.is_ascii_alphanumeric() || c == '_')
+        && name.len() <= 64
+        && chars.all(|c| c.is_ascii_alphanumeric() || matches!(c, '_' | '.' | '-'))
+}
+
 /// What a data set is meant to hold; written once when it is created.
 #[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
 pub struct Manifest {
@@ -184,6 +198,28 @@ impl Manifest {
             return Err(format!(
                 "cameras {:?}: need at least one, each once",
                 self.cameras
+            ));
+        }
+        // Camera names become file and topic names (an export writes videos/<camera>/...):
+        // `x/../../ESCAPED` wrote outside the export's folder.
+        if let Some(bad) = self.cameras.iter().find(|c| !is_safe_name(c)) {
+            return Err(format!(
+                "camera {:?} is not a safe name (letters, digits, '_', '.', '-'; at most 64 \
+                 characters, not starting with '.' or '-')",
+                bad.chars().take(80).collect::<String>()
+            ));
+        }
+        if !(self.control_hz.is_finite() && self.control_hz > 0.0 && self.control_hz <= 10_000.0) {
+            return Err(format!(
+                "control_hz {}: must be in (0, 10000]",
+                self.control_hz
+            ));
+        }
+        // Counts come from files: 10^15 planned demos aborted the process on an allocation.
+        if self.demos > MAX_DEMOS || self.splits.iter().sum::<usize>() != self.demos {
+            return Err(format!(
+                "{} demos split {:?}: at most {MAX_DEMOS}, and the splits must add up to them",
+                self.demos, self.splits
             ));
         }
         Ok(())
@@ -341,6 +377,18 @@ impl DemoStore {
     /// unreadable one or one of another format a [`DataError::Manifest`].
     pub fn read_manifest(dir: &Path) -> Result<Manifest, DataError> {
         let path = dir.join(MANIFEST);
+        // Only a regular file of a sane size is read: a FIFO would block the open, and a
+        // link to /dev/zero read until memory ran out.
+        let meta = std::fs::metadata(&path).map_err(|e| DataError::io(&path, e))?;
+        if !meta.is_file() || meta.len() > MAX_MANIFEST_BYTES {
+            return Err(DataError::Manifest {
+                path,
+                reason: format!(
+                    "not a regular file of at most {} MiB",
+                    MAX_MANIFEST_BYTES >> 20
+                ),
+            });
+        }
         let text = std::fs::read_to_string(&path).map_err(|e| DataError::io(&path, e))?;
         let manifest: Manifest = serde_json::from_str(&text).map_err(|e| DataError::Manifest {
             path: path.clone(),
@@ -506,8 +554,10 @@ impl DemoStore {
             .collect();
         problems.append(&mut checked);
         if let Some(m) = &manifest {
+            let present: std::collections::HashSet<usize> =
+                demo_paths.iter().map(|(i, _)| *i).collect();
             let missing = (0..m.demos)
-                .filter(|i| !demo_paths.iter().any(|(j, _)| j == i))
+                .filter(|i| !present.contains(i))
                 .collect::<Vec<_>>();
             if !missing.is_empty() {
                 problems.push(problem(
