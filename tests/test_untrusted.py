@@ -328,3 +328,91 @@ def test_the_env_after_a_refused_reset_and_with_bad_actions_or_steps(tmp_path):
         env.step("abc")
     with pytest.raises(InvalidInputError, match="ee_step must be a positive number, got nan"):
         gym.make(ENV_ID, demos=str(demos), goal="box", ee_step=float("nan"))
+
+
+# ----------------------------------------------------------------------------------------------
+# Random mutations: whatever a field becomes, the command exits 0 or 2 with one error line,
+# writes nothing outside --out, and finishes in seconds. CLFD_MUTATIONS=N runs N seeds of each
+# (12 in make test; 120 of each passed when this was written).
+
+_MUTANTS = [None, "", "x", "../../outside", "{video_key.__class__}", "{chunk_index:>99999}",
+            -1, 0, 10**15, 1e300, float("nan"), True, [], {}, [1, "a"], {"a": None}]  # fmt: skip
+
+
+def _mutate(tree, rng):
+    """``tree`` (parsed JSON) with one value somewhere replaced by a mutant."""
+    paths = []
+
+    def walk(node, path):
+        paths.append(path)
+        children = (
+            node.items()
+            if isinstance(node, dict)
+            else enumerate(node)
+            if isinstance(node, list)
+            else []
+        )
+        for key, child in children:
+            walk(child, (*path, key))
+
+    walk(tree, ())
+    path = paths[1 + rng.integers(len(paths) - 1)]
+    node = tree
+    for key in path[:-1]:
+        node = node[key]
+    node[path[-1]] = _MUTANTS[rng.integers(len(_MUTANTS))]
+    return tree
+
+
+def _outside_untouched(root: pathlib.Path, before: set[str]) -> None:
+    assert {p.name for p in root.iterdir()} <= before | {"out"}, sorted(root.iterdir())
+
+
+@pytest.mark.parametrize("seed", range(int(os.environ.get("CLFD_MUTATIONS", "12"))))
+def test_random_mutations_of_info_json(exported, tmp_path, capsys, seed):
+    import time
+
+    rng = np.random.default_rng(seed)
+    src = _copy(exported, tmp_path)
+    info = json.loads((src / "meta/info.json").read_text())
+    for _ in range(1 + rng.integers(3)):
+        info = _mutate(info, rng)
+    (src / "meta/info.json").write_text(json.dumps(info))
+    before = {p.name for p in tmp_path.iterdir()}
+    started = time.perf_counter()
+    code = cli.main(["import-videos", str(src), "--out", str(tmp_path / "out"), "--layout",
+                     "lerobot"])  # fmt: skip
+    err = [x for x in capsys.readouterr().err.splitlines() if x and not x.startswith("import:")]
+    assert code in (0, 2) and time.perf_counter() - started < 60
+    if code == 2:
+        assert len(err) == 1 and err[0].startswith("clfd import-videos: error: "), err
+    _outside_untouched(tmp_path, before)
+
+
+@pytest.mark.parametrize("seed", range(int(os.environ.get("CLFD_MUTATIONS", "12"))))
+def test_random_mutations_of_the_manifest(tmp_path_factory, tmp_path, capsys, seed):
+    import time
+
+    base = tmp_path_factory.getbasetemp() / "mutation-base"
+    if not base.exists():
+        data.generate(base, demos=2, resolution=SIDE, cameras=["front"], splits=(1, 1, 0),
+                      robot_urdf=None, jobs=1, progress=False)  # fmt: skip
+    rng = np.random.default_rng(seed)
+    demos = tmp_path / "demos"
+    shutil.copytree(base, demos)
+    manifest = json.loads((demos / "manifest.json").read_text())
+    for _ in range(1 + rng.integers(3)):
+        manifest = _mutate(manifest, rng)
+    (demos / "manifest.json").write_text(json.dumps(manifest))
+    before = {p.name for p in tmp_path.iterdir()}
+    for argv, command in (
+        (["gen-demos", "--check", str(demos)], "gen-demos"),
+        (["export-lerobot", str(demos), "--out", str(tmp_path / "out")], "export-lerobot"),
+    ):
+        started = time.perf_counter()
+        code = cli.main(argv)
+        err = [x for x in capsys.readouterr().err.splitlines() if x.startswith("clfd ")]
+        assert code in (0, 1, 2) and time.perf_counter() - started < 60, (argv, code)
+        if code == 2:
+            assert len(err) == 1 and err[0].startswith(f"clfd {command}: error: "), err
+    _outside_untouched(tmp_path, before)
