@@ -156,7 +156,8 @@ PROFILES = {
         ),
         notes=(
             "standard profile: sized to answer the paper's questions on a 2-core CPU in about "
-            "three hours (training: 2.5 h on a Zen 3 in fp32; 20 demos at 64 px, 12/4/4 split, 3 seeds, 20 epochs on every 3rd step "
+            "three hours (training: 2.5 h on a Zen 3 in fp32; 20 demos at 64 px, 12/4/4 "
+            "split, 3 seeds, 20 epochs on every 3rd step "
             "at the paper's batch 32 and lr 3e-4); RL is 20 episodes per agent with 8 "
             "demo episodes and the behaviour-cloning loss (the paper has neither), judged on "
             "10 held-out episodes",
