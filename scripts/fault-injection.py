@@ -139,7 +139,8 @@ def reinforcement_learning(root: pathlib.Path, kills: int, rng: random.Random) -
 
 
 def full_disk(root: pathlib.Path) -> tuple[int, int]:
-    """Generation and training on a tiny tmpfs (needs root to mount; skipped otherwise)."""
+    """Generation, training, export and embedding on a tiny tmpfs (needs root to mount;
+    skipped otherwise)."""
     if os.geteuid() != 0:
         print("full disk: skipped (mounting a small tmpfs needs root)")
         return 0, 0
@@ -148,6 +149,9 @@ def full_disk(root: pathlib.Path) -> tuple[int, int]:
         ("300k", [*CLI, "gen-demos", *GEN, "--res", "64", "--out"]),
         ("2m", [*CLI, "train", "--data", str(root / "gen-reference"), "--cameras", "front,top",
                 "--epochs", "1", "--no-progress", "--out"]),
+        ("64k", [*CLI, "export-lerobot", str(root / "gen-reference"), "--out"]),
+        ("16k", [*CLI, "embed", "--checkpoint", str(root / "train-killed-0" / "best.pt"),
+                 "--data", str(root / "gen-reference"), "--out"]),
     ):  # fmt: skip
         mount = root / f"full-{size}"
         mount.mkdir(exist_ok=True)
@@ -162,8 +166,8 @@ def full_disk(root: pathlib.Path) -> tuple[int, int]:
         said += ok and str(mount / "out") in result.stderr
         if not ok:
             print(f"  UNCLEAR: {cmd[3]}: {result.stderr.strip()[-300:]}")
-    print(f"full disk: {said} of 2 commands said the disk is full and named the file")
-    return said, 2
+    print(f"full disk: {said} of 4 commands said the disk is full and named the file")
+    return said, 4
 
 
 def damaged_files(root: pathlib.Path, count: int, rng: random.Random) -> tuple[int, int]:

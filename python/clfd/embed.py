@@ -303,13 +303,18 @@ def embed_split(
     path = pathlib.Path(out)
     path.parent.mkdir(parents=True, exist_ok=True)
     tmp = path.with_name(path.name + ".partial.npz")
-    np.savez(
-        tmp,
-        embeddings=np.concatenate([np.stack(views, axis=1) for views in per_demo]),
-        demo=np.concatenate([np.full(infos[d]["steps"], infos[d]["index"]) for d in demos]),
-        step=np.concatenate([np.arange(infos[d]["steps"]) for d in demos]),
-        cameras=np.array(cameras),
-        split=np.array(split or "all"),
-    )
+    try:
+        with rundir.writing(path):
+            np.savez(
+                tmp,
+                embeddings=np.concatenate([np.stack(views, axis=1) for views in per_demo]),
+                demo=np.concatenate([np.full(infos[d]["steps"], infos[d]["index"]) for d in demos]),
+                step=np.concatenate([np.arange(infos[d]["steps"]) for d in demos]),
+                cameras=np.array(cameras),
+                split=np.array(split or "all"),
+            )
+    except BaseException:
+        tmp.unlink(missing_ok=True)
+        raise
     os.replace(tmp, path)
     return path

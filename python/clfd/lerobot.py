@@ -125,7 +125,7 @@ def export(
             f"{tmp} exists and is not what a killed clfd export-lerobot leaves; move it away "
             "or choose another --out"
         )
-    with rundir.exclusive(tmp, "clfd export-lerobot"):
+    with rundir.exclusive(tmp, "clfd export-lerobot"), rundir.writing(out):
         for leftover in tmp.iterdir():  # a killed export's, which held the same lock
             if leftover.name == rundir.LOCK_NAME:
                 continue

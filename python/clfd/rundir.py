@@ -22,6 +22,7 @@ import json
 import os
 import pathlib
 import pickle
+import shutil
 import stat
 from collections.abc import Iterator
 from typing import Any
@@ -155,6 +156,23 @@ def read_cache(path: str | os.PathLike[str], format: int) -> dict[str, Any] | No
     except (FileNotFoundError, DataError):
         return None
     return value if value.get("format") == format else None
+
+
+@contextlib.contextmanager
+def writing(path: str | os.PathLike[str], after: str = "free space and rerun") -> Iterator[None]:
+    """Says so, naming ``path``, when a write in the block fails because the disk is full
+    (zipfile, ffmpeg and torch report it without the file, torch as "unexpected pos")."""
+    try:
+        yield
+    except (OSError, RuntimeError) as e:
+        path = pathlib.Path(path)
+        folder = next((p for p in (path, *path.parents) if p.exists()), pathlib.Path("."))
+        free = shutil.disk_usage(folder).free
+        if getattr(e, "errno", None) == errno.ENOSPC or free < 64 << 20:
+            raise OSError(
+                errno.ENOSPC, f"the disk is full writing {path} ({free >> 20} MiB free); {after}"
+            ) from None
+        raise
 
 
 def write_json(path: str | os.PathLike[str], value: Any) -> None:

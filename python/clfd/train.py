@@ -27,12 +27,10 @@ CPUs); the global batch is ``N * batch_size`` and training matches one process w
 from __future__ import annotations
 
 import argparse
-import errno
 import json
 import math
 import os
 import pathlib
-import shutil
 import sys
 import time
 import warnings
@@ -261,21 +259,13 @@ def _save_atomically(state: dict[str, Any], path: pathlib.Path) -> None:
     """Write to a temporary file, fsync, then rename: a kill never leaves a half checkpoint."""
     tmp = path.with_name(path.name + ".partial")
     try:
-        with open(tmp, "wb") as f:
-            torch.save(state, f)
-            f.flush()
-            os.fsync(f.fileno())
-    except (OSError, RuntimeError) as e:
+        with rundir.writing(path, "the previous checkpoint is intact: free space and rerun"):
+            with open(tmp, "wb") as f:
+                torch.save(state, f)
+                f.flush()
+                os.fsync(f.fileno())
+    except BaseException:
         tmp.unlink(missing_ok=True)
-        # A full disk surfaces from torch as "[enforce fail at inline_container.cc] unexpected
-        # pos": say what it is.
-        free = shutil.disk_usage(path.parent).free
-        if isinstance(e, OSError) and e.errno == errno.ENOSPC or free < 64 << 20:
-            raise OSError(
-                errno.ENOSPC,
-                f"the disk is full writing {path} ({free >> 20} MiB free); the previous "
-                "checkpoint is intact: free space and rerun to resume",
-            ) from None
         raise
     os.replace(tmp, path)
 
