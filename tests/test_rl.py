@@ -568,3 +568,43 @@ def test_frozen_encoder_graph_gives_the_eager_embeddings(small_demos, encoder):
     eager = env.encoder(frames)
     np.testing.assert_allclose(frozen, eager, rtol=1e-4, atol=1e-4)
     assert frozen.shape == (3, 32) and frozen.dtype == np.float32
+
+
+def test_the_held_out_curve_measures_the_same_scenes_without_noise_and_survives_a_kill(
+    small_demos, tmp_path, monkeypatch
+):
+    # #29: the success plot showed training episodes with exploration noise (flat zeros while
+    # the held-out figure was 69 %): the curve is now the deterministic policy on fixed scenes.
+    import clfd.rl
+    from clfd.rl import evaluate_policy, load_agent, make_env
+
+    config = RLConfig(
+        data=small_demos, goal="box", robot_urdf="", out=str(tmp_path / "run"), episodes=4,
+        max_steps=8, learning_starts=4, batch_size=8, checkpoint_every=2, eval_episodes=2,
+        curve_every=2, curve_scenes=2, progress=False, tensorboard=False,
+    )  # fmt: skip
+    calls = []
+    original = clfd.rl._save_tensors
+
+    def killed_after_the_first_checkpoint(state, path):
+        original(state, path)
+        calls.append(path.name)
+        if calls.count("checkpoint.pt") == 1:
+            raise KeyboardInterrupt
+
+    monkeypatch.setattr(clfd.rl, "_save_tensors", killed_after_the_first_checkpoint)
+    with pytest.raises(KeyboardInterrupt):
+        train_agent(config)
+    monkeypatch.undo()
+    result = train_agent(config)
+    curve = result["heldout_curve"]
+    assert [p["episode"] for p in curve] == [0, 2, 4], curve  # kept through the kill
+    assert [p["env_steps"] for p in curve] == [0, 16, 32]
+    rows = list(csv.DictReader(open(tmp_path / "run/heldout.csv")))
+    assert [int(r["episode"]) for r in rows] == [0, 2, 4]
+    assert (tmp_path / "run/heldout.png").read_bytes()[:4] == b"\x89PNG"
+    agent, env = load_agent(tmp_path / "run"), make_env(config, evaluation=True)
+    first = evaluate_policy(agent, env, 2, seed=10_000)
+    again = evaluate_policy(agent, env, 2, seed=10_000)  # the same scenes, the same policy
+    assert first == again
+    assert math.isclose(first["success_rate"], curve[-1]["success_rate"])

@@ -20,6 +20,9 @@ directory holds::
     episodes.csv     episode, steps, accumulated reward, success (the paper's curve), scene seed
     tensorboard/     SB3's logger: rollout/ep_rew_mean, rollout/success_rate, train/* losses
     rewards.png      accumulated reward per episode
+    heldout.csv      with curve_every: the deterministic policy's success on curve_scenes
+                     held-out scenes (the same ones each time) every curve_every episodes
+    heldout.png      that curve, against env steps
     checkpoint.pt    networks, optimisers and replay buffer every checkpoint_every episodes
                      (resume after a kill): tensors only, read with weights_only
     demos.npz        the demo episodes' observations and expert actions (the cloning set)
@@ -111,6 +114,10 @@ class RLConfig:
     """relabelled goals per transition (HER's "future" strategy)"""
     eval_episodes: int = 100
     """held-out episodes the final policy is evaluated on"""
+    curve_every: int = 0
+    """episodes between evaluations for the held-out learning curve (0: none)"""
+    curve_scenes: int = 20
+    """held-out scenes of each point of the learning curve (the first of the final ones)"""
     checkpoint_every: int = 50
     """episodes between checkpoints"""
     progress: bool = True
@@ -129,6 +136,11 @@ class RLConfig:
         if self.max_steps < 0:
             raise InvalidInputError(
                 f"max_steps must be 0 (from the demos) or more, got {self.max_steps}"
+            )
+        if self.curve_every < 0 or self.curve_scenes < 1:
+            raise InvalidInputError(
+                f"curve_every must be 0 or more and curve_scenes at least 1, got "
+                f"{self.curve_every} and {self.curve_scenes}"
             )
         if self.eval_episodes < 0 or self.demo_episodes < 0:
             raise InvalidInputError(
@@ -188,7 +200,7 @@ def make_env(config: RLConfig, evaluation: bool = False):
 
     seeds = None
     if config.scenes == "scripted" and evaluation:
-        seeds = [EVAL_SEEDS + k for k in range(max(config.eval_episodes, 1))]
+        seeds = [EVAL_SEEDS + k for k in range(max(config.eval_episodes, config.curve_scenes))]
     return PandaPickPlaceEnv(
         config.data,
         encoder=config.encoder or None,
@@ -385,7 +397,13 @@ def add_demo_episodes(
     return stacked, np.stack([t[5] for t in transitions])
 
 
-def _episode_logger(path: pathlib.Path, total: int, progress: bool, rows: list[dict[str, Any]]):
+def _episode_logger(
+    path: pathlib.Path,
+    total: int,
+    progress: bool,
+    rows: list[dict[str, Any]],
+    curve: list[dict[str, Any]],
+):
     from stable_baselines3.common.callbacks import BaseCallback
     from tqdm import tqdm
 
@@ -396,6 +414,8 @@ def _episode_logger(path: pathlib.Path, total: int, progress: bool, rows: list[d
         def __init__(self) -> None:
             super().__init__()
             self.rows: list[dict[str, Any]] = rows
+            self.curve: list[dict[str, Any]] = curve  # held-out points, see measure()
+            self.curve_every, self.curve_scenes, self.eval_env = 0, 0, None
             self.reward: np.ndarray | None = None  # per environment, the running episode's
             self.steps: np.ndarray | None = None
             self.bar = tqdm(
@@ -434,9 +454,28 @@ def _episode_logger(path: pathlib.Path, total: int, progress: bool, rows: list[d
                     success=f"{np.mean([r['success'] for r in recent]):.2f}",
                 )
                 self.reward[i], self.steps[i] = 0.0, 0
+                if self.curve_every and len(self.rows) % self.curve_every == 0:
+                    self.measure()
                 if self.save_every and len(self.rows) % self.save_every == 0:
                     self.save()
             return len(self.rows) < total
+
+        def _on_training_start(self) -> None:
+            if self.curve_every and not self.curve:
+                self.measure()  # the untrained policy: where the curve starts
+
+        def measure(self) -> None:
+            """One point of the held-out curve: the deterministic policy (no exploration
+            noise) on the same curve_scenes held-out scenes every time."""
+            evaluation = evaluate_policy(self.model, self.eval_env, self.curve_scenes, 10_000)
+            self.curve.append(
+                {
+                    "episode": len(self.rows),
+                    "env_steps": sum(r["steps"] for r in self.rows),
+                    "success_rate": evaluation["success_rate"],
+                    "mean_reward": evaluation["mean_reward"],
+                }
+            )
 
         def save(self) -> None:
             tmp = path.with_name(path.name + ".partial")
@@ -444,11 +483,35 @@ def _episode_logger(path: pathlib.Path, total: int, progress: bool, rows: list[d
                 writer = csv.DictWriter(f, ["episode", "steps", "reward", "success", "scene_seed"])
                 writer.writeheader()
                 writer.writerows(self.rows)
+            if self.curve:
+                curve = path.with_name("heldout.csv")
+                with open(curve.with_name("heldout.csv.partial"), "w", newline="") as f:
+                    writer = csv.DictWriter(f, list(self.curve[0]))
+                    writer.writeheader()
+                    writer.writerows(self.curve)
+                os.replace(curve.with_name("heldout.csv.partial"), curve)
             if self.checkpoint is not None:
-                _save_tensors({**_agent_state(self.model), "episodes": self.rows}, self.checkpoint)
+                state = {**_agent_state(self.model), "episodes": self.rows, "curve": self.curve}
+                _save_tensors(state, self.checkpoint)
             os.replace(tmp, path)
 
     return EpisodeLog()
+
+
+def _checkpointed_curve(state: dict[str, Any], path: pathlib.Path) -> list[dict[str, Any]]:
+    """The held-out curve's points a checkpoint carries (none in one made before the curve)."""
+    try:
+        return [
+            {
+                "episode": int(r["episode"]),
+                "env_steps": int(r["env_steps"]),
+                "success_rate": float(r["success_rate"]),
+                "mean_reward": float(r["mean_reward"]),
+            }
+            for r in state.get("curve", [])
+        ]
+    except (KeyError, TypeError, ValueError) as e:
+        raise DataError(f"{path} is not a checkpoint of this run ({e!r})") from None
 
 
 def _checkpointed_episodes(state: dict[str, Any], path: pathlib.Path) -> list[dict[str, Any]]:
@@ -584,11 +647,17 @@ def load_agent(run_dir: str | os.PathLike[str]):
 
 
 def evaluate_policy(model, env, episodes: int, seed: int) -> dict[str, float]:
-    """Success rate and mean accumulated reward of the deterministic policy; success is the
-    task's own test (box lifted and held / on the plane) at the episode's end."""
+    """Success rate and mean accumulated reward of the deterministic policy on ``env``'s first
+    ``episodes`` held-out scenes (its ``seeds``, or its goal demos, in order: the same scenes
+    every call); success is the task's own test (box lifted and held / on the plane) at the
+    episode's end."""
     successes, rewards = [], []
     for k in range(episodes):
-        obs, _ = env.reset(seed=seed + k)
+        if env.seeds is not None:
+            options = {"seed": env.seeds[k % len(env.seeds)]}
+        else:
+            options = {"demo": env.goal_demos[k % len(env.goal_demos)]}
+        obs, _ = env.reset(seed=seed + k, options=options)
         total, done, info = 0.0, False, {}
         while not done:
             action, _ = model.predict(obs, deterministic=True)
@@ -612,6 +681,29 @@ def plot_rewards(curves: dict[str, list[float]], path: pathlib.Path, title: str)
         smooth = np.convolve(rewards, np.ones(window) / window, mode="valid")
         ax.plot(np.arange(window - 1, len(rewards)), smooth, color=f"C{k}", label=label)
     save_curves(fig, ax, path, title=title, xlabel="episode", ylabel="accumulated reward")
+
+
+def plot_heldout(
+    curves: dict[str, list[list[dict[str, Any]]]], path: pathlib.Path, title: str
+) -> None:
+    """Held-out success against env steps: per agent the mean over its runs (seeds) and,
+    with several, a band from their lowest to their highest."""
+    from clfd.plots import pyplot, save_curves
+
+    fig, ax = pyplot().subplots(figsize=(6, 4), dpi=110)
+    for k, (label, runs) in enumerate(curves.items()):
+        points = min(len(run) for run in runs)
+        if points == 0:
+            continue
+        steps = np.array([p["env_steps"] for p in runs[0][:points]])
+        success = np.array([[p["success_rate"] for p in run[:points]] for run in runs])
+        seeds = f" ({len(runs)} seeds)" if len(runs) > 1 else ""
+        ax.plot(steps, success.mean(0), color=f"C{k}", marker="o", ms=3, label=label + seeds)
+        if len(runs) > 1:
+            ax.fill_between(steps, success.min(0), success.max(0), color=f"C{k}", alpha=0.2)
+    ax.set_ylim(-0.02, 1.02)
+    save_curves(fig, ax, path, title=title, xlabel="env steps",
+                ylabel="held-out success (deterministic policy)")  # fmt: skip
 
 
 def train_agent(config: RLConfig) -> dict[str, Any]:
@@ -711,9 +803,11 @@ def _train_holding_the_run(config: RLConfig, run_dir: pathlib.Path, single, env,
     checkpoint = run_dir / "checkpoint.pt"
     _refuse_pickled_checkpoints(run_dir)
     episodes: list[dict[str, Any]] = []
+    curve: list[dict[str, Any]] = []
     if checkpoint.exists():
         state = rundir.load_tensors(checkpoint)
         episodes = _checkpointed_episodes(state, checkpoint)
+        curve = _checkpointed_curve(state, checkpoint)
         rows = _replay_rows(state, checkpoint)  # per environment
         model = _build_model(config, env, single.max_steps, rows * config.envs)
         _restore_agent(model, state, checkpoint)
@@ -735,8 +829,15 @@ def _train_holding_the_run(config: RLConfig, run_dir: pathlib.Path, single, env,
             tmp = run_dir / "demos.partial.npz"
             np.savez(tmp, actions=actions, **{f"obs/{k}": v for k, v in obs.items()})
             os.replace(tmp, run_dir / "demos.npz")
-    log = _episode_logger(run_dir / "episodes.csv", config.episodes, config.progress, episodes)
+    log = _episode_logger(
+        run_dir / "episodes.csv", config.episodes, config.progress, episodes, curve
+    )
     log.save_every, log.checkpoint = config.checkpoint_every, checkpoint
+    log.curve_every, log.curve_scenes, log.eval_env = (
+        config.curve_every,
+        config.curve_scenes,
+        eval_env,
+    )
     remaining = config.episodes - len(log.rows)
     board = sb3_logger(run_dir, config.tensorboard)
     model.set_logger(board)
@@ -775,11 +876,14 @@ def _train_holding_the_run(config: RLConfig, run_dir: pathlib.Path, single, env,
         "train_wall_s": train_seconds,
         "env_steps_per_s": sum(r["steps"] for r in log.rows) / max(train_seconds, 1e-9),
         "rewards": rewards,
+        "heldout_curve": log.curve,
     }
     label = (
         pathlib.Path(config.encoder).parent.name if config.encoder else f"oracle ({config.goal})"
     )
     plot_rewards({label: rewards}, run_dir / "rewards.png", f"{config.stage} stage")
+    if log.curve:
+        plot_heldout({label: [log.curve]}, run_dir / "heldout.png", f"{config.stage} stage")
     (run_dir / "result.json").write_text(json.dumps(result, indent=2))
     for leftover in (checkpoint, run_dir / "demos.npz"):
         leftover.unlink(missing_ok=True)  # the run is complete: policy.pt is what stays

@@ -2,8 +2,10 @@
 the oracle (true box position) and agents rewarded by CLfD, TCN and CMC embeddings (TCN encoder
 backbone, as the paper's RL figure), several seeds each, the same budget for all, with and
 without demonstrations (``--settings paper,demos``); success on held-out scenes with 95 %
-Wilson intervals, success-against-env-steps curves (PNG), and a probe of how well each
-encoder's embeddings locate the box (what an embedding-rewarded agent must find).
+Wilson intervals, held-out success of the deterministic policy against env steps (every
+``--curve-every`` episodes, mean and band over seeds) beside the training episodes' success
+(PNG), and a probe of how well each encoder's embeddings locate the box (what an
+embedding-rewarded agent must find).
 
     python -m clfd.bench.rl                               # everything: hours on 2 cores
     python -m clfd.bench.rl --agents oracle --settings demos --eval-episodes 30   # the README's
@@ -110,15 +112,41 @@ def _curve(run_dir: pathlib.Path, window: int = 50) -> tuple[np.ndarray, np.ndar
     return steps, running
 
 
-def _plot(curves: dict[str, list[tuple[np.ndarray, np.ndarray]]], path: pathlib.Path, title: str):
-    from clfd.plots import pyplot, save_curves
+def _plot(
+    heldout: dict[str, list[list[dict[str, Any]]]],
+    training: dict[str, list[tuple[np.ndarray, np.ndarray]]],
+    path: pathlib.Path,
+    title: str,
+) -> None:
+    """Two panels: held-out success of the deterministic policy against env steps (mean over
+    seeds, band from the lowest to the highest seed), and the training episodes' running
+    success (with exploration noise: what the agent experienced, not what it can do)."""
+    from clfd.plots import pyplot
 
-    fig, ax = pyplot().subplots(figsize=(6, 4), dpi=110)
-    for k, (label, runs) in enumerate(curves.items()):
+    plt = pyplot()
+    fig, (left, right) = plt.subplots(1, 2, figsize=(11, 4), dpi=110, sharey=True)
+    for k, (label, runs) in enumerate(heldout.items()):
+        points = min((len(run) for run in runs), default=0)
+        if points == 0:
+            continue
+        steps = np.array([p["env_steps"] for p in runs[0][:points]])
+        success = np.array([[p["success_rate"] for p in run[:points]] for run in runs])
+        left.plot(steps, success.mean(0), color=f"C{k}", marker="o", ms=3, label=label)
+        left.fill_between(steps, success.min(0), success.max(0), color=f"C{k}", alpha=0.2)
+    for k, (label, runs) in enumerate(training.items()):
         for j, (steps, success) in enumerate(runs):
-            ax.plot(steps, success, color=f"C{k}", alpha=0.8, label=label if j == 0 else None)
-    ax.set_ylim(-0.02, 1.02)
-    save_curves(fig, ax, path, title=title, xlabel="env steps", ylabel="training success (last 50)")
+            right.plot(steps, success, color=f"C{k}", alpha=0.8, label=label if j == 0 else None)
+    left.set_ylim(-0.02, 1.02)
+    for ax, name in ((left, "held-out success (deterministic policy)"),
+                     (right, "training success (last 50 episodes, with noise)")):  # fmt: skip
+        ax.set_xlabel("env steps")
+        ax.set_title(name, fontsize=10)
+        ax.grid(alpha=0.3)
+        ax.legend(fontsize=7)
+    fig.suptitle(title)
+    fig.tight_layout()
+    fig.savefig(path)
+    plt.close(fig)
 
 
 SETTINGS = ("paper", "demos")
@@ -140,6 +168,11 @@ def main(argv: list[str] | None = None) -> dict[str, Any]:
     parser.add_argument("--seeds", type=int, default=3)
     parser.add_argument("--episodes", type=int, default=60, help="per agent, seed and stage")
     parser.add_argument("--eval-episodes", type=int, default=50, help="held-out scenes")
+    parser.add_argument(
+        "--curve-every", type=int, default=None,
+        help="episodes between held-out evaluations of the curve (default: episodes / 6)",
+    )  # fmt: skip
+    parser.add_argument("--curve-scenes", type=int, default=20, help="held-out scenes per point")
     parser.add_argument("--scenes", default="scripted", choices=["scripted", "demos"])
     parser.add_argument("--actions", default="end_effector", choices=["end_effector", "joint"])
     parser.add_argument("--demo-episodes", type=int, default=100)
@@ -153,6 +186,8 @@ def main(argv: list[str] | None = None) -> dict[str, Any]:
     parser.add_argument("--progress", action=argparse.BooleanOptionalAction, default=False)
     args = parser.parse_args(argv)
     args.agents = args.agents.split(",")
+    if args.curve_every is None:
+        args.curve_every = max(1, args.episodes // 6)
     unknown = sorted(set(args.agents) - {"oracle", *METHODS})
     if unknown:
         parser.error(f"unknown agents {unknown}: choose from oracle, {', '.join(METHODS)}")
@@ -183,7 +218,7 @@ def main(argv: list[str] | None = None) -> dict[str, Any]:
 
     results: dict[str, Any] = {"args": vars(args), "box_probe_r2": probes, "stages": {}}
     for stage in args.stages.split(","):
-        rows, curves = {}, {}
+        rows, curves, heldout = {}, {}, {}
         for setting in settings:
             demo_episodes = args.demo_episodes if setting == "demos" else 0
             for agent in args.agents:
@@ -200,6 +235,8 @@ def main(argv: list[str] | None = None) -> dict[str, Any]:
                         actions=args.actions,
                         episodes=args.episodes,
                         eval_episodes=args.eval_episodes,
+                        curve_every=args.curve_every,
+                        curve_scenes=args.curve_scenes,
                         demo_episodes=demo_episodes,
                         demo_cloning=args.demo_cloning if demo_episodes else 0.0,
                         action_noise=args.action_noise,
@@ -209,8 +246,11 @@ def main(argv: list[str] | None = None) -> dict[str, Any]:
                     result = train_agent(config)
                     runs.append(result)
                     curves.setdefault(f"{agent}, {setting}", []).append(_curve(config.run_dir()))
+                    heldout.setdefault(f"{agent}, {setting}", []).append(
+                        result.get("heldout_curve", [])
+                    )
                 rows[f"{setting}/{agent}"] = _row(setting, agent, runs)
-        _plot(curves, out / f"success-{stage}.png", f"DDPG + HER, {stage} stage")
+        _plot(heldout, curves, out / f"success-{stage}.png", f"DDPG + HER, {stage} stage")
         results["stages"][stage] = rows
     results["wall_s"] = time.perf_counter() - started
     (out / "results.json").write_text(json.dumps(results, indent=2))
