@@ -10,9 +10,10 @@ import numpy as np
 import pytest
 import torch
 from clfd import data
+from clfd.config import TrainConfig
 from clfd.embed import Encoder, load_checkpoint
 from clfd.evaluate import alignment_error, split_alignment_error
-from clfd.train import TrainConfig, train
+from clfd.train import train
 
 
 @pytest.fixture(scope="module")
@@ -120,19 +121,6 @@ def test_runs_and_checkpoints_from_before_resolved_configs_still_resume_and_load
     assert json.loads((old / "config.json").read_text())["cameras"] == ["front", "wrist", "top"]
 
 
-def test_the_old_names_still_import_from_clfd_train_for_one_release(tiny_demos, run):
-    from clfd import train as old
-    from clfd.sampling import Preprocess
-
-    assert old.load_checkpoint is load_checkpoint and old.TrainConfig is TrainConfig
-    model, config = load_checkpoint(run / "best.pt")
-    store = data.DemoStore(tiny_demos)
-    with pytest.warns(DeprecationWarning, match="embed_frames is deprecated"):
-        before = old.embed_frames(model, store, Preprocess(32), [1], ["front"])
-    after = Encoder(model, config).embed_demos(store, [1], ["front"])
-    np.testing.assert_array_equal(before[0][0], after[0][0])
-
-
 def test_runs_and_checkpoints_with_the_flat_settings_of_before_17_still_resume_and_load(
     tiny_demos, run, tmp_path
 ):
@@ -168,20 +156,3 @@ def test_runs_and_checkpoints_with_the_flat_settings_of_before_17_still_resume_a
     # A changed setting of the run's own method is still "other settings", by its flag's name.
     with pytest.raises(clfd.DataError, match="other settings.*temperature: 0.5 -> 0.25"):
         train(TrainConfig.from_dict({**record, "out": str(old), "epochs": 3, "temperature": 0.25}))
-
-
-def test_the_names_17_moved_still_work_for_one_release_with_a_warning():
-    import importlib
-    import sys
-
-    from clfd import sampling
-
-    sys.modules.pop("clfd.datasets", None)
-    with pytest.warns(DeprecationWarning, match="clfd.datasets is deprecated"):
-        old = importlib.import_module("clfd.datasets")
-    assert old.EpochPlan is sampling.EpochPlan and old.Preprocess is sampling.Preprocess
-    config = TrainConfig(data="x", method="cmc")
-    with pytest.warns(DeprecationWarning, match="use TrainConfig.cmc.negatives"):
-        assert config.cmc_negatives == config.cmc.negatives == 1024
-    with pytest.raises(AttributeError):
-        config.no_such_setting  # noqa: B018

@@ -16,9 +16,10 @@ import numpy as np
 import pytest
 import torch
 from clfd import DataError, cli, rundir
+from clfd.config import TrainConfig
 from clfd.reproduce import PROFILES, fit_to_budget
 from clfd.rl import RLConfig, load_agent, train_agent
-from clfd.train import TrainConfig, train
+from clfd.train import train
 
 
 class RunsACommand:
@@ -203,7 +204,7 @@ def test_an_rl_checkpoint_restores_networks_optimisers_and_replay_buffer(
         else:
             assert a == b, where
 
-    same({k: v for k, v in saved.items() if k != "episodes"}, _agent_state(model))
+    same({k: v for k, v in saved.items() if k not in ("episodes", "curve")}, _agent_state(model))
     assert saved["num_timesteps"] >= 16 and int(saved["replay"]["pos"]) > 0
     # The resumed run finishes from it: two more episodes, the first two rows kept.
     run = tmp_path / "resumed"

@@ -11,10 +11,11 @@ import pytest
 import torch
 from clfd import metrics, suite
 from clfd.cli import main as cli
-from clfd.config import TCCSettings
+from clfd.config import TCCSettings, TrainConfig
 from clfd.data import DemoStore
+from clfd.embed import load_checkpoint
 from clfd.losses import tcc_loss
-from clfd.train import TrainConfig, load_checkpoint, train
+from clfd.train import train
 
 
 def _curve(n: int, dim: int = 8, seed: int = 0) -> np.ndarray:

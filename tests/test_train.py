@@ -13,12 +13,12 @@ import pytest
 import torch
 import torchvision
 from clfd import DataError, data
-from clfd.config import CLfDSettings
-from clfd.embed import Encoder
+from clfd.config import CLfDSettings, TrainConfig, load_config
+from clfd.embed import Encoder, load_checkpoint
 from clfd.encoders import ProjectionHead, build_encoder
 from clfd.losses import CMCLoss, nt_xent, tcc_loss, triplet_loss
 from clfd.sampling import EpochPlan, FrameIndex, Preprocess, SequencePlan, ViewPairs
-from clfd.train import TrainConfig, load_checkpoint, load_config, resolve_bf16, train
+from clfd.train import resolve_bf16, train
 
 
 @pytest.mark.parametrize("name", ["resnet18", "tcn"])

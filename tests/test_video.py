@@ -10,8 +10,9 @@ import matplotlib.image
 import numpy as np
 import pytest
 from clfd import DataError, data
+from clfd.config import TrainConfig
 from clfd.evaluate import StageSet
-from clfd.train import TrainConfig, train
+from clfd.train import train
 from clfd.video import import_videos
 
 SIDE, FRAMES = 32, 24

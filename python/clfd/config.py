@@ -10,7 +10,6 @@ import math
 import os
 import pathlib
 import tomllib
-import warnings
 from dataclasses import dataclass, field
 from typing import TYPE_CHECKING, Any
 
@@ -200,18 +199,6 @@ class TrainConfig:
             value = getattr(self, method)
             if isinstance(value, dict):
                 setattr(self, method, cls(**value))
-
-    def __getattr__(self, name: str) -> Any:
-        # Only called for names that are not attributes: the flat names of before #17.
-        if name in FLAT_SETTINGS:
-            method, setting = FLAT_SETTINGS[name]
-            warnings.warn(
-                f"TrainConfig.{name} is deprecated: use TrainConfig.{method}.{setting}",
-                DeprecationWarning,
-                stacklevel=2,
-            )
-            return getattr(getattr(self, method), setting)
-        raise AttributeError(f"{type(self).__name__!r} object has no attribute {name!r}")
 
     @property
     def settings(self) -> MethodSettings:

@@ -1,6 +1,6 @@
 """What training samples and how it reaches the network (torch data sets over the demo store):
-CLfD pairs, TCN triplets, CMC's indexed pairs and TCC's sequences. (``clfd.datasets`` before #17;
-``clfd.data`` is the demo store itself.)
+CLfD pairs, TCN triplets, CMC's indexed pairs and TCC's sequences (``clfd.data`` is the demo
+store itself).
 
 Every sample is decided up front by an :class:`EpochPlan`: for each synchronized step of the
 training split, which two cameras form the anchor-positive pair and, for TCN, which step of the

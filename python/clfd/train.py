@@ -33,7 +33,6 @@ import os
 import pathlib
 import sys
 import time
-import warnings
 from collections.abc import Sequence
 from dataclasses import dataclass
 from typing import Any
@@ -47,14 +46,11 @@ from tqdm import tqdm
 import clfd
 from clfd import flags, rundir
 from clfd.board import TrainBoard, val_projection
-from clfd.config import METHODS, TrainConfig, load_config
+from clfd.config import TrainConfig, load_config
 from clfd.data import DemoStore, check_generator
-from clfd.embed import Encoder, device_named, load_checkpoint, read_checkpoint
-from clfd.embed import embed_split as embed_split
+from clfd.embed import Encoder, device_named, read_checkpoint
 from clfd.encoders import ProjectionHead, build_encoder
 from clfd.evaluate import alignment_error
-from clfd.evaluate import alignment_errors as alignment_errors
-from clfd.evaluate import unit_rows as unit_rows
 from clfd.losses import CMCLoss, nt_xent, tcc_loss, triplet_loss
 from clfd.sampling import (
     EpochPlan,
@@ -67,10 +63,7 @@ from clfd.sampling import (
     identity_collate,
 )
 
-# METHODS, TrainConfig, load_config (now in clfd.config), load_checkpoint, embed_split (now in
-# clfd.embed), alignment_errors and unit_rows (now in clfd.evaluate) stay importable from here
-# for one more release.
-__all__ = ["METHODS", "TrainConfig", "embed_frames", "load_checkpoint", "load_config", "train"]
+__all__ = ["TrainResult", "train"]
 
 # Settings that may change when a run is resumed (the rest must match the run's config.json).
 RESUMABLE_CHANGES = {"epochs", "progress", "workers", "out", "device", "tensorboard"}
@@ -585,33 +578,6 @@ def main(argv: list[str] | None = None) -> int:
     if dist.is_initialized():
         dist.destroy_process_group()
     return 0
-
-
-# ----------------------------------------------------------------------------------------------
-# Deprecated
-
-
-def embed_frames(
-    encoder: nn.Module,
-    store: DemoStore,
-    preprocess: Preprocess,
-    demos: Sequence[int],
-    cameras: Sequence[str],
-    *,
-    batch_size: int = 128,
-    bf16: bool = False,
-    progress: bool = False,
-) -> list[list[np.ndarray]]:
-    """Deprecated: ``Encoder(model, config).embed_demos(store, demos, cameras)``
-    (:class:`clfd.embed.Encoder`), which takes the preprocessing from the config."""
-    warnings.warn(
-        "clfd.train.embed_frames is deprecated: use clfd.embed.Encoder(...).embed_demos",
-        DeprecationWarning,
-        stacklevel=2,
-    )
-    config = TrainConfig(image_size=preprocess.image_size, normalization=preprocess.normalization)
-    inference = Encoder(encoder, config, bf16=bf16, batch_size=batch_size)
-    return inference.embed_demos(store, demos, cameras, progress=progress)
 
 
 if __name__ == "__main__":

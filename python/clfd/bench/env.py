@@ -23,8 +23,9 @@ import numpy as np
 import torch
 
 from clfd import _native, data
+from clfd.config import TrainConfig
 from clfd.env import PandaPickPlaceEnv, make_vector_env
-from clfd.train import TrainConfig, train
+from clfd.train import train
 
 
 def _rate(step, seconds: float, per_call: int = 1) -> float:

@@ -41,7 +41,8 @@ METHODS = ("clfd", "tcn", "cmc")
 
 def _encoders(args: argparse.Namespace, data_path: pathlib.Path, out: pathlib.Path) -> dict:
     """Checkpoint per embedding method: given, or trained here with a TCN backbone."""
-    from clfd.train import TrainConfig, train
+    from clfd.config import TrainConfig
+    from clfd.train import train
 
     given = dict(item.split("=", 1) for item in args.encoder)
     checkpoints = {}

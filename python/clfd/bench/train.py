@@ -26,12 +26,12 @@ from torch.utils.flop_counter import FlopCounterMode
 
 from clfd import data, metrics
 from clfd.bench.metrics import LANES, cpu_clock_ghz
+from clfd.config import TrainConfig
 from clfd.encoders import ProjectionHead, build_encoder
 from clfd.losses import CMCLoss
 from clfd.sampling import EpochPlan, FrameIndex, Preprocess, ViewPairs
 from clfd.train import (
     Trainable,
-    TrainConfig,
     _cpu_has_fast_bf16,
     _loss,
     prepare_for_training,
