@@ -212,8 +212,10 @@ def trained(tiny_demos, tmp_path_factory):
 
 def test_the_suite_reports_every_figure_on_simulated_demos(tiny_demos, trained, tmp_path):
     out = tmp_path / "suite.json"
+    # No --seen: the cameras the encoder trained on (front, top); the first three of the store
+    # were the default, which took the unseen wrist camera for a seen one.
     code = cli(["evaluate", "--checkpoint", trained, "--data", tiny_demos, "--suite",
-                "--seen", "front,top", "--seeds", "0,1", "--out", str(out)])  # fmt: skip
+                "--seeds", "0,1", "--out", str(out)])  # fmt: skip
     assert code == 0
     result = json.loads(out.read_text())
     run = result["suite"]["runs"][0]

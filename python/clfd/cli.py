@@ -156,7 +156,7 @@ def evaluate(args: argparse.Namespace) -> int:
 
     store = DemoStore(args.data)
     check_generator(store)
-    seen = args.seen.split(",") if args.seen else list(store.cameras[:3])
+    given = args.seen.split(",") if args.seen else None
     try:
         seeds = [int(x) for x in args.seeds.split(",") if x.strip()]
     except ValueError:
@@ -167,6 +167,15 @@ def evaluate(args: argparse.Namespace) -> int:
     for checkpoint in args.checkpoint:
         encoder = Encoder.load(checkpoint)
         config = encoder.config
+        # Seen means what the encoder was trained on (the first three of the store, the old
+        # default, gave wrist, front, top for encoders trained on front, top, overhead).
+        seen = given or list(config.cameras)
+        missing = sorted(set(seen) - set(store.cameras))
+        if missing:
+            raise clfd.InvalidInputError(
+                f"{args.data} has no camera {', '.join(missing)} (seen cameras of {checkpoint}; "
+                "--seen picks others)"
+            )
         error = alignment_error(encoder, store, seen)["normalised"]
         errors.append(error)
         print(
@@ -246,7 +255,9 @@ def main(argv: list[str] | None = None) -> int:
     ev.add_argument("--checkpoint", required=True, nargs="+", help="best.pt of one or more runs")
     ev.add_argument("--data", required=True, help="data set directory")
     ev.add_argument("--suite", action="store_true", help="also run the temporal suite")
-    ev.add_argument("--seen", default=None, help="seen cameras (default: the first 3)")
+    ev.add_argument(
+        "--seen", default=None, help="seen cameras (default: those each encoder trained on)"
+    )
     ev.add_argument("--seeds", default="0,1,2", help="label-draw seeds for the suite")
     ev.add_argument("--out", default=None, help="write the results here (.json)")
     rep = commands.add_parser(
