@@ -318,3 +318,30 @@ def test_reproduces_files_crafted_or_cut_are_refused_or_recomputed_without_runni
     os.mkfifo(fifo)
     with pytest.raises(DataError, match="not a regular file"):
         rundir.read_json(fifo)  # opened, it would hang
+
+
+def test_links_planted_in_a_run_directory_are_never_written_through(
+    small_demos, tiny_demos, tmp_path
+):
+    # Every temporary and final file was opened with open(..., "w"): a link named like one of
+    # them in a directory someone sent you made the run overwrite the file it points to.
+    def plant(run: pathlib.Path, names: list[str]) -> list[pathlib.Path]:
+        run.mkdir()
+        victims = []
+        for name in names:
+            victim = tmp_path / f"victim-{run.name}-{name}"
+            victim.write_text("keep me")
+            (run / name).symlink_to(victim)
+            victims.append(victim)
+        return victims
+
+    victims = plant(tmp_path / "train", ["config.json.partial", "last.pt.partial",
+                                        "best.pt.partial", "metrics.jsonl"])  # fmt: skip
+    train(TrainConfig(data=tiny_demos, out=str(tmp_path / "train"), cameras=["front", "top"],
+                      batch_size=16, epochs=1, frame_stride=2, progress=False,
+                      tensorboard=False))  # fmt: skip
+    victims += plant(tmp_path / "rl", ["episodes.csv.partial", "checkpoint.pt.partial",
+                                      "demos.partial.npz", "policy.pt.partial"])  # fmt: skip
+    train_agent(RLConfig(data=small_demos, out=str(tmp_path / "rl"), **RL))
+    assert all(v.read_text() == "keep me" for v in victims)
+    assert (tmp_path / "train/best.pt").is_file() and (tmp_path / "rl/policy.pt").is_file()

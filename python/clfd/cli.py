@@ -12,7 +12,7 @@ from dataclasses import dataclass, field
 import numpy as np
 
 import clfd
-from clfd import flags, metrics
+from clfd import flags, metrics, rundir
 
 
 def info() -> None:
@@ -199,7 +199,8 @@ def evaluate(args: argparse.Namespace) -> int:
     if args.out:
         path = pathlib.Path(args.out)
         path.parent.mkdir(parents=True, exist_ok=True)
-        path.write_text(suite.dumps(summary) if args.suite else json.dumps(summary, indent=2))
+        text = suite.dumps(summary) if args.suite else json.dumps(summary, indent=2)
+        rundir.write_text(path, text)
         print(f"wrote {path}")
     return 0
 

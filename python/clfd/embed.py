@@ -304,9 +304,9 @@ def embed_split(
     path.parent.mkdir(parents=True, exist_ok=True)
     tmp = path.with_name(path.name + ".partial.npz")
     try:
-        with rundir.writing(path):
+        with rundir.writing(path), rundir.open_new(tmp) as f:
             np.savez(
-                tmp,
+                f,
                 embeddings=np.concatenate([np.stack(views, axis=1) for views in per_demo]),
                 demo=np.concatenate([np.full(infos[d]["steps"], infos[d]["index"]) for d in demos]),
                 step=np.concatenate([np.arange(infos[d]["steps"]) for d in demos]),

@@ -619,7 +619,7 @@ def write_report(
         "",
     ]
     path = out / "report.md"
-    path.write_text("\n".join(lines))
+    rundir.write_text(path, "\n".join(lines))
     return path
 
 

@@ -18,7 +18,6 @@ from __future__ import annotations
 
 import argparse
 import dataclasses
-import json
 import math
 import os
 import pathlib
@@ -301,7 +300,7 @@ def _reproduce(
     data_dir: str | os.PathLike[str] | None,
     progress: bool,
 ) -> pathlib.Path:
-    (out / "profile.json").write_text(json.dumps(dataclasses.asdict(profile), indent=2))
+    rundir.write_json(out / "profile.json", dataclasses.asdict(profile))
     wall: dict[str, float] = {}
     say = (lambda msg: print(msg, file=sys.stderr, flush=True)) if progress else (lambda m: None)
 
@@ -355,8 +354,8 @@ def _reproduce(
         say("[5/5] temporal evaluation suite")
         suites = suite.evaluate_runs(out, store, runs, seen=seen, seeds=profile.seeds, say=say)
         suite.add_to_report(path, suite.report_section(suites))
-    (out / "results.json").write_text(
-        json.dumps({"runs": results, "stage_baselines": baselines, "rl": rl_rows}, indent=2)
+    rundir.write_json(
+        out / "results.json", {"runs": results, "stage_baselines": baselines, "rl": rl_rows}
     )
     return path
 

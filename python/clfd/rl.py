@@ -38,7 +38,6 @@ from __future__ import annotations
 import argparse
 import csv
 import dataclasses
-import json
 import os
 import pathlib
 import sys
@@ -479,13 +478,13 @@ def _episode_logger(
 
         def save(self) -> None:
             tmp = path.with_name(path.name + ".partial")
-            with open(tmp, "w", newline="") as f:
+            with rundir.open_new(tmp, "w", newline="") as f:
                 writer = csv.DictWriter(f, ["episode", "steps", "reward", "success", "scene_seed"])
                 writer.writeheader()
                 writer.writerows(self.rows)
             if self.curve:
                 curve = path.with_name("heldout.csv")
-                with open(curve.with_name("heldout.csv.partial"), "w", newline="") as f:
+                with rundir.open_new(curve.with_name("heldout.csv.partial"), "w", newline="") as f:
                     writer = csv.DictWriter(f, list(self.curve[0]))
                     writer.writeheader()
                     writer.writerows(self.curve)
@@ -600,7 +599,7 @@ def _save_tensors(state: dict[str, Any], path: pathlib.Path) -> None:
     import torch
 
     tmp = path.with_name(path.name + ".partial")
-    with open(tmp, "wb") as f:
+    with rundir.open_new(tmp) as f:
         torch.save(state, f)
         f.flush()
         os.fsync(f.fileno())
@@ -797,7 +796,7 @@ def _read_result(path: pathlib.Path) -> dict[str, Any]:
 
 
 def _train_holding_the_run(config: RLConfig, run_dir: pathlib.Path, single, env, eval_env):
-    (run_dir / "config.json").write_text(json.dumps(dataclasses.asdict(config), indent=2))
+    rundir.write_json(run_dir / "config.json", dataclasses.asdict(config))
     started = time.perf_counter()
 
     checkpoint = run_dir / "checkpoint.pt"
@@ -827,7 +826,8 @@ def _train_holding_the_run(config: RLConfig, run_dir: pathlib.Path, single, env,
             )
             model.set_demos(obs, actions, config.demo_cloning)
             tmp = run_dir / "demos.partial.npz"
-            np.savez(tmp, actions=actions, **{f"obs/{k}": v for k, v in obs.items()})
+            with rundir.open_new(tmp) as f:
+                np.savez(f, actions=actions, **{f"obs/{k}": v for k, v in obs.items()})
             os.replace(tmp, run_dir / "demos.npz")
     log = _episode_logger(
         run_dir / "episodes.csv", config.episodes, config.progress, episodes, curve
@@ -884,7 +884,7 @@ def _train_holding_the_run(config: RLConfig, run_dir: pathlib.Path, single, env,
     plot_rewards({label: rewards}, run_dir / "rewards.png", f"{config.stage} stage")
     if log.curve:
         plot_heldout({label: [log.curve]}, run_dir / "heldout.png", f"{config.stage} stage")
-    (run_dir / "result.json").write_text(json.dumps(result, indent=2))
+    rundir.write_json(run_dir / "result.json", result)
     for leftover in (checkpoint, run_dir / "demos.npz"):
         leftover.unlink(missing_ok=True)  # the run is complete: policy.pt is what stays
     return result

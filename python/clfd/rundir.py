@@ -37,8 +37,13 @@ __all__ = [
     "load_arrays",
     "load_tensors",
     "one_line",
+    "open_new",
+    "read_cache",
     "read_json",
     "read_text",
+    "write_json",
+    "write_text",
+    "writing",
 ]
 
 LOCK_NAME = ".clfd-lock"
@@ -175,14 +180,28 @@ def writing(path: str | os.PathLike[str], after: str = "free space and rerun") -
         raise
 
 
-def write_json(path: str | os.PathLike[str], value: Any) -> None:
-    """Writes ``value`` as JSON through a temporary file: a kill never leaves half a file."""
+def open_new(path: str | os.PathLike[str], mode: str = "wb", **kwargs: Any) -> Any:
+    """Opens a temporary file clfd is about to fill: whatever is at ``path`` (a killed run's
+    leftover, or a link planted in a directory someone sent you) is removed first, and the
+    file is created exclusively (``O_EXCL``), so nothing is ever written through a link."""
+    path = pathlib.Path(path)
+    path.unlink(missing_ok=True)
+    return open(path, mode.replace("w", "x"), **kwargs)
+
+
+def write_text(path: str | os.PathLike[str], text: str) -> None:
+    """Writes ``text`` through a temporary file renamed over ``path``: a kill never leaves
+    half a file, and a link planted at ``path`` is replaced, not written through."""
     path = pathlib.Path(path)
     tmp = path.with_name(path.name + ".partial")
-    tmp.unlink(missing_ok=True)  # a planted symlink is removed, never written through
-    with open(tmp, "x", encoding="utf-8") as f:
-        json.dump(value, f, indent=2)
+    with open_new(tmp, "w", encoding="utf-8") as f:
+        f.write(text)
     os.replace(tmp, path)
+
+
+def write_json(path: str | os.PathLike[str], value: Any) -> None:
+    """Writes ``value`` as indented JSON (:func:`write_text`)."""
+    write_text(path, json.dumps(value, indent=2))
 
 
 def load_tensors(path: str | os.PathLike[str]) -> dict[str, Any]:

@@ -580,8 +580,8 @@ def evaluate_runs(
             }
             cached.parent.mkdir(parents=True, exist_ok=True)
             partial = cached.with_name(cached.name + ".partial")
-            partial.unlink(missing_ok=True)
-            partial.write_text(dumps(result))
+            with rundir.open_new(partial, "w") as f:
+                f.write(dumps(result))
             os.replace(partial, cached)  # a kill never leaves half a cache
         grouped.setdefault(f"{method}/{encoder_name}", []).append(_nan_from_null(result))
     return grouped
@@ -610,4 +610,4 @@ def add_to_report(report: pathlib.Path, section: Sequence[str]) -> None:
         del lines[start:end]
     at = lines.index("## Pictures") if "## Pictures" in lines else len(lines)
     lines[at:at] = list(section)
-    report.write_text("\n".join(lines) + "\n")
+    rundir.write_text(report, "\n".join(lines) + "\n")

@@ -253,7 +253,7 @@ def _save_atomically(state: dict[str, Any], path: pathlib.Path) -> None:
     tmp = path.with_name(path.name + ".partial")
     try:
         with rundir.writing(path, "the previous checkpoint is intact: free space and rerun"):
-            with open(tmp, "wb") as f:
+            with rundir.open_new(tmp) as f:
                 torch.save(state, f)
                 f.flush()
                 os.fsync(f.fileno())
@@ -278,7 +278,7 @@ def _read_history(run_dir: pathlib.Path, upto_epoch: int) -> list[dict[str, Any]
             raise clfd.DataError(f"{path} has a line that is not a clfd log row: {line[:80]!r}")
         if row["epoch"] <= upto_epoch:
             rows.append(row)
-    path.write_text("".join(json.dumps(r) + "\n" for r in rows))
+    rundir.write_text(path, "".join(json.dumps(r) + "\n" for r in rows))
     return rows
 
 
@@ -340,7 +340,7 @@ def _train(config: TrainConfig) -> TrainResult:
     if rank == 0:
         _check_resumable(run_dir, config, store)
         run_dir.mkdir(parents=True, exist_ok=True)
-        (run_dir / "config.json").write_text(json.dumps(config.record(), indent=2))
+        rundir.write_json(run_dir / "config.json", config.record())
 
     # What a method trains or keeps besides the encoder: CLfD's projection head, CMC's memory
     # banks; the other methods build neither.
@@ -382,7 +382,9 @@ def _train(config: TrainConfig) -> TrainResult:
                 f"{last_path} is not a checkpoint of this run ({rundir.one_line(e)})"
             ) from None
         history = _read_history(run_dir, upto_epoch=start_epoch)
-    elif cmc is not None:
+    elif rank == 0:  # a fresh run: a log left without its checkpoint is stale (or planted)
+        rundir.write_text(run_dir / "metrics.jsonl", "")
+    if not last_path.exists() and cmc is not None:
         # A bank entry is written only when its (camera, step) is sampled: at small budgets most
         # stay at their random start and CMC learns nothing. Start from the untrained encoder's
         # embeddings instead (the reference CMC starts random but trains for hundreds of epochs).

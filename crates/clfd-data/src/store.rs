@@ -313,7 +313,13 @@ impl DemoStore {
             static WRITERS: std::sync::atomic::AtomicU64 = std::sync::atomic::AtomicU64::new(0);
             let n = WRITERS.fetch_add(1, std::sync::atomic::Ordering::Relaxed);
             let tmp = dir.join(format!("{MANIFEST}.{}-{n}.partial", std::process::id()));
-            std::fs::write(&tmp, text).map_err(|e| DataError::io(&tmp, e))?;
+            let mut file = std::fs::OpenOptions::new()
+                .write(true)
+                .create_new(true)
+                .open(&tmp)
+                .map_err(|e| DataError::io(&tmp, e))?;
+            std::io::Write::write_all(&mut file, text.as_bytes())
+                .map_err(|e| DataError::io(&tmp, e))?;
             let published = std::fs::hard_link(&tmp, &path);
             let _ = std::fs::remove_file(&tmp);
             match published {

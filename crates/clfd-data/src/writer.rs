@@ -161,7 +161,12 @@ impl DemoWriter {
         static WRITERS: std::sync::atomic::AtomicU64 = std::sync::atomic::AtomicU64::new(0);
         let n = WRITERS.fetch_add(1, std::sync::atomic::Ordering::Relaxed);
         let partial = path.with_extension(format!("mcap.{}-{n}.partial", std::process::id()));
-        let file = File::create(&partial).map_err(|e| DataError::io(&partial, e))?;
+        // create_new: a planted file or link of that name is refused, never written through.
+        let file = std::fs::OpenOptions::new()
+            .write(true)
+            .create_new(true)
+            .open(&partial)
+            .map_err(|e| DataError::io(&partial, e))?;
         let mcap_error = |e: mcap::McapError| DataError::writing(&partial, e);
         let mut writer = mcap::WriteOptions::new()
             .compression(Some(mcap::Compression::Zstd))
