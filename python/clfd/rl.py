@@ -479,13 +479,13 @@ def _episode_logger(
         def save(self) -> None:
             tmp = path.with_name(path.name + ".partial")
             with rundir.open_new(tmp, "w", newline="") as f:
-                writer = csv.DictWriter(f, ["episode", "steps", "reward", "success", "scene_seed"])
+                writer = csv.DictWriter(f, list(EPISODE_FIELDS))
                 writer.writeheader()
                 writer.writerows(self.rows)
             if self.curve:
                 curve = path.with_name("heldout.csv")
                 with rundir.open_new(curve.with_name("heldout.csv.partial"), "w", newline="") as f:
-                    writer = csv.DictWriter(f, list(self.curve[0]))
+                    writer = csv.DictWriter(f, list(CURVE_FIELDS))
                     writer.writeheader()
                     writer.writerows(self.curve)
                 os.replace(curve.with_name("heldout.csv.partial"), curve)
@@ -497,35 +497,18 @@ def _episode_logger(
     return EpisodeLog()
 
 
-def _checkpointed_curve(state: dict[str, Any], path: pathlib.Path) -> list[dict[str, Any]]:
-    """The held-out curve's points a checkpoint carries (none in one made before the curve)."""
-    try:
-        return [
-            {
-                "episode": int(r["episode"]),
-                "env_steps": int(r["env_steps"]),
-                "success_rate": float(r["success_rate"]),
-                "mean_reward": float(r["mean_reward"]),
-            }
-            for r in state.get("curve", [])
-        ]
-    except (KeyError, TypeError, ValueError) as e:
-        raise DataError(f"{path} is not a checkpoint of this run ({e!r})") from None
+# The rows a checkpoint carries beside the agent: episodes.csv's and the held-out curve's.
+EPISODE_FIELDS = {"episode": int, "steps": int, "reward": float, "success": int, "scene_seed": int}
+CURVE_FIELDS = {"episode": int, "env_steps": int, "success_rate": float, "mean_reward": float}
 
 
-def _checkpointed_episodes(state: dict[str, Any], path: pathlib.Path) -> list[dict[str, Any]]:
-    """The episode rows a checkpoint carries; anything but the numbers clfd writes is refused."""
+def _checkpointed_rows(
+    state: dict[str, Any], key: str, fields: dict[str, type], path: pathlib.Path
+) -> list[dict[str, Any]]:
+    """``state[key]``'s rows, each of ``fields`` converted to its type; anything else is
+    refused, naming the file."""
     try:
-        return [
-            {
-                "episode": int(r["episode"]),
-                "steps": int(r["steps"]),
-                "reward": float(r["reward"]),
-                "success": int(r["success"]),
-                "scene_seed": int(r["scene_seed"]),
-            }
-            for r in state["episodes"]
-        ]
+        return [{k: kind(r[k]) for k, kind in fields.items()} for r in state.get(key, [])]
     except (KeyError, TypeError, ValueError) as e:
         raise DataError(f"{path} is not a checkpoint of this run ({e!r})") from None
 
@@ -805,8 +788,8 @@ def _train_holding_the_run(config: RLConfig, run_dir: pathlib.Path, single, env,
     curve: list[dict[str, Any]] = []
     if checkpoint.exists():
         state = rundir.load_tensors(checkpoint)
-        episodes = _checkpointed_episodes(state, checkpoint)
-        curve = _checkpointed_curve(state, checkpoint)
+        episodes = _checkpointed_rows(state, "episodes", EPISODE_FIELDS, checkpoint)
+        curve = _checkpointed_rows(state, "curve", CURVE_FIELDS, checkpoint)
         rows = _replay_rows(state, checkpoint)  # per environment
         model = _build_model(config, env, single.max_steps, rows * config.envs)
         _restore_agent(model, state, checkpoint)
