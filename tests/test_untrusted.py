@@ -416,3 +416,24 @@ def test_random_mutations_of_the_manifest(tmp_path_factory, tmp_path, capsys, se
         if code == 2:
             assert len(err) == 1 and err[0].startswith(f"clfd {command}: error: "), err
     _outside_untouched(tmp_path, before)
+
+
+def test_a_full_disk_during_an_export_names_the_file(tmp_path, capsys):
+    # [Errno 28] without the file, though the README promises it is named.
+    if os.geteuid() != 0:
+        pytest.skip("mounting a small tmpfs needs root")
+    demos = tmp_path / "demos"
+    data.generate(demos, demos=2, resolution=SIDE, cameras=["front"], splits=(1, 1, 0),
+                  robot_urdf=None, jobs=1, progress=False)  # fmt: skip
+    mount = tmp_path / "full"
+    mount.mkdir()
+    mounted = subprocess.run(["mount", "-t", "tmpfs", "-o", "size=48k", "tmpfs", str(mount)])
+    if mounted.returncode != 0:
+        pytest.skip("this machine does not let us mount a tmpfs")
+    try:
+        assert cli.main(["export-lerobot", str(demos), "--out", str(mount / "exp")]) == 2
+        err = [x for x in capsys.readouterr().err.splitlines() if not x.startswith("export:")]
+        assert len(err) == 1 and err[0].startswith("clfd export-lerobot: error:"), err
+        assert f"the disk is full writing {mount / 'exp'}" in err[0], err
+    finally:
+        subprocess.run(["umount", str(mount)], check=False)

@@ -24,8 +24,8 @@ pub use error::DataError;
 pub use messages::{ImageEncoding, TaskState, Topics, PHASES};
 pub use reader::{DemoFile, DemoMetadata, DemoStates};
 pub use store::{
-    demo_file_name, time_origin_now, DemoInfo, DemoStore, Manifest, RobotInfo, Split,
-    FORMAT_VERSION,
+    demo_file_name, is_safe_name, time_origin_now, DemoInfo, DemoStore, Manifest, RobotInfo, Split,
+    FORMAT_VERSION, MAX_DEMOS,
 };
 pub use writer::{CameraIntrinsics, DemoWriter, FramePose, RobotRecord, StepRecord};
 

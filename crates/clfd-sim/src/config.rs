@@ -401,6 +401,14 @@ impl SceneConfig {
         }
         let mut names = std::collections::HashSet::new();
         for cam in &self.cameras {
+            // The name becomes a topic and, in an export, a folder (#33).
+            if !clfd_data::is_safe_name(&cam.name) {
+                return Err(SimError::Config(format!(
+                    "camera {:?} is not a safe name (letters, digits, '_', '.', '-'; at most \
+                     64 characters, not starting with '.' or '-')",
+                    cam.name
+                )));
+            }
             if !names.insert(cam.name.as_str()) {
                 return Err(SimError::Config(format!(
                     "camera {:?} is defined twice",
