@@ -432,7 +432,7 @@ def test_a_full_disk_during_an_export_names_the_file(tmp_path, capsys):
         pytest.skip("this machine does not let us mount a tmpfs")
     try:
         assert cli.main(["export-lerobot", str(demos), "--out", str(mount / "exp")]) == 2
-        err = [x for x in capsys.readouterr().err.splitlines() if not x.startswith("export:")]
+        err = [x for x in capsys.readouterr().err.splitlines() if x and not x.startswith("export:")]
         assert len(err) == 1 and err[0].startswith("clfd export-lerobot: error:"), err
         assert f"the disk is full writing {mount / 'exp'}" in err[0], err
     finally:
