@@ -11,7 +11,8 @@ import tempfile
 import gymnasium as gym
 import numpy as np
 import pytest
-from clfd import _native, data
+from clfd import InvalidInputError, _native, data
+from clfd.config import TrainConfig
 from clfd.env import (
     ENV_ID,
     EVAL_SEEDS,
@@ -25,7 +26,7 @@ from clfd.env import (
     stage_success,
 )
 from clfd.rl import RLConfig, main, train_agent
-from clfd.train import TrainConfig, train
+from clfd.train import train
 
 
 @pytest.fixture(scope="module")
@@ -608,3 +609,35 @@ def test_the_held_out_curve_measures_the_same_scenes_without_noise_and_survives_
     again = evaluate_policy(agent, env, 2, seed=10_000)  # the same scenes, the same policy
     assert first == again
     assert math.isclose(first["success_rate"], curve[-1]["success_rate"])
+
+
+def test_every_agent_can_see_the_same_state_so_that_only_the_reward_differs(small_demos, encoder):
+    # #29: the oracle saw the box and was rewarded by the true distance, an embedding agent
+    # saw only the embedding: two differences at once. observation="state" gives both the
+    # oracle's features and the goal pad's position; the goal (and so the reward) stays theirs.
+    rewarded_by_embedding = _env(small_demos, encoder=encoder, observation="state")
+    oracle = _env(small_demos, goal="box", observation="state")
+    a, _ = rewarded_by_embedding.reset(
+        seed=0, options={"demo": rewarded_by_embedding.goal_demos[0]}
+    )
+    b, _ = oracle.reset(seed=0, options={"demo": oracle.goal_demos[0]})
+    np.testing.assert_allclose(a["observation"], b["observation"], atol=1e-6)
+    assert a["observation"].shape == (13 + 15,)
+    np.testing.assert_allclose(a["observation"][10:13], oracle._state["goal_position"])
+    assert a["achieved_goal"].shape == (32,) and b["achieved_goal"].shape == (3,)
+    action = np.zeros(oracle.action_space.shape, np.float32)
+    _, reward, *_ = rewarded_by_embedding.step(action)
+    obs, *_ = rewarded_by_embedding.step(action)
+    expected = -np.linalg.norm(obs["achieved_goal"] - obs["desired_goal"])
+    assert math.isfinite(reward) and reward <= 0
+    assert rewarded_by_embedding.compute_reward(obs["achieved_goal"], obs["desired_goal"], {}) == (
+        pytest.approx(expected)
+    )
+    # The embedding as the observation of an oracle-rewarded agent, and the default unchanged.
+    seeing = _env(small_demos, goal="box", encoder=encoder, observation="embedding")
+    assert seeing.observation_space["observation"].shape == (32 + 15,)
+    assert _env(small_demos, goal="box").observation_space["observation"].shape == (10 + 15,)
+    with pytest.raises(InvalidInputError, match="needs an encoder checkpoint"):
+        _env(small_demos, goal="box", observation="embedding")
+    with pytest.raises(InvalidInputError, match="observation must be one of"):
+        _env(small_demos, goal="box", observation="pixels")

@@ -73,6 +73,7 @@ from clfd.sampling import FrameIndex
 __all__ = [
     "ACTIONS",
     "GOALS",
+    "OBSERVATIONS",
     "STAGES",
     "EVAL_SEEDS",
     "SCENES",
@@ -89,6 +90,12 @@ __all__ = [
 
 STAGES = ("pick", "place")
 GOALS = ("embedding", "box", "reach")
+# What the policy observes beside the joints and gripper: "goal" follows the goal (the
+# embedding for goal="embedding", else the oracle's box and grasp point), "embedding" the
+# current image's embedding, "state" the oracle's features and the goal pad's position (what
+# XIRL's state-based agents observe). With one observation for every agent of a comparison,
+# only the reward differs (#29).
+OBSERVATIONS = ("goal", "embedding", "state")
 ACTIONS = ("end_effector", "joint")
 SCENES = ("demos", "scripted")
 # First seeds of the scripted scenes: training episodes draw theirs from [TRAINING_SEEDS,
@@ -238,6 +245,7 @@ class PandaPickPlaceEnv(gym.Env):
         encoder: str | os.PathLike[str] | None = None,
         stage: str = "pick",
         goal: str = "embedding",
+        observation: str = "goal",
         camera: str = "front",
         reward: str = "dense",
         threshold: float | None = None,
@@ -259,6 +267,12 @@ class PandaPickPlaceEnv(gym.Env):
             raise InvalidInputError(f"stage must be one of {', '.join(STAGES)}, got {stage!r}")
         if goal not in GOALS:
             raise InvalidInputError(f"goal must be one of {', '.join(GOALS)}, got {goal!r}")
+        if observation not in OBSERVATIONS:
+            raise InvalidInputError(
+                f"observation must be one of {', '.join(OBSERVATIONS)}, got {observation!r}"
+            )
+        if observation == "goal":
+            observation = "embedding" if goal == "embedding" else "oracle"
         if reward not in ("dense", "sparse"):
             raise InvalidInputError(f"reward must be dense or sparse, got {reward!r}")
         if actions not in ACTIONS:
@@ -271,8 +285,11 @@ class PandaPickPlaceEnv(gym.Env):
             raise InvalidInputError(
                 f"max_steps must be at least 1 (or None: from the demos), got {max_steps}"
             )
-        if goal == "embedding" and encoder is None:
-            raise InvalidInputError("goal='embedding' needs an encoder checkpoint (encoder=PATH)")
+        if "embedding" in (goal, observation) and encoder is None:
+            raise InvalidInputError(
+                f"goal={goal!r} with observation={observation!r} needs an encoder checkpoint "
+                "(encoder=PATH)"
+            )
         steps = {"ee_step": ee_step, "yaw_step": yaw_step, "max_speed": max_speed}
         if threshold is not None:
             steps["threshold"] = threshold
@@ -296,6 +313,7 @@ class PandaPickPlaceEnv(gym.Env):
                 "environment needs simulated demos to reset to"
             )
         self.stage, self.goal, self.camera, self.reward_type = stage, goal, camera, reward
+        self.observation = observation  # resolved: embedding, oracle or state
         self.scenes = scenes
         self.seeds = None if seeds is None else [int(x) for x in seeds]
         self.threshold = (
@@ -315,7 +333,7 @@ class PandaPickPlaceEnv(gym.Env):
         _, _, self.velocity_limits = self.sim.joint_limits()
         self.encoder = (
             _load_encoder(encoder, embedding_dim, device)  # type: ignore[arg-type]
-            if goal == "embedding"
+            if "embedding" in (goal, observation)
             else None
         )
         # (scene, desired goal) per demo index or scripted seed; fresh random seeds are not kept.
@@ -324,8 +342,9 @@ class PandaPickPlaceEnv(gym.Env):
         self._episodes = 0  # resets so far: the turn in ``seeds``
 
         goal_dim = embedding_dim if goal == "embedding" else 3
-        # Oracle features: box, grasp point, box relative to it, hand-to-box yaw.
-        feature_dim = embedding_dim if goal == "embedding" else 10
+        # Oracle features: box, grasp point, box relative to it, hand-to-box yaw; the state
+        # adds the goal pad's position.
+        feature_dim = {"embedding": embedding_dim, "oracle": 10, "state": 13}[observation]
         box = lambda n: spaces.Box(-np.inf, np.inf, shape=(n,), dtype=np.float32)  # noqa: E731
         self.observation_space = spaces.Dict(
             {
@@ -546,18 +565,26 @@ class PandaPickPlaceEnv(gym.Env):
         """``1 x H x W x 3``: the encoder's camera at the data set's resolution."""
         return self.sim.render([self.camera], self.store.width)
 
-    def _features(self) -> tuple[np.ndarray, np.ndarray]:
-        """(observation features, achieved goal) of the current state."""
+    def _features(self, embedding: np.ndarray | None = None) -> tuple[np.ndarray, np.ndarray]:
+        """(observation features, achieved goal) of the current state; ``embedding``: the
+        current frame's, when the caller encoded it (the vector env encodes all at once)."""
         s = self._state
-        if self.goal == "embedding":
-            assert self.encoder is not None
+        if self.encoder is not None and embedding is None:
             embedding = self.encoder(self._frame())[0]
-            return embedding, embedding
-        box, tcp = s["box_position"], s["tcp_position"]
-        turn = _quarter(_yaw(s["box_rotation"]) - _yaw(s["tcp_rotation"]))
-        features = np.concatenate([box, tcp, box - tcp, [turn]]).astype(np.float32)
-        achieved = s["tcp_position"] if self.goal == "reach" else s["box_position"]
-        return features, np.asarray(achieved, np.float32)
+        if self.observation == "embedding":
+            features = embedding
+        else:
+            box, tcp = s["box_position"], s["tcp_position"]
+            turn = _quarter(_yaw(s["box_rotation"]) - _yaw(s["tcp_rotation"]))
+            parts = [box, tcp, box - tcp, [turn]]
+            if self.observation == "state":
+                parts.append(s["goal_position"])
+            features = np.concatenate(parts).astype(np.float32)
+        if self.goal == "embedding":
+            achieved = embedding
+        else:
+            achieved = s["tcp_position"] if self.goal == "reach" else s["box_position"]
+        return np.asarray(features, np.float32), np.asarray(achieved, np.float32)
 
     def _observe(self) -> dict[str, np.ndarray]:
         return self._observation(*self._features())
@@ -724,7 +751,7 @@ class VectorPandaEnv(gym.vector.VectorEnv):
         encoder = self.envs[0].encoder
         if encoder is not None:
             embeddings = encoder(np.concatenate(list(self._pool.map(_frame_of, self.envs))))
-            features = [(e, e) for e in embeddings]
+            features = [env._features(e) for env, e in zip(self.envs, embeddings, strict=True)]
         else:
             features = [env._features() for env in self.envs]
         infos: dict[str, Any] = {}

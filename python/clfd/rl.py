@@ -73,6 +73,10 @@ class RLConfig:
     """training scenes: scripted (a fresh seed each episode) or the test demos'"""
     goal: str = _choice("embedding", ("embedding", "box", "reach"))
     """embedding, box (oracle: the true box position) or reach (easy: the gripper to the box)"""
+    observation: str = _choice("goal", ("goal", "embedding", "state"))
+    """what the policy sees: goal (the embedding, or for an oracle its box and grasp point),
+    embedding, or state (box, grasp point, goal pad: the same for every agent, so only the
+    reward differs)"""
     camera: str = "front"
     """the camera the encoder sees"""
     envs: int = 1
@@ -205,6 +209,7 @@ def make_env(config: RLConfig, evaluation: bool = False):
         encoder=config.encoder or None,
         stage=config.stage,
         goal=config.goal,
+        observation=config.observation,
         camera=config.camera,
         reward=config.reward,
         max_steps=config.max_steps or None,
@@ -844,6 +849,7 @@ def _train_holding_the_run(config: RLConfig, run_dir: pathlib.Path, single, env,
         "stage": config.stage,
         "scenes": config.scenes,
         "goal": config.goal,
+        "observation": config.observation,
         "encoder": config.encoder,
         "actions": config.actions,
         "demo_episodes": config.demo_episodes,

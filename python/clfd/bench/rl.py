@@ -176,6 +176,11 @@ def main(argv: list[str] | None = None) -> dict[str, Any]:
     parser.add_argument("--curve-scenes", type=int, default=20, help="held-out scenes per point")
     parser.add_argument("--scenes", default="scripted", choices=["scripted", "demos"])
     parser.add_argument("--actions", default="end_effector", choices=["end_effector", "joint"])
+    parser.add_argument(
+        "--observation", default="goal", choices=["goal", "embedding", "state"],
+        help="what every agent sees: goal (its own: the embedding, or the oracle's features), "
+        "embedding, or state (the same for all: only the reward differs)",
+    )  # fmt: skip
     parser.add_argument("--demo-episodes", type=int, default=100)
     parser.add_argument("--demo-cloning", type=float, default=1.0)
     parser.add_argument(
@@ -234,6 +239,7 @@ def main(argv: list[str] | None = None) -> dict[str, Any]:
                         out=str(out / stage / setting / f"{agent}-s{seed}"),
                         camera=args.camera,
                         actions=args.actions,
+                        observation=args.observation,
                         episodes=args.episodes,
                         eval_episodes=args.eval_episodes,
                         curve_every=args.curve_every,
