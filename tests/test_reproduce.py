@@ -9,6 +9,7 @@ import re
 import numpy as np
 import pytest
 from clfd import data
+from clfd.config import METHODS
 from clfd.evaluate import (
     StageSet,
     classify,
@@ -25,7 +26,6 @@ from clfd.reproduce import (
     estimate_training_seconds,
     reproduce,
 )
-from clfd.train import METHODS
 
 PNG_MAGIC = b"\x89PNG\r\n\x1a\n"
 
