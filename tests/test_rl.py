@@ -641,3 +641,25 @@ def test_every_agent_can_see_the_same_state_so_that_only_the_reward_differs(smal
         _env(small_demos, goal="box", observation="embedding")
     with pytest.raises(InvalidInputError, match="observation must be one of"):
         _env(small_demos, goal="box", observation="pixels")
+
+
+def test_xirls_goal_is_the_mean_of_the_training_demos_ends_and_a_start_is_rewarded_about_minus_1(
+    small_demos, encoder
+):
+    # #29: XIRL's reward beside the paper's: one goal (the mean stage-end embedding of the
+    # training demos), distances on L2-normalised embeddings, scaled by the start distance.
+    env = _env(small_demos, encoder=encoder, goal_embedding="mean", distance="normalised")
+    first, _ = env.reset(seed=0, options={"demo": env.goal_demos[0]})
+    scripted, _ = env.reset(seed=1, options={"seed": EVAL_SEEDS})
+    np.testing.assert_array_equal(first["desired_goal"], scripted["desired_goal"])
+    assert np.linalg.norm(first["desired_goal"]) == pytest.approx(1.0, abs=1e-5)
+    assert np.linalg.norm(first["achieved_goal"]) == pytest.approx(1.0, abs=1e-5)
+    start = float(env.compute_reward(first["achieved_goal"], first["desired_goal"], {}))
+    assert -3.0 < start < -0.2, start  # about -1: the scale is the training starts' distance
+    paper = _env(small_demos, encoder=encoder)
+    obs, _ = paper.reset(seed=0, options={"demo": paper.goal_demos[0]})
+    assert paper.reward_scale == 1.0 and not np.allclose(obs["desired_goal"], first["desired_goal"])
+    batch = env.compute_reward(np.stack([first["achieved_goal"]] * 4), first["desired_goal"], {})
+    assert batch.shape == (4,) and np.allclose(batch, start)
+    with pytest.raises(InvalidInputError, match="goal_embedding must be one of"):
+        _env(small_demos, encoder=encoder, goal_embedding="last")

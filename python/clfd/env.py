@@ -72,7 +72,9 @@ from clfd.sampling import FrameIndex
 
 __all__ = [
     "ACTIONS",
+    "DISTANCES",
     "GOALS",
+    "GOAL_EMBEDDINGS",
     "OBSERVATIONS",
     "STAGES",
     "EVAL_SEEDS",
@@ -96,6 +98,16 @@ GOALS = ("embedding", "box", "reach")
 # XIRL's state-based agents observe). With one observation for every agent of a comparison,
 # only the reward differs (#29).
 OBSERVATIONS = ("goal", "embedding", "state")
+# The embedding goal and its distance: the paper's (the episode's own demonstration's
+# stage-end frame, raw embeddings, reward -distance) or XIRL's (Zakka et al. 2021,
+# compute_goal_embedding.py and DistanceToGoalLearnedVisualReward: the mean of the training
+# demos' last-frame embeddings, one goal for every episode, reward -scale * distance). Ours
+# differs from XIRL in taking the stage's end frame (the pick stage's end is the boundary, not
+# the demo's last frame), in optionally L2-normalising (the geometry our losses train in) and in
+# the scale, 1 / the mean distance of the training demos' stage-start frames to the goal, so
+# that a start state is rewarded about -1.
+GOAL_EMBEDDINGS = ("demo", "mean")
+DISTANCES = ("raw", "normalised")
 ACTIONS = ("end_effector", "joint")
 SCENES = ("demos", "scripted")
 # First seeds of the scripted scenes: training episodes draw theirs from [TRAINING_SEEDS,
@@ -246,6 +258,8 @@ class PandaPickPlaceEnv(gym.Env):
         stage: str = "pick",
         goal: str = "embedding",
         observation: str = "goal",
+        goal_embedding: str = "demo",
+        distance: str = "raw",
         camera: str = "front",
         reward: str = "dense",
         threshold: float | None = None,
@@ -273,6 +287,11 @@ class PandaPickPlaceEnv(gym.Env):
             )
         if observation == "goal":
             observation = "embedding" if goal == "embedding" else "oracle"
+        if goal_embedding not in GOAL_EMBEDDINGS or distance not in DISTANCES:
+            raise InvalidInputError(
+                f"goal_embedding must be one of {', '.join(GOAL_EMBEDDINGS)} and distance one "
+                f"of {', '.join(DISTANCES)}, got {goal_embedding!r} and {distance!r}"
+            )
         if reward not in ("dense", "sparse"):
             raise InvalidInputError(f"reward must be dense or sparse, got {reward!r}")
         if actions not in ACTIONS:
@@ -314,6 +333,8 @@ class PandaPickPlaceEnv(gym.Env):
             )
         self.stage, self.goal, self.camera, self.reward_type = stage, goal, camera, reward
         self.observation = observation  # resolved: embedding, oracle or state
+        self.goal_embedding, self.distance = goal_embedding, distance
+        self.reward_scale = 1.0  # XIRL's mean goal: 1 / the training demos' start distance
         self.scenes = scenes
         self.seeds = None if seeds is None else [int(x) for x in seeds]
         self.threshold = (
@@ -336,6 +357,9 @@ class PandaPickPlaceEnv(gym.Env):
             if "embedding" in (goal, observation)
             else None
         )
+        self._mean_goal: np.ndarray | None = None
+        if goal == "embedding" and goal_embedding == "mean":
+            self._mean_goal, self.reward_scale = self._training_goal()
         # (scene, desired goal) per demo index or scripted seed; fresh random seeds are not kept.
         self._scenes: dict[tuple[str, int], tuple[Scene, np.ndarray]] = {}
         self.scene: Scene | None = None
@@ -422,7 +446,32 @@ class PandaPickPlaceEnv(gym.Env):
             goal_snapshot=boundary_snapshot if self.stage == "pick" else run["last_snapshot"],
         )
 
+    def _goal_space(self, embeddings: np.ndarray) -> np.ndarray:
+        """Embeddings as goals: L2-normalised along the last axis with ``distance="normalised"``."""
+        embeddings = np.asarray(embeddings, np.float32)
+        if self.distance == "raw":
+            return embeddings
+        norms = np.linalg.norm(embeddings, axis=-1, keepdims=True)
+        return (embeddings / np.maximum(norms, 1e-12)).astype(np.float32)
+
+    def _training_goal(self) -> tuple[np.ndarray, float]:
+        """XIRL's goal: the mean over the training demos of their stage-end frame's embedding
+        (in the goal space), and the reward scale that makes a stage start about -1."""
+        demos = FrameIndex(self.store, "train").demos
+        assert self.encoder is not None
+        ends, starts = [], []
+        for demo in demos:
+            start, end = goal_frames(self.store, demo, self.stage)
+            starts.append(self.store.read_frame(demo, start, self.camera))
+            ends.append(self.store.read_frame(demo, end, self.camera))
+        goal = self._goal_space(self._goal_space(self.encoder(np.stack(ends))).mean(0))
+        start = self._goal_space(self.encoder(np.stack(starts)))
+        scale = 1.0 / max(float(np.linalg.norm(start - goal, axis=-1).mean()), 1e-6)
+        return goal, scale
+
     def _desired_goal(self, scene: Scene) -> np.ndarray:
+        if self._mean_goal is not None:
+            return self._mean_goal
         if self.goal == "box":
             return scene.states["box_position"][scene.goal].astype(np.float32)
         if self.goal == "reach":  # the gripper just above the box's start
@@ -434,7 +483,7 @@ class PandaPickPlaceEnv(gym.Env):
             assert scene.goal_snapshot is not None
             self.sim.restore(scene.goal_snapshot)
             frame = self._frame()
-        return self.encoder(frame)[0]
+        return self._goal_space(self.encoder(frame)[0])
 
     def _scene_for(self, options: dict[str, Any] | None) -> tuple[Scene, np.ndarray]:
         """(scene, desired goal) of the next episode: ``options["demo"]`` or
@@ -508,7 +557,7 @@ class PandaPickPlaceEnv(gym.Env):
         ).astype(np.float32)
         if self.reward_type == "sparse":
             return -(distance > self.threshold).astype(np.float32)
-        return -distance
+        return (-self.reward_scale * distance).astype(np.float32)
 
     def render(self) -> np.ndarray | None:
         if self.render_mode != "rgb_array":
@@ -581,7 +630,7 @@ class PandaPickPlaceEnv(gym.Env):
                 parts.append(s["goal_position"])
             features = np.concatenate(parts).astype(np.float32)
         if self.goal == "embedding":
-            achieved = embedding
+            achieved = self._goal_space(embedding)
         else:
             achieved = s["tcp_position"] if self.goal == "reach" else s["box_position"]
         return np.asarray(features, np.float32), np.asarray(achieved, np.float32)

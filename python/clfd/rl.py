@@ -77,6 +77,11 @@ class RLConfig:
     """what the policy sees: goal (the embedding, or for an oracle its box and grasp point),
     embedding, or state (box, grasp point, goal pad: the same for every agent, so only the
     reward differs)"""
+    goal_embedding: str = _choice("demo", ("demo", "mean"))
+    """the embedding goal: demo (the episode's demonstration's stage end, the paper's) or mean
+    (of the training demos' stage ends, XIRL's; reward scaled so a start is about -1)"""
+    distance: str = _choice("raw", ("raw", "normalised"))
+    """embedding distance on raw or L2-normalised embeddings (the geometry the losses train in)"""
     camera: str = "front"
     """the camera the encoder sees"""
     envs: int = 1
@@ -210,6 +215,8 @@ def make_env(config: RLConfig, evaluation: bool = False):
         stage=config.stage,
         goal=config.goal,
         observation=config.observation,
+        goal_embedding=config.goal_embedding,
+        distance=config.distance,
         camera=config.camera,
         reward=config.reward,
         max_steps=config.max_steps or None,
