@@ -186,6 +186,9 @@ def main(argv: list[str] | None = None) -> dict[str, Any]:
     parser.add_argument(
         "--action-noise", type=float, default=RLConfig.action_noise, help="exploration noise"
     )
+    parser.add_argument("--goal-embedding", default="demo", choices=["demo", "mean"],
+                        help="demo (the paper's) or mean (XIRL's) embedding goal")  # fmt: skip
+    parser.add_argument("--distance", default="raw", choices=["raw", "normalised"])
     parser.add_argument("--encoder", action="append", default=[], help="METHOD=CHECKPOINT")
     parser.add_argument("--encoder-epochs", type=int, default=10)
     parser.add_argument("--camera", default="front")
@@ -240,6 +243,8 @@ def main(argv: list[str] | None = None) -> dict[str, Any]:
                         camera=args.camera,
                         actions=args.actions,
                         observation=args.observation,
+                        goal_embedding=args.goal_embedding,
+                        distance=args.distance,
                         episodes=args.episodes,
                         eval_episodes=args.eval_episodes,
                         curve_every=args.curve_every,
