@@ -663,3 +663,39 @@ def test_xirls_goal_is_the_mean_of_the_training_demos_ends_and_a_start_is_reward
     assert batch.shape == (4,) and np.allclose(batch, start)
     with pytest.raises(InvalidInputError, match="goal_embedding must be one of"):
         _env(small_demos, encoder=encoder, goal_embedding="last")
+
+
+def test_sac_with_her_trains_resumes_with_its_entropy_coefficient_and_loads(
+    small_demos, tmp_path, monkeypatch
+):
+    # #29: SAC + HER beside DDPG + HER, at the same budget and through the same run directory.
+    import clfd.rl
+    import torch
+    from clfd.rl import load_agent
+
+    config = RLConfig(
+        data=small_demos, goal="box", robot_urdf="", out=str(tmp_path / "run"), episodes=4,
+        max_steps=8, learning_starts=4, batch_size=8, checkpoint_every=2, eval_episodes=1,
+        algorithm="sac", progress=False, tensorboard=False,
+    )  # fmt: skip
+    calls = []
+    original = clfd.rl._save_tensors
+
+    def killed_after_the_first_checkpoint(state, path):
+        original(state, path)
+        calls.append(path.name)
+        if calls.count("checkpoint.pt") == 1:
+            raise KeyboardInterrupt
+
+    monkeypatch.setattr(clfd.rl, "_save_tensors", killed_after_the_first_checkpoint)
+    with pytest.raises(KeyboardInterrupt):
+        train_agent(config)
+    monkeypatch.undo()
+    saved = torch.load(tmp_path / "run/checkpoint.pt", weights_only=True)
+    assert "log_ent_coef" in saved and "ent_coef_optimizer" in saved
+    result = train_agent(config)
+    assert result["algorithm"] == "sac" and result["episodes"] == 4
+    agent = load_agent(tmp_path / "run")
+    assert type(agent).__name__ == "SAC"
+    with pytest.raises(ValueError, match="demo_cloning is DDPG's"):
+        RLConfig(data=small_demos, algorithm="sac", demo_episodes=2, demo_cloning=1.0).validate()

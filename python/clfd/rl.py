@@ -118,6 +118,8 @@ class RLConfig:
     """Adam learning rate of actor and critic"""
     action_noise: float = 0.2
     """standard deviation of the Gaussian exploration noise"""
+    algorithm: str = _choice("ddpg", ("ddpg", "sac"))
+    """ddpg (the paper's) or sac, both with HER and the same budget"""
     her_goals: int = 4
     """relabelled goals per transition (HER's "future" strategy)"""
     eval_episodes: int = 100
@@ -155,6 +157,8 @@ class RLConfig:
                 f"eval_episodes and demo_episodes cannot be negative, got {self.eval_episodes} "
                 f"and {self.demo_episodes}"
             )
+        if self.demo_cloning and self.algorithm != "ddpg":
+            raise InvalidInputError("demo_cloning is DDPG's (Nair et al.); with sac it must be 0")
         if self.demo_cloning < 0 or (self.demo_cloning and not self.demo_episodes):
             raise InvalidInputError(
                 f"demo_cloning (got {self.demo_cloning}) must be 0, or positive with "
@@ -542,7 +546,14 @@ def _agent_state(model) -> dict[str, Any]:
         replay[group] = {k: torch.from_numpy(v) for k, v in getattr(buffer, group).items()}
     replay["current_ep_start"] = torch.from_numpy(buffer._current_ep_start)
     replay["pos"], replay["full"] = int(buffer.pos), bool(buffer.full)
+    entropy = {}
+    if getattr(model, "ent_coef_optimizer", None) is not None:  # SAC's learned entropy bonus
+        entropy = {
+            "log_ent_coef": model.log_ent_coef.detach().clone(),
+            "ent_coef_optimizer": model.ent_coef_optimizer.state_dict(),
+        }
     return {
+        **entropy,
         "policy": model.policy.state_dict(),
         "actor_optimizer": model.actor.optimizer.state_dict(),
         "critic_optimizer": model.critic.optimizer.state_dict(),
@@ -556,10 +567,16 @@ def _agent_state(model) -> dict[str, Any]:
 def _restore_agent(model, state: dict[str, Any], path: pathlib.Path) -> None:
     """Loads :func:`_agent_state` into a model built with the run's settings; a file of
     another run (other shapes) or a crafted one (other keys or types) is refused by name."""
+    import torch
+
     try:
         model.policy.load_state_dict(state["policy"])
         model.actor.optimizer.load_state_dict(state["actor_optimizer"])
         model.critic.optimizer.load_state_dict(state["critic_optimizer"])
+        if getattr(model, "ent_coef_optimizer", None) is not None:
+            with torch.no_grad():
+                model.log_ent_coef.copy_(state["log_ent_coef"])
+            model.ent_coef_optimizer.load_state_dict(state["ent_coef_optimizer"])
         model.num_timesteps = int(state["num_timesteps"])
         model._n_updates = int(state["n_updates"])
         model._episode_num = int(state["episode_num"])
@@ -715,14 +732,20 @@ def train_agent(config: RLConfig) -> dict[str, Any]:
 
 
 def _build_model(config: RLConfig, env, max_steps: int, buffer_size: int):
-    """A fresh DDPG + HER agent of ``config`` on ``env`` with a replay buffer of
-    ``buffer_size`` transitions (new runs, resumes and :func:`load_agent` all build it here,
-    then load state into it)."""
-    from stable_baselines3 import HerReplayBuffer
+    """A fresh DDPG + HER (or SAC + HER) agent of ``config`` on ``env`` with a replay buffer
+    of ``buffer_size`` transitions (new runs, resumes and :func:`load_agent` all build it
+    here, then load state into it). SAC explores through its own stochastic policy and
+    entropy bonus (learned, SB3's "auto"), DDPG through Gaussian action noise."""
+    from stable_baselines3 import SAC, HerReplayBuffer
     from stable_baselines3.common.noise import NormalActionNoise
 
     action_dim = env.action_space.shape[0]
-    return demo_cloning_ddpg()(
+    if config.algorithm == "sac":
+        algorithm, exploration = SAC, {}
+    else:
+        noise = NormalActionNoise(np.zeros(action_dim), config.action_noise * np.ones(action_dim))
+        algorithm, exploration = demo_cloning_ddpg(), {"action_noise": noise}
+    return algorithm(
         "MultiInputPolicy",
         env,
         replay_buffer_class=HerReplayBuffer,
@@ -743,9 +766,7 @@ def _build_model(config: RLConfig, env, max_steps: int, buffer_size: int):
         # One gradient step per transition, however many environments make them.
         train_freq=(config.train_every, "step"),
         gradient_steps=config.envs,
-        action_noise=NormalActionNoise(
-            np.zeros(action_dim), config.action_noise * np.ones(action_dim)
-        ),
+        **exploration,
         policy_kwargs={"net_arch": [config.hidden, config.hidden]},
         seed=config.seed,
         device="cpu",
@@ -805,7 +826,7 @@ def _train_holding_the_run(config: RLConfig, run_dir: pathlib.Path, single, env,
         rows = _replay_rows(state, checkpoint)  # per environment
         model = _build_model(config, env, single.max_steps, rows * config.envs)
         _restore_agent(model, state, checkpoint)
-        if config.demo_cloning:  # the demos are in the replay buffer, the cloning set here
+        if config.demo_cloning:  # the demos are in the replay buffer, the cloning set here (DDPG)
             saved = rundir.load_arrays(run_dir / "demos.npz")
             obs = {k.removeprefix("obs/"): v for k, v in saved.items() if k.startswith("obs/")}
             if "actions" not in saved or not obs:
@@ -819,7 +840,8 @@ def _train_holding_the_run(config: RLConfig, run_dir: pathlib.Path, single, env,
             obs, actions = add_demo_episodes(
                 model, single, config.demo_episodes, config.demo_noise, config.seed
             )
-            model.set_demos(obs, actions, config.demo_cloning)
+            if config.algorithm == "ddpg":
+                model.set_demos(obs, actions, config.demo_cloning)
             tmp = run_dir / "demos.partial.npz"
             with rundir.open_new(tmp) as f:
                 np.savez(f, actions=actions, **{f"obs/{k}": v for k, v in obs.items()})
@@ -856,6 +878,7 @@ def _train_holding_the_run(config: RLConfig, run_dir: pathlib.Path, single, env,
         "stage": config.stage,
         "scenes": config.scenes,
         "goal": config.goal,
+        "algorithm": config.algorithm,
         "observation": config.observation,
         "encoder": config.encoder,
         "actions": config.actions,

@@ -189,12 +189,14 @@ def main(argv: list[str] | None = None) -> dict[str, Any]:
     parser.add_argument("--goal-embedding", default="demo", choices=["demo", "mean"],
                         help="demo (the paper's) or mean (XIRL's) embedding goal")  # fmt: skip
     parser.add_argument("--distance", default="raw", choices=["raw", "normalised"])
+    parser.add_argument("--algorithm", default="ddpg", choices=["ddpg", "sac"])
     parser.add_argument("--encoder", action="append", default=[], help="METHOD=CHECKPOINT")
     parser.add_argument("--encoder-epochs", type=int, default=10)
     parser.add_argument("--camera", default="front")
     parser.add_argument("--progress", action=argparse.BooleanOptionalAction, default=False)
     args = parser.parse_args(argv)
     args.agents = args.agents.split(",")
+    suffix = "" if args.algorithm == "ddpg" else f"-{args.algorithm}"
     if args.curve_every is None:
         args.curve_every = max(1, args.episodes // 6)
     unknown = sorted(set(args.agents) - {"oracle", *METHODS})
@@ -239,7 +241,9 @@ def main(argv: list[str] | None = None) -> dict[str, Any]:
                         goal="box" if agent == "oracle" else "embedding",
                         stage=stage,
                         scenes=args.scenes,
-                        out=str(out / stage / setting / f"{agent}-s{seed}"),
+                        # DDPG's runs keep their names of before SAC came (reused on rerun).
+                        out=str(out / stage / setting / f"{agent}{suffix}-s{seed}"),
+                        algorithm=args.algorithm,
                         camera=args.camera,
                         actions=args.actions,
                         observation=args.observation,
@@ -250,7 +254,9 @@ def main(argv: list[str] | None = None) -> dict[str, Any]:
                         curve_every=args.curve_every,
                         curve_scenes=args.curve_scenes,
                         demo_episodes=demo_episodes,
-                        demo_cloning=args.demo_cloning if demo_episodes else 0.0,
+                        demo_cloning=(
+                            args.demo_cloning if demo_episodes and args.algorithm == "ddpg" else 0.0
+                        ),
                         action_noise=args.action_noise,
                         seed=seed,
                         progress=args.progress,
@@ -262,13 +268,15 @@ def main(argv: list[str] | None = None) -> dict[str, Any]:
                         result.get("heldout_curve", [])
                     )
                 rows[f"{setting}/{agent}"] = _row(setting, agent, runs)
-        _plot(heldout, curves, out / f"success-{stage}.png", f"DDPG + HER, {stage} stage")
+        name = f"{args.algorithm.upper()} + HER, {stage} stage"
+        _plot(heldout, curves, out / f"success-{stage}{suffix}.png", name)
         results["stages"][stage] = rows
     results["wall_s"] = time.perf_counter() - started
     (out / "results.json").write_text(json.dumps(results, indent=2))
 
     print(
-        f"\n## DDPG + HER: {args.episodes} episodes x {args.seeds} seeds per agent, "
+        f"\n## {args.algorithm.upper()} + HER: {args.episodes} episodes x {args.seeds} seeds "
+        "per agent, "
         f"{args.actions} actions, {args.scenes} scenes, demos setting: {args.demo_episodes} demo "
         f"episodes, cloning {args.demo_cloning}; action noise {args.action_noise}; "
         f"wall {results['wall_s'] / 60:.1f} min\n"
