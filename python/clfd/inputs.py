@@ -2,7 +2,8 @@
 demo store someone sent you is shaped by whoever made it. Every importer and exporter checks
 what it reads here, before it opens, allocates or writes anything from it:
 
-- names that become paths or topics (cameras, video keys) are a safe character set;
+- names that become paths or topics (cameras) are a safe character set: that check is the
+  store's own (``clfd_data::is_safe_name``, on every manifest written or read);
 - a path built from the input stays inside its root, after symbolic links are resolved;
 - a path template is filled with a fixed set of integer or name fields, never evaluated
   (``str.format`` would read attributes and honour any width);
@@ -27,31 +28,17 @@ from clfd import DataError
 __all__ = [
     "MAX_IMAGE_PIXELS",
     "check_image_size",
-    "check_name",
     "fill_template",
     "inside",
     "number",
     "regular_file",
 ]
 
-# A camera name: a topic segment and a path segment on every file system.
-_SAFE_NAME = re.compile(r"[A-Za-z0-9_][A-Za-z0-9_.-]{0,63}")
 # The fields of a LeRobot path template: {name} or {name:0Nd} (N <= 9), nothing else.
 _FIELD = re.compile(r"\{([a-z_]+)(?::(0[1-9]d|[1-9]d|d))?\}")
 
-# 64 Mpixel: four times a 4K frame, and 200 MB decoded.
+# 64 Mpixel: eight 4K frames, 200 MB decoded as RGB.
 MAX_IMAGE_PIXELS = 1 << 26
-
-
-def check_name(name: object, what: str, where: object) -> str:
-    """``name`` if it is a safe name (letters, digits, ``_``, ``.``, ``-``; at most 64; not
-    starting with ``.`` or ``-``), else a DataError naming ``where``."""
-    if not isinstance(name, str) or not _SAFE_NAME.fullmatch(name) or name in (".", ".."):
-        raise DataError(
-            f"{where}: {what} {str(name)[:80]!r} is not a safe name (letters, digits, '_', '.', "
-            "'-'; at most 64 characters, not starting with '.' or '-')"
-        )
-    return name
 
 
 def inside(root: pathlib.Path, relative: str, where: object) -> pathlib.Path:
