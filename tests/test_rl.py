@@ -571,12 +571,28 @@ def test_frozen_encoder_graph_gives_the_eager_embeddings(small_demos, encoder):
     assert frozen.shape == (3, 32) and frozen.dtype == np.float32
 
 
+def _kill_after_the_first_checkpoint(config: RLConfig, monkeypatch) -> None:
+    """Runs ``config`` until its first checkpoint is written, then interrupts it, as a kill."""
+    import clfd.rl
+
+    original = clfd.rl._save_tensors
+
+    def killed(state, path):
+        original(state, path)
+        if path.name == "checkpoint.pt":
+            raise KeyboardInterrupt
+
+    monkeypatch.setattr(clfd.rl, "_save_tensors", killed)
+    with pytest.raises(KeyboardInterrupt):
+        train_agent(config)
+    monkeypatch.undo()
+
+
 def test_the_held_out_curve_measures_the_same_scenes_without_noise_and_survives_a_kill(
     small_demos, tmp_path, monkeypatch
 ):
     # #29: the success plot showed training episodes with exploration noise (flat zeros while
     # the held-out figure was 69 %): the curve is now the deterministic policy on fixed scenes.
-    import clfd.rl
     from clfd.rl import evaluate_policy, load_agent, make_env
 
     config = RLConfig(
@@ -584,19 +600,7 @@ def test_the_held_out_curve_measures_the_same_scenes_without_noise_and_survives_
         max_steps=8, learning_starts=4, batch_size=8, checkpoint_every=2, eval_episodes=2,
         curve_every=2, curve_scenes=2, progress=False, tensorboard=False,
     )  # fmt: skip
-    calls = []
-    original = clfd.rl._save_tensors
-
-    def killed_after_the_first_checkpoint(state, path):
-        original(state, path)
-        calls.append(path.name)
-        if calls.count("checkpoint.pt") == 1:
-            raise KeyboardInterrupt
-
-    monkeypatch.setattr(clfd.rl, "_save_tensors", killed_after_the_first_checkpoint)
-    with pytest.raises(KeyboardInterrupt):
-        train_agent(config)
-    monkeypatch.undo()
+    _kill_after_the_first_checkpoint(config, monkeypatch)
     result = train_agent(config)
     curve = result["heldout_curve"]
     assert [p["episode"] for p in curve] == [0, 2, 4], curve  # kept through the kill
@@ -669,7 +673,6 @@ def test_sac_with_her_trains_resumes_with_its_entropy_coefficient_and_loads(
     small_demos, tmp_path, monkeypatch
 ):
     # #29: SAC + HER beside DDPG + HER, at the same budget and through the same run directory.
-    import clfd.rl
     import torch
     from clfd.rl import load_agent
 
@@ -678,19 +681,7 @@ def test_sac_with_her_trains_resumes_with_its_entropy_coefficient_and_loads(
         max_steps=8, learning_starts=4, batch_size=8, checkpoint_every=2, eval_episodes=1,
         algorithm="sac", progress=False, tensorboard=False,
     )  # fmt: skip
-    calls = []
-    original = clfd.rl._save_tensors
-
-    def killed_after_the_first_checkpoint(state, path):
-        original(state, path)
-        calls.append(path.name)
-        if calls.count("checkpoint.pt") == 1:
-            raise KeyboardInterrupt
-
-    monkeypatch.setattr(clfd.rl, "_save_tensors", killed_after_the_first_checkpoint)
-    with pytest.raises(KeyboardInterrupt):
-        train_agent(config)
-    monkeypatch.undo()
+    _kill_after_the_first_checkpoint(config, monkeypatch)
     saved = torch.load(tmp_path / "run/checkpoint.pt", weights_only=True)
     assert "log_ent_coef" in saved and "ent_coef_optimizer" in saved
     result = train_agent(config)
