@@ -9,7 +9,6 @@ import re
 import numpy as np
 import pytest
 from clfd import data
-from clfd.config import METHODS
 from clfd.evaluate import (
     StageSet,
     classify,
@@ -18,6 +17,7 @@ from clfd.evaluate import (
     mean_interval,
     wilson_interval,
 )
+from clfd.methods import METHODS
 from clfd.reproduce import (
     PROFILES,
     STEPS_PER_DEMO,
@@ -113,7 +113,7 @@ def test_reproduce_runs_the_whole_chain_and_resumes(tiny_demos, tmp_path):
     quick = PROFILES["quick"]
     profile = dataclasses.replace(
         quick,
-        methods=METHODS,  # quick leaves TCC and the suite out; the chain must carry them
+        methods=tuple(METHODS),  # quick leaves TCC and the suite out; the chain must carry them
         suite=True,
         train=dataclasses.replace(quick.train, epochs=1, batch_size=16, frame_stride=3),
         stage=StageConfig(images=60, test_images=12, epochs=50),

@@ -287,7 +287,7 @@ def test_a_crafted_training_file_is_refused_in_one_line_without_running(
 def test_reproduces_files_crafted_or_cut_are_refused_or_recomputed_without_running(
     trained_run, tmp_path
 ):
-    from clfd.report import read_jsonl
+    from clfd.reproduce.report import read_jsonl
 
     marker = tmp_path / "ran"
     budget = tmp_path / "budget.json"

@@ -11,10 +11,11 @@ import pytest
 import torch
 from clfd import metrics, suite
 from clfd.cli import main as cli
-from clfd.config import TCCSettings, TrainConfig
+from clfd.config import TrainConfig
 from clfd.data import DemoStore
 from clfd.embed import load_checkpoint
-from clfd.losses import tcc_loss
+from clfd.methods import TCCSettings
+from clfd.methods.tcc import tcc_loss
 from clfd.train import train
 
 

@@ -13,10 +13,14 @@ import pytest
 import torch
 import torchvision
 from clfd import DataError, data
-from clfd.config import CLfDSettings, TrainConfig, load_config
+from clfd.config import TrainConfig, load_config
 from clfd.embed import Encoder, load_checkpoint
 from clfd.encoders import ProjectionHead, build_encoder
-from clfd.losses import CMCLoss, nt_xent, tcc_loss, triplet_loss
+from clfd.methods import CLfDSettings
+from clfd.methods.clfd import nt_xent
+from clfd.methods.cmc import CMCLoss
+from clfd.methods.tcc import tcc_loss
+from clfd.methods.tcn import triplet_loss
 from clfd.sampling import EpochPlan, FrameIndex, Preprocess, SequencePlan, ViewPairs
 from clfd.train import resolve_bf16, train
 
@@ -282,7 +286,9 @@ def test_a_killed_run_keeps_its_checkpoint_and_resumes(tiny_demos, tmp_path):
     cmd += ["--cameras", "front,top", "--batch-size", "16", "--epochs", "50", "--no-progress"]
     proc = subprocess.Popen(cmd, stdout=subprocess.DEVNULL, stderr=subprocess.PIPE)
     try:
-        for _ in range(600):
+        # No time limit of its own beyond 10 minutes: on a loaded machine the first epochs are slow.
+        deadline = time.monotonic() + 600
+        while time.monotonic() < deadline:
             if (out / "metrics.jsonl").exists() and len(
                 (out / "metrics.jsonl").read_text().splitlines()
             ) >= 3:  # a row is logged before its checkpoint: row 2 means last.pt >= epoch 1

@@ -6,7 +6,6 @@ from __future__ import annotations
 
 import dataclasses
 import json
-import math
 import os
 import pathlib
 import tomllib
@@ -15,131 +14,47 @@ from typing import TYPE_CHECKING, Any
 
 from clfd import InvalidInputError
 from clfd.encoders import ENCODERS
-from clfd.flags import check_choices
+from clfd.flags import check_choices, check_positive, choice
+from clfd.methods import METHODS
 
 if TYPE_CHECKING:
     from clfd.data import DemoStore
 
-__all__ = [
-    "METHODS",
-    "CLfDSettings",
-    "CMCSettings",
-    "TCCSettings",
-    "TCNSettings",
-    "TrainConfig",
-    "load_config",
-]
-
-METHODS = ("clfd", "tcn", "cmc", "tcc")
+__all__ = ["TrainConfig", "load_config"]
 
 
-def _choice(default: str, choices: tuple[str, ...], **metadata: Any) -> Any:
-    return field(default=default, metadata={"choices": choices, **metadata})
+def _flat_settings() -> dict[str, tuple[str, str]]:
+    """Flat name (flag, old config.json key) -> (method, field): ``"cmc_negatives"`` ->
+    ``("cmc", "negatives")``, over the methods registered now."""
+    return {
+        f.metadata["flag"]: (name, f.name)
+        for name, method in METHODS.items()
+        for f in dataclasses.fields(method.settings_class)
+    }
 
 
-def _setting(default: Any, flag: str) -> Any:
-    """A method's setting; ``flag`` is its name on the command line (``--cmc-negatives``) and
-    in flat config files and in the flat config.json of runs before #17."""
-    return field(default=default, metadata={"flag": flag})
-
-
-def _positive(name: str, value: float) -> None:
-    if not (value > 0 and math.isfinite(value)):  # temperature 0 gave a NaN loss
-        raise InvalidInputError(f"{name} must be a positive number, got {value}")
-
-
-# Each method's own settings: a run records only its method's (config.json and checkpoints:
-# ``"cmc": {"negatives": 1024, ...}``), and only a CMC run builds and checkpoints a memory bank.
+def _method_settings_fields(cls: type) -> type:
+    """Gives ``cls`` (before ``@dataclass`` makes it one) a field per registered method,
+    named after it, holding that method's settings: a run uses, and records, only its own
+    method's (:meth:`TrainConfig.record`), and only a CMC run builds a memory bank."""
+    for name, method in METHODS.items():
+        cls.__annotations__[name] = method.settings_class.__name__
+        doc = f"{method.summary.split(' (')[0]}'s settings (--method {name})"
+        setattr(cls, name, field(default_factory=method.settings_class, metadata={"doc": doc}))
+    return cls
 
 
 @dataclass
-class CLfDSettings:
-    temperature: float = _setting(0.5, "temperature")
-    """CLfD: NT-Xent temperature"""
-    projection_dim: int = _setting(64, "projection_dim")
-    """CLfD: projection head output size"""
-
-    def validate(self) -> None:
-        _positive("temperature", self.temperature)
-
-
-@dataclass
-class TCNSettings:
-    margin: float = _setting(0.2, "margin")
-    """TCN: triplet margin"""
-    normalize: bool = _setting(True, "triplet_normalize")
-    """TCN: L2-normalise before the triplet loss"""
-    negative: str = _choice("random", ("random", "window"), flag="negative")
-    """TCN negatives: random (the CLfD paper) or outside a window (multi-view TCN)"""
-    negative_window: int = _setting(10, "negative_window")
-    """TCN: steps around the anchor no window negative is drawn from"""
-
-    def validate(self) -> None:
-        check_choices(self)
-        if self.margin < 0:
-            raise InvalidInputError(f"margin must not be negative, got {self.margin}")
-
-
-@dataclass
-class CMCSettings:
-    negatives: int = _setting(1024, "cmc_negatives")
-    """CMC: negatives per anchor from the memory bank"""
-    temperature: float = _setting(0.07, "cmc_temperature")
-    """CMC: softmax temperature"""
-    momentum: float = _setting(0.5, "cmc_momentum")
-    """CMC: memory bank momentum"""
-
-    def validate(self) -> None:
-        _positive("cmc_temperature", self.temperature)
-        if not 0 <= self.momentum < 1:
-            raise InvalidInputError(f"cmc_momentum must be in [0, 1), got {self.momentum}")
-        if self.negatives < 1:
-            raise InvalidInputError(f"cmc_negatives must be at least 1, got {self.negatives}")
-
-
-@dataclass
-class TCCSettings:
-    frames: int = _setting(16, "tcc_frames")
-    """TCC: frames per sequence (a batch holds 2 * batch_size / tcc_frames sequences)"""
-    temperature: float = _setting(0.1, "tcc_temperature")
-    """TCC: softmax temperature (its authors' value)"""
-    variance_lambda: float = _setting(0.001, "tcc_variance_lambda")
-    """TCC: weight of the log variance (its authors' value)"""
-
-    def validate(self) -> None:
-        _positive("tcc_temperature", self.temperature)
-        if self.frames < 2 or not (self.variance_lambda >= 0):
-            raise InvalidInputError(
-                "tcc_frames must be at least 2 and tcc_variance_lambda not negative; got "
-                f"{self.frames}, {self.variance_lambda}"
-            )
-
-
-MethodSettings = CLfDSettings | TCNSettings | CMCSettings | TCCSettings
-# The settings class of each method; TrainConfig has one field per method, named after it.
-METHOD_SETTINGS: dict[str, type[MethodSettings]] = {
-    "clfd": CLfDSettings,
-    "tcn": TCNSettings,
-    "cmc": CMCSettings,
-    "tcc": TCCSettings,
-}
-# Flat name (flag, old config.json key) -> (method, field): "cmc_negatives" -> ("cmc", "negatives").
-FLAT_SETTINGS: dict[str, tuple[str, str]] = {
-    f.metadata["flag"]: (method, f.name)
-    for method, cls in METHOD_SETTINGS.items()
-    for f in dataclasses.fields(cls)
-}
-
-
-@dataclass
+@_method_settings_fields
 class TrainConfig:
     """Every setting of a training run; each is also a command-line flag (``--batch-size``,
     and a method's settings by their flat names: ``--cmc-negatives``). A run uses, and its
     config.json and checkpoints record, only its own method's settings (:meth:`record`)."""
 
-    method: str = _choice("clfd", METHODS)
-    """the objective: CLfD (NT-Xent on two views), TCN (triplets), CMC (memory bank), TCC"""
-    encoder: str = _choice("resnet18", ENCODERS)
+    method: str = choice("clfd", METHODS)
+    """the objective: CLfD (NT-Xent on two views), TCN (triplets), CMC (memory bank), TCC
+    (cycle-consistency), or a method registered in clfd.methods.METHODS"""
+    encoder: str = choice("resnet18", ENCODERS)
     """the image encoder"""
     data: str = field(default="", metadata={"required": True})
     """demo store directory (one clfd gen-demos or clfd import-videos wrote)"""
@@ -163,25 +78,17 @@ class TrainConfig:
     """seed of the initialisation and of every epoch's sampling"""
     weights: str = ""
     """a local torchvision backbone weights file, ImageNet's (default: random init)"""
-    normalization: str = _choice("imagenet", ("imagenet", "centered", "unit"))
+    normalization: str = choice("imagenet", ("imagenet", "centered", "unit"))
     """pixel normalisation"""
     augment: bool = False
     """random resized crops and colour jitter"""
     frame_stride: int = 1
     """train on every n-th step per epoch (the offset drawn per epoch)"""
-    clfd: CLfDSettings = field(default_factory=CLfDSettings)
-    """CLfD's settings (--method clfd)"""
-    tcn: TCNSettings = field(default_factory=TCNSettings)
-    """TCN's settings (--method tcn)"""
-    cmc: CMCSettings = field(default_factory=CMCSettings)
-    """CMC's settings (--method cmc)"""
-    tcc: TCCSettings = field(default_factory=TCCSettings)
-    """TCC's settings (--method tcc)"""
     eval_every: int = 1
     """epochs between validation, checkpoints and log rows"""
-    precision: str = _choice("auto", ("auto", "fp32", "bf16"))
+    precision: str = choice("auto", ("auto", "fp32", "bf16"))
     """auto: bf16 on GPUs and on CPUs with AMX or AVX512-BF16"""
-    device: str = _choice("auto", ("auto", "cpu", "cuda"))
+    device: str = choice("auto", ("auto", "cpu", "cuda"))
     """auto: a CUDA GPU when torch sees one"""
     workers: int = 0
     """DataLoader worker processes"""
@@ -195,15 +102,18 @@ class TrainConfig:
 
     def __post_init__(self) -> None:
         # TrainConfig(**json.load(...)): a method's settings come as a dict.
-        for method, cls in METHOD_SETTINGS.items():
-            value = getattr(self, method)
+        for name in _settings_fields(self):
+            value = getattr(self, name)
             if isinstance(value, dict):
-                setattr(self, method, cls(**value))
+                setattr(self, name, METHODS[name].settings_class(**value))
 
     @property
-    def settings(self) -> MethodSettings:
-        """The settings of this run's method (``self.cmc`` for CMC)."""
-        return getattr(self, self.method)
+    def settings(self) -> Any:
+        """The settings of this run's method (``self.cmc`` for CMC; the defaults of a method
+        registered after this class was made, which has no field here)."""
+        if self.method in _settings_fields(self):
+            return getattr(self, self.method)
+        return METHODS[self.method].settings_class()
 
     def validate(self) -> None:
         check_choices(self)
@@ -214,21 +124,25 @@ class TrainConfig:
         for name in ("batch_size", "epochs", "eval_every", "embedding_dim", "frame_stride"):
             if getattr(self, name) < 1:
                 raise InvalidInputError(f"{name} must be at least 1, got {getattr(self, name)}")
-        _positive("lr", self.lr)
+        check_positive("lr", self.lr)
         if self.image_size < 0:
             raise InvalidInputError(f"image_size must not be negative, got {self.image_size}")
-        for method in METHODS:
-            getattr(self, method).validate()
+        for name in _settings_fields(self):
+            getattr(self, name).validate()
+        if self.method not in _settings_fields(self):
+            validate = getattr(self.settings, "validate", None)
+            if validate is not None:
+                validate()
 
     @classmethod
     def unknown_keys(cls, values: dict[str, Any]) -> list[str]:
         """The keys of ``values`` that :meth:`from_dict` does not know, sorted."""
-        known = {f.name for f in dataclasses.fields(cls)} | set(FLAT_SETTINGS)
+        known = {f.name for f in dataclasses.fields(cls)} | set(_flat_settings())
         unknown = set(values) - known
-        for method, settings in METHOD_SETTINGS.items():
-            if isinstance(values.get(method), dict):
-                names = {f.name for f in dataclasses.fields(settings)}
-                unknown |= {f"{method}.{k}" for k in set(values[method]) - names}
+        for name in _settings_fields(cls):
+            if isinstance(values.get(name), dict):
+                names = {f.name for f in dataclasses.fields(METHODS[name].settings_class)}
+                unknown |= {f"{name}.{k}" for k in set(values[name]) - names}
         return sorted(unknown)
 
     @classmethod
@@ -245,35 +159,38 @@ class TrainConfig:
         if unknown and strict:
             raise InvalidInputError(f"unknown config keys: {', '.join(unknown)}")
         fields = {f.name for f in dataclasses.fields(cls)}
-        kwargs = {k: v for k, v in values.items() if k in fields and k not in METHODS}
-        nested: dict[str, dict[str, Any]] = {m: {} for m in METHODS}
-        for method in METHODS:
+        methods = _settings_fields(cls)
+        kwargs = {k: v for k, v in values.items() if k in fields and k not in methods}
+        nested: dict[str, dict[str, Any]] = {m: {} for m in methods}
+        for method in methods:
             given = values.get(method)
             if isinstance(given, dict):
                 nested[method].update(
                     (k, v) for k, v in given.items() if f"{method}.{k}" not in unknown
                 )
+        flat = _flat_settings()
         for name, value in values.items():
-            if name in FLAT_SETTINGS:
-                method, setting = FLAT_SETTINGS[name]
+            if name in flat and flat[name][0] in nested:
+                method, setting = flat[name]
                 nested[method][setting] = value
-        return cls(**kwargs, **{m: METHOD_SETTINGS[m](**v) for m, v in nested.items()})
+        settings = {m: METHODS[m].settings_class(**v) for m, v in nested.items()}
+        return cls(**kwargs, **settings)
 
     def record(self) -> dict[str, Any]:
         """What config.json and checkpoints hold: the shared settings and this run's method's
         own (``"cmc": {...}`` for CMC), none of the other methods'."""
         values = dataclasses.asdict(self)
-        for method in METHODS:
-            if method != self.method:
-                del values[method]
+        for name in _settings_fields(self):
+            if name != self.method:
+                del values[name]
         return values
 
     def flat(self) -> dict[str, Any]:
         """The :meth:`record` with the method's settings under their flat names."""
         values = self.record()
-        settings = values.pop(self.method)
+        values.pop(self.method, None)
         for f in dataclasses.fields(self.settings):
-            values[f.metadata["flag"]] = settings[f.name]
+            values[f.metadata["flag"]] = getattr(self.settings, f.name)
         return values
 
     def run_dir(self) -> pathlib.Path:
@@ -292,6 +209,12 @@ class TrainConfig:
             image_size=self.image_size or store.width,
             data_resolution=store.width,
         )
+
+
+def _settings_fields(config: TrainConfig | type[TrainConfig]) -> list[str]:
+    """The names of the fields holding a method's settings (one per method registered when
+    :class:`TrainConfig` was made)."""
+    return [f.name for f in dataclasses.fields(config) if f.name in METHODS]
 
 
 def load_config(path: str | os.PathLike[str] | None, overrides: dict[str, Any]) -> TrainConfig:

@@ -21,12 +21,34 @@ import argparse
 import ast
 import dataclasses
 import inspect
+import math
 import textwrap
 from typing import Any
 
 from clfd import InvalidInputError
 
-__all__ = ["add_arguments", "check_choices", "field_docs", "flag_name", "given"]
+__all__ = [
+    "add_arguments",
+    "check_choices",
+    "check_positive",
+    "choice",
+    "field_docs",
+    "flag_name",
+    "given",
+    "setting",
+]
+
+
+def choice(default: str, choices: Any, **metadata: Any) -> Any:
+    """A field whose value is one of ``choices`` (a tuple, or a registry dict: its keys, as
+    they are when the value is checked)."""
+    return dataclasses.field(default=default, metadata={"choices": choices, **metadata})
+
+
+def setting(default: Any, flag: str) -> Any:
+    """A field of a nested settings class (a method's) with its own flag name, ``flag``
+    (``--cmc-negatives`` for CMC's ``negatives``), also its key in flat config files."""
+    return dataclasses.field(default=default, metadata={"flag": flag})
 
 
 def field_docs(cls: type) -> dict[str, str]:
@@ -80,7 +102,7 @@ def add_arguments(parser: argparse.ArgumentParser | argparse._ArgumentGroup, cls
             continue
         default = _default(f)
         if dataclasses.is_dataclass(default):
-            group = parser.add_argument_group(docs.get(f.name) or f.name)
+            group = parser.add_argument_group(docs.get(f.name) or f.metadata.get("doc") or f.name)
             add_arguments(group, type(default))
             continue
         flag = "--" + flag_name(f).replace("_", "-")
@@ -130,3 +152,9 @@ def check_choices(config: Any) -> None:
                 raise InvalidInputError(
                     f"{flag_name(f)} must be one of {', '.join(allowed)}, got {item!r}"
                 )
+
+
+def check_positive(name: str, value: float) -> None:
+    """Raises InvalidInputError unless ``value`` is a finite positive number."""
+    if not (value > 0 and math.isfinite(value)):  # temperature 0 gave a NaN loss
+        raise InvalidInputError(f"{name} must be a positive number, got {value}")

@@ -46,6 +46,7 @@ from typing import Any
 import numpy as np
 
 from clfd import DataError, InvalidInputError, inputs, rundir
+from clfd.recording import Recording, video_duration
 
 __all__ = ["CODEBASE_VERSION", "DEFAULT_TASK", "export", "find_episodes"]
 
@@ -376,16 +377,14 @@ def _image_stats(images: np.ndarray) -> dict[str, Any]:
 # Import: a LeRobotDataset's episodes as recordings for clfd.video.
 
 
-def find_episodes(src: pathlib.Path) -> list[Any]:
-    """The episodes of the LeRobotDataset v3.0 at ``src`` as :class:`clfd.video.Recording`
+def find_episodes(src: pathlib.Path) -> list[Recording]:
+    """The episodes of the LeRobotDataset v3.0 at ``src`` as :class:`clfd.recording.Recording`
     (one view per video feature, each a time span of its mp4 file), in episode order.
 
     Raises:
         DataError: no or a malformed ``meta/info.json``, another format version, no video
             features, unreadable or inconsistent episode metadata (naming the file).
     """
-    from clfd.video import Recording, video_duration
-
     info = _read_info(src)
     keys = [k for k, f in info["features"].items() if f.get("dtype") == "video"]
     if not keys:

@@ -1,4 +1,5 @@
-"""One trainer for CLfD, TCN, CMC and TCC: ``clfd train`` or ``python -m clfd.train``.
+"""One trainer for every method (CLfD, TCN, CMC, TCC: :mod:`clfd.methods`): ``clfd train`` or
+``python -m clfd.train``.
 
 Read it top to bottom: the flags (the settings are :class:`clfd.config.TrainConfig`), devices,
 the networks and losses, the run directory, then :func:`train`, which builds the encoder, its
@@ -33,7 +34,6 @@ import os
 import pathlib
 import sys
 import time
-from collections.abc import Sequence
 from dataclasses import dataclass
 from typing import Any
 
@@ -49,19 +49,11 @@ from clfd.board import TrainBoard, val_projection
 from clfd.config import TrainConfig, load_config
 from clfd.data import DemoStore, check_generator
 from clfd.embed import Encoder, device_named, read_checkpoint
-from clfd.encoders import ProjectionHead, build_encoder
+from clfd.encoders import build_encoder
 from clfd.evaluate import alignment_error
-from clfd.losses import CMCLoss, nt_xent, tcc_loss, triplet_loss
-from clfd.sampling import (
-    EpochPlan,
-    FrameIndex,
-    Preprocess,
-    SequenceBatches,
-    SequencePlan,
-    ViewPairs,
-    batches,
-    identity_collate,
-)
+from clfd.methods import METHODS
+from clfd.methods.base import pair_plan
+from clfd.sampling import FrameIndex, Preprocess, identity_collate
 
 __all__ = ["TrainResult", "train"]
 
@@ -128,51 +120,13 @@ def _init_distributed(device: torch.device) -> tuple[int, int]:
 
 
 # ----------------------------------------------------------------------------------------------
-# What an epoch samples, the networks and their losses
-
-
-def tcc_sequences(config: TrainConfig) -> int:
-    """Sequences per TCC batch and process: about as many images as a CLfD batch of
-    ``batch_size`` pairs (``2 * batch_size``), at least 2."""
-    return max(2, 2 * config.batch_size // config.tcc.frames)
-
-
-def _sequence_plan(
-    config: TrainConfig,
-    frames: FrameIndex,
-    cameras: Sequence[str],
-    epoch: int,
-    samples: int,
-    world: int,
-) -> SequencePlan:
-    return SequencePlan.draw(
-        frames,
-        cameras,
-        seed=config.seed,
-        epoch=epoch,
-        batches=max(1, samples // config.batch_size),
-        sequences=tcc_sequences(config) * world,
-        frames_per_sequence=config.tcc.frames,
-    )
-
-
-def _epoch_plan(
-    config: TrainConfig, frames: FrameIndex, cameras: Sequence[str], epoch: int
-) -> EpochPlan:
-    return EpochPlan.draw(
-        frames,
-        cameras,
-        seed=config.seed,
-        epoch=epoch,
-        frame_stride=config.frame_stride,
-        negative=config.tcn.negative,  # type: ignore[arg-type]
-        negative_window=config.tcn.negative_window,
-    )
+# What the optimiser trains
 
 
 class Trainable(nn.Module):
-    """What the optimiser trains: the encoder and, for CLfD, its projection head. One forward
-    returns ``(h, z)`` so that DistributedDataParallel sees every parameter used."""
+    """What the optimiser trains: the encoder and the method's head (CLfD's projection head;
+    none for the others). One forward returns ``(h, z)`` so that DistributedDataParallel sees
+    every parameter used."""
 
     def __init__(self, encoder: nn.Module, head: nn.Module | None) -> None:
         super().__init__()
@@ -182,40 +136,6 @@ class Trainable(nn.Module):
     def forward(self, images: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor | None]:
         h = self.encoder(images)
         return h, (self.head(h) if self.head is not None else None)
-
-
-def _loss(
-    config: TrainConfig,
-    cmc: CMCLoss | None,
-    h: torch.Tensor,
-    z: torch.Tensor | None,
-    n: int,
-    batch: dict[str, torch.Tensor],
-) -> torch.Tensor:
-    """The method's loss on one batch; rows ``[0, n)`` are anchors, ``[n, 2n)`` positives and,
-    for TCN, ``[2n, 3n)`` negatives; for TCC the rows are ``S`` sequences of ``T`` frames."""
-    if config.method == "tcc":
-        times = batch["times"].to(h.device)
-        return tcc_loss(
-            h.view(*times.shape, -1),
-            times,
-            temperature=config.tcc.temperature,
-            variance_lambda=config.tcc.variance_lambda,
-        )
-    h_anchor, h_positive = h[:n], h[n : 2 * n]
-    if config.method == "clfd":
-        assert z is not None
-        return nt_xent(z[:n], z[n : 2 * n], config.clfd.temperature)
-    if config.method == "tcn":
-        return triplet_loss(
-            h_anchor,
-            h_positive,
-            h[2 * n :],
-            margin=config.tcn.margin,
-            normalize=config.tcn.normalize,
-        )
-    assert cmc is not None
-    return cmc(h_anchor, h_positive, batch["index"], batch["camera_a"], batch["camera_b"])
 
 
 # ----------------------------------------------------------------------------------------------
@@ -326,10 +246,10 @@ def _train(config: TrainConfig) -> TrainResult:
     frames = FrameIndex(store, "train")
     FrameIndex(store, "val")  # validation and best.pt need val demos
     preprocess = Preprocess(config.image_size, config.normalization, augment=config.augment)
-    first_plan = _epoch_plan(config, frames, cameras, 1).shard(rank, world, config.batch_size)
-    if len(first_plan) < config.batch_size:
+    samples = len(pair_plan(config, frames, cameras, 1).shard(rank, world, config.batch_size))
+    if samples < config.batch_size:
         raise clfd.InvalidInputError(
-            f"the training split has {len(first_plan)} samples per epoch at frame stride "
+            f"the training split has {samples} samples per epoch at frame stride "
             f"{config.frame_stride}, fewer than one batch of {config.batch_size} (x{world} "
             "processes): lower --batch-size"
         )
@@ -342,23 +262,8 @@ def _train(config: TrainConfig) -> TrainResult:
         run_dir.mkdir(parents=True, exist_ok=True)
         rundir.write_json(run_dir / "config.json", config.record())
 
-    # What a method trains or keeps besides the encoder: CLfD's projection head, CMC's memory
-    # banks; the other methods build neither.
-    head = None
-    if config.method == "clfd":
-        head = ProjectionHead(config.embedding_dim, config.clfd.projection_dim)
-    cmc = None
-    if config.method == "cmc":
-        cmc = CMCLoss(
-            len(cameras),
-            len(frames),
-            config.embedding_dim,
-            negatives=config.cmc.negatives,
-            temperature=config.cmc.temperature,
-            momentum=config.cmc.momentum,
-            seed=config.seed,
-        )
-    trainable = Trainable(encoder, head)
+    method = METHODS[config.method](config, cameras, frames)
+    trainable = Trainable(encoder, method.head)
     optimizer, channels_last = prepare_for_training(trainable, device, bf16, config.lr)
     validation = Encoder(encoder, config, bf16=bf16)  # the encoder in training, as evaluated
 
@@ -371,9 +276,7 @@ def _train(config: TrainConfig) -> TrainResult:
             if trainable.head is not None:
                 trainable.head.load_state_dict(state["head"])
             optimizer.load_state_dict(state["optimizer"])
-            if cmc is not None:
-                cmc.load_state_dict(state["cmc"])
-                cmc.sampler.set_state(state["cmc_sampler"])
+            method.load_state(state)
             torch.set_rng_state(state["torch_rng"])
             start_epoch, best_error = int(state["epoch"]), float(state["best"])
             best_epoch = int(state["best_epoch"])
@@ -384,13 +287,9 @@ def _train(config: TrainConfig) -> TrainResult:
         history = _read_history(run_dir, upto_epoch=start_epoch)
     elif rank == 0:  # a fresh run: a log left without its checkpoint is stale (or planted)
         rundir.write_text(run_dir / "metrics.jsonl", "")
-    if not last_path.exists() and cmc is not None:
-        # A bank entry is written only when its (camera, step) is sampled: at small budgets most
-        # stay at their random start and CMC learns nothing. Start from the untrained encoder's
-        # embeddings instead (the reference CMC starts random but trains for hundreds of epochs).
-        cmc.fill(Encoder(encoder, config).embed_demos(store, frames.demos, cameras))
-    if cmc is not None:
-        cmc.to(device)
+    if not last_path.exists():
+        method.start(lambda: Encoder(encoder, config).embed_demos(store, frames.demos, cameras))
+    method.to(device)
 
     model: nn.Module = trainable
     if world > 1 and device.type == "cuda":
@@ -448,9 +347,7 @@ def _train(config: TrainConfig) -> TrainResult:
         # Only the method's own parts (checkpoints before #17 had None for the others).
         if trainable.head is not None:
             state["head"] = trainable.head.state_dict()
-        if cmc is not None:
-            state["cmc"] = cmc.state_dict()
-            state["cmc_sampler"] = cmc.sampler.get_state()
+        state.update(method.state())
         # best.pt first: a kill between the two writes resumes from the older last.pt and
         # redoes this epoch (deterministically), so best.pt is never older than the log says.
         if best_epoch == epoch:
@@ -479,27 +376,10 @@ def _train(config: TrainConfig) -> TrainResult:
         dist.barrier()
 
     for epoch in range(start_epoch + 1, config.epochs + 1):
-        plan = _epoch_plan(config, frames, cameras, epoch).shard(rank, world, config.batch_size)
-        dataset: ViewPairs | SequenceBatches
-        if config.method == "tcc":
-            # One budget: as many batches as the pair methods run, of about as many images.
-            tcc_plan = _sequence_plan(config, frames, cameras, epoch, len(plan), world)
-            dataset = SequenceBatches(
-                store, tcc_plan.shard(rank, world), preprocess, seed=config.seed + epoch
-            )
-            batch_list = [[b] for b in range(len(dataset))]
-        else:
-            dataset = ViewPairs(
-                store,
-                plan,
-                preprocess,
-                with_negative=config.method == "tcn",
-                seed=config.seed + epoch,
-            )
-            batch_list = batches(dataset, config.batch_size)
+        dataset, batch_list = method.epoch_batches(store, preprocess, epoch, rank, world)
         if not batch_list:
             raise clfd.InvalidInputError(
-                f"the training split has {len(plan)} samples per epoch, fewer than one batch "
+                f"the training split has {len(dataset)} samples per epoch, fewer than one batch "
                 f"of {config.batch_size} (x{world} processes): lower --batch-size"
             )
         loader = torch.utils.data.DataLoader(
@@ -518,18 +398,13 @@ def _train(config: TrainConfig) -> TrainResult:
             leave=False,
         )
         for batch in bar:
-            if config.method == "tcc":
-                x = batch["images"].to(device, non_blocking=True)
-                n = 0
-            else:
-                views = ["anchor", "positive"] + (["negative"] if config.method == "tcn" else [])
-                x = torch.cat([batch[v] for v in views]).to(device, non_blocking=True)
-                n = batch["anchor"].shape[0]
+            x, n = method.images(batch)
+            x = x.to(device, non_blocking=True)
             if channels_last:
                 x = x.contiguous(memory_format=torch.channels_last)
             with torch.autocast(device.type, dtype=torch.bfloat16, enabled=bf16):
                 h, z = model(x)
-            loss = _loss(config, cmc, h.float(), None if z is None else z.float(), n, batch)
+            loss = method.loss(h.float(), None if z is None else z.float(), n, batch)
             if not torch.isfinite(loss):
                 raise FloatingPointError(
                     f"loss became {loss.item()} at epoch {epoch}; last good checkpoint: "

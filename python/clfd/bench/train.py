@@ -27,16 +27,10 @@ from torch.utils.flop_counter import FlopCounterMode
 from clfd import data, metrics
 from clfd.bench.metrics import LANES, cpu_clock_ghz
 from clfd.config import TrainConfig
-from clfd.encoders import ProjectionHead, build_encoder
-from clfd.losses import CMCLoss
-from clfd.sampling import EpochPlan, FrameIndex, Preprocess, ViewPairs
-from clfd.train import (
-    Trainable,
-    _cpu_has_fast_bf16,
-    _loss,
-    prepare_for_training,
-    train,
-)
+from clfd.encoders import build_encoder
+from clfd.methods import METHODS, PairMethod
+from clfd.sampling import FrameIndex, Preprocess
+from clfd.train import Trainable, _cpu_has_fast_bf16, prepare_for_training, train
 
 
 def _dataset(path: pathlib.Path, demos: int, resolution: int) -> data.DemoStore:
@@ -66,32 +60,32 @@ def training_rate(
     the CPU has fast bf16, channels_last with it, fused Adam); otherwise the baseline, eager
     fp32 with the default Adam."""
     torch.manual_seed(0)
-    head = ProjectionHead() if method == "clfd" else None
-    model = Trainable(build_encoder(encoder_name), head)
+    config = TrainConfig(data="-", method=method)
+    frames = FrameIndex(store, "train")
+    encoder = build_encoder(encoder_name)
+    objective = METHODS[method](config, store.cameras, frames)
+    assert isinstance(objective, PairMethod), "the speed table times the pair methods"
+    model = Trainable(encoder, objective.head)
     cpu = torch.device("cpu")
     bf16 = trainer_path and _cpu_has_fast_bf16()
     if trainer_path:
         optimizer, channels_last = prepare_for_training(model, cpu, bf16, lr=3e-4)
     else:
         optimizer, channels_last = torch.optim.Adam(model.parameters(), lr=3e-4), False
-    frames = FrameIndex(store, "train")
-    cmc = CMCLoss(len(store.cameras), len(frames), 32, seed=0)
-    plan = EpochPlan.draw(frames, store.cameras, seed=0, epoch=1)
-    pairs = ViewPairs(store, plan, Preprocess(size), with_negative=method == "tcn")
-    config = TrainConfig(data="-", method=method)
-    views = 3 if method == "tcn" else 2
+    pairs, _ = objective.epoch_batches(store, Preprocess(size), epoch=1, rank=0, world=1)
+    views = objective.views
 
     data_start = time.perf_counter()
     loaded = [pairs.__getitems__(range(i * batch, (i + 1) * batch)) for i in range(steps + 1)]
     data_rate = (steps + 1) * batch * views / (time.perf_counter() - data_start)
 
     def step(b: dict[str, torch.Tensor]) -> None:
-        x = torch.cat([b[v] for v in ("anchor", "positive", "negative")[:views]])
+        x, n = objective.images(b)
         if channels_last:
             x = x.contiguous(memory_format=torch.channels_last)
         with torch.autocast("cpu", dtype=torch.bfloat16, enabled=bf16):
             h, z = model(x)
-        loss = _loss(config, cmc, h.float(), None if z is None else z.float(), batch, b)
+        loss = objective.loss(h.float(), None if z is None else z.float(), n, b)
         optimizer.zero_grad()
         loss.backward()
         optimizer.step()

@@ -29,7 +29,7 @@ from clfd.evaluate import (
 )
 
 if TYPE_CHECKING:
-    from clfd.reproduce import Profile
+    from clfd.reproduce.profiles import Profile
 
 __all__ = ["claims_table", "figures", "read_jsonl", "run_name", "write_report"]
 
