@@ -3,7 +3,8 @@
 The recorded states (not images: rendering may differ by a rounding between adapters) of a
 few seeds, hashed, for each robot. A CPU or build that simulates differently fails here,
 rather than making data sets whose stored states the environment's place resets, which
-replay them, later refuse. Hashes made on an AMD EPYC (Zen 3, AVX2 + FMA, glibc 2.36's libm).
+replay them, later refuse. Hashes made on an AMD EPYC (Zen 3, AVX2 + FMA, glibc 2.36's libm);
+reproduced on a Zen 4 (AVX-512).
 """
 
 from __future__ import annotations
@@ -46,7 +47,7 @@ def test_scripted_demos_are_bit_identical_to_the_recorded_ones(robot):
             f"{robot}, seed {seed}: {got} instead of {(steps, digest)}: this CPU or build "
             "simulates the Panda differently from the one that recorded the hashes, so data "
             "sets made here and there differ (place resets replay stored states and would "
-            "refuse the other's); see the README's determinism note"
+            "refuse the other's); see docs/data.md, *Determinism across CPUs*"
         )
 
 

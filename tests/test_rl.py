@@ -41,7 +41,9 @@ def encoder(small_demos, tmp_path_factory) -> str:
 
 
 def _env(small_demos, **kwargs) -> PandaPickPlaceEnv:
-    return PandaPickPlaceEnv(small_demos, **{"robot_urdf": None, "max_steps": 20, **kwargs})
+    # scenes="demos": these tests read the data set's own demos (the default is "scripted").
+    settings = {"robot_urdf": None, "max_steps": 20, "scenes": "demos", **kwargs}
+    return PandaPickPlaceEnv(small_demos, **settings)
 
 
 def test_sim_binding_steps_renders_and_restores():
@@ -192,7 +194,7 @@ def test_env_passes_the_gymnasium_and_sb3_checkers(small_demos, encoder):
     env = _env(small_demos, encoder=encoder)
     check_env(env, skip_render_check=True)
     sb3_check_env(env)
-    made = gym.make(ENV_ID, demos=small_demos, encoder=encoder, robot_urdf=None)
+    made = gym.make(ENV_ID, demos=small_demos, encoder=encoder, robot_urdf=None, scenes="demos")
     obs, info = made.reset(seed=0)
     assert obs["observation"].shape == (32 + 7 + 7 + 1,)
     assert obs["desired_goal"].shape == obs["achieved_goal"].shape == (32,)
@@ -258,7 +260,7 @@ def test_vector_env_returns_what_gymnasiums_sync_vector_env_returns(small_demos,
     """Gymnasium has no vector-env checker: ours is held to its own SyncVectorEnv (same-step
     autoreset) over the same environments, step by step through two episode ends, and to the
     VectorEnv API (batched spaces, info masks, final_obs, gym.make_vec)."""
-    kwargs = {"encoder": encoder, "robot_urdf": None, "max_steps": 3}
+    kwargs = {"encoder": encoder, "robot_urdf": None, "max_steps": 3, "scenes": "demos"}
     vec = make_vector_env(small_demos, 3, **kwargs)
     assert isinstance(vec, gym.vector.VectorEnv)
     sync = gym.vector.SyncVectorEnv(
@@ -309,12 +311,16 @@ def test_episodes_last_one_and_a_half_demonstrated_stages_and_gym_make_says_so(s
                 goal_frames(store, d, stage)[::-1] for d in range(len(store.demos()))
             )
         )
-        env = PandaPickPlaceEnv(small_demos, goal="box", stage=stage, robot_urdf=None)
+        env = PandaPickPlaceEnv(
+            small_demos, goal="box", stage=stage, robot_urdf=None, scenes="demos"
+        )
         assert env.max_steps == episode_steps(store, stage) == math.ceil(1.5 * longest)
-        made = gym.make(ENV_ID, demos=small_demos, goal="box", stage=stage, robot_urdf=None)
+        made = gym.make(
+            ENV_ID, demos=small_demos, goal="box", stage=stage, robot_urdf=None, scenes="demos"
+        )
         assert made.spec.max_episode_steps == env.max_steps
     assert longest > 50  # the old fixed 50 steps were shorter than a demonstration
-    env = PandaPickPlaceEnv(small_demos, goal="box", robot_urdf=None, max_steps=4)
+    env = PandaPickPlaceEnv(small_demos, goal="box", robot_urdf=None, max_steps=4, scenes="demos")
     env.reset(seed=0)
     truncated = [env.step(env.action_space.sample())[3] for _ in range(4)]
     assert truncated == [False, False, False, True]
@@ -326,7 +332,7 @@ def test_demo_transitions_through_the_envs_own_actions_do_the_stage(small_demos,
     box (and places it), so the transitions that seed a replay buffer are successful ones."""
     for stage in STAGES:
         env = PandaPickPlaceEnv(
-            small_demos, goal="box", stage=stage, actions=actions, robot_urdf=None
+            small_demos, goal="box", stage=stage, actions=actions, robot_urdf=None, scenes="demos"
         )
         for demo in env.goal_demos:
             transitions = demo_transitions(env, {"demo": demo}, hold=3)
@@ -419,13 +425,13 @@ def test_rl_logs_sb3_scalars_to_tensorboard_and_keeps_episodes_csv(small_demos, 
 def test_the_env_simulates_the_data_sets_robot_and_refuses_another(small_demos):
     # #18: small_demos has the bundled Panda; "auto" took example-robot-data's and the place
     # stage then failed with a replay mismatch unless one passed an undocumented "".
-    env = PandaPickPlaceEnv(small_demos, goal="box", stage="place", max_steps=4)
+    env = PandaPickPlaceEnv(small_demos, goal="box", stage="place", max_steps=4, scenes="demos")
     assert env.robot_urdf is None
     env.reset(seed=0)  # replays a demo to its stage boundary
     real = data.panda_urdf()
     assert real is not None, "example-robot-data is a dependency"
     with pytest.raises(ValueError, match=r"was made with robot panda_lowpoly .*not panda"):
-        PandaPickPlaceEnv(small_demos, goal="box", robot_urdf=real)
+        PandaPickPlaceEnv(small_demos, goal="box", robot_urdf=real, scenes="demos")
 
 
 def test_rl_without_val_demos_fails_before_training(tmp_path):

@@ -318,7 +318,7 @@ def test_the_env_after_a_refused_reset_and_with_bad_actions_or_steps(tmp_path):
     demos = tmp_path / "demos"
     data.generate(demos, demos=3, resolution=SIDE, cameras=["front"], splits=(1, 1, 1),
                   robot_urdf=None, jobs=1, progress=False)  # fmt: skip
-    env = gym.make(ENV_ID, demos=str(demos), goal="box")
+    env = gym.make(ENV_ID, demos=str(demos), goal="box", scenes="demos")
     with pytest.raises(gym.error.Error, match="Seed must be greater or equal to zero"):
         env.reset(seed=-1)
     env.reset(seed=0)  # every later step of a valid episode failed in the passive checker

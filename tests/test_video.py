@@ -116,7 +116,9 @@ def test_training_and_evaluation_run_on_imported_video_and_stage_paths_refuse(tm
     from clfd.env import PandaPickPlaceEnv
 
     with pytest.raises(ValueError, match="no robot state"):
-        PandaPickPlaceEnv(str(out), goal="box", camera="view0", robot_urdf=None, goal_split="test")
+        PandaPickPlaceEnv(
+            str(out), goal="box", camera="view0", robot_urdf=None, goal_split="test", scenes="demos"
+        )
 
 
 def test_import_resumed_with_another_seed_mixed_splits_now_refused(tmp_path):

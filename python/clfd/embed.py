@@ -106,6 +106,10 @@ def device_named(name: str) -> torch.device:
     return torch.device("cpu")
 
 
+# Whether this torch can trace and freeze a graph (torch 2.16 removed torch.jit.trace).
+TORCHSCRIPT = hasattr(torch.jit, "trace") and hasattr(torch.jit, "freeze")
+
+
 class Encoder:
     """A trained encoder network and its config: uint8 ``N x H x W x 3`` frames in, float32
     ``N x D`` embeddings out, in eval mode and without autograd (a network in training is put
@@ -121,6 +125,8 @@ class Encoder:
     ``optimize_for_inference`` on top: its oneDNN layouts made one 64 px image slower than
     eager (14 ms). bf16 is not used there: for one image it was slower than fp32 (13-18 ms)
     and it rounds the embeddings by 0.01, a seventh of what five control steps move them.
+    torch 2.16 removed ``torch.jit.trace``: there (:data:`TORCHSCRIPT` false) ``optimize`` runs
+    eager mode.
 
     Frames of another size than the data set the encoder was trained on (its config's
     ``data_resolution``) are resized as usual, with a warning logged (once per size): its
@@ -180,7 +186,7 @@ class Encoder:
         if was_training:
             self.model.eval()
         try:
-            if self.optimize:
+            if self.optimize and TORCHSCRIPT:
                 with torch.no_grad():
                     return self._graph(x)(x).float().cpu().numpy()
             with (

@@ -16,13 +16,18 @@ Observations follow Gymnasium-Robotics' convention, a dict of
 Each episode is judged against one demonstration of the task in its own scene (a
 :class:`Scene`; its seed gives the box and goal positions, so the goal frame is reachable):
 
-- ``scenes="demos"`` (default): one of the data set's ``goal_split`` demos (test split), its
-  goal frame read from the store;
-- ``scenes="scripted"``: the scripted demonstrator run on a fresh seed (``Sim.scripted_demo``:
-  the same run ``clfd gen-demos`` would record for that seed), a new scene every episode drawn
-  from ``[TRAINING_SEEDS, EVAL_SEEDS)``, or ``seeds`` in turn (evaluation takes ``EVAL_SEEDS``,
-  ``EVAL_SEEDS + 1``, ...); its goal frame rendered and encoded here. This is how an agent
-  trains on as many scenes as it has episodes, and is judged on scenes it never saw.
+- ``scenes="scripted"`` (default): the scripted demonstrator run on a fresh seed
+  (``Sim.scripted_demo``: the same run ``clfd gen-demos`` would record for that seed), a new
+  scene every episode drawn from ``[TRAINING_SEEDS, EVAL_SEEDS)``, or ``seeds`` in turn
+  (evaluation takes ``EVAL_SEEDS``, ``EVAL_SEEDS + 1``, ...); its goal frame rendered and
+  encoded here. This is how an agent
+  trains on as many scenes as it has episodes, and is judged on scenes it never saw;
+- ``scenes="demos"``: one of the data set's ``goal_split`` demos (test split), its goal frame
+  read from the store.
+
+The settings are an :class:`EnvConfig` (``config=``, or its fields as keywords); the goal
+(``goal=``) is a :class:`Goal` object: its desired goal of a scene, achieved goal of a state
+and success test.
 
 ``pick`` starts from the reset, ``place`` from the demonstration's state at the stage boundary
 with the box in the gripper (a data set's demo is replayed in the simulator, which is
@@ -59,7 +64,8 @@ import math
 import os
 import pathlib
 from collections.abc import Sequence
-from typing import Any
+from dataclasses import dataclass, field
+from typing import Any, ClassVar
 
 import gymnasium as gym
 import numpy as np
@@ -68,12 +74,15 @@ from gymnasium import spaces
 from clfd import DataError, InvalidInputError, _native, data
 from clfd.data import DemoStore, check_generator
 from clfd.embed import Encoder
+from clfd.flags import check_choices, choice
 from clfd.sampling import FrameIndex
 
 __all__ = [
     "ACTIONS",
     "DISTANCES",
     "GOALS",
+    "EnvConfig",
+    "Goal",
     "GOAL_EMBEDDINGS",
     "OBSERVATIONS",
     "STAGES",
@@ -110,6 +119,7 @@ GOAL_EMBEDDINGS = ("demo", "mean")
 DISTANCES = ("raw", "normalised")
 ACTIONS = ("end_effector", "joint")
 SCENES = ("demos", "scripted")
+REWARDS = ("dense", "sparse")
 # First seeds of the scripted scenes: training episodes draw theirs from [TRAINING_SEEDS,
 # EVAL_SEEDS), evaluation takes EVAL_SEEDS, EVAL_SEEDS + 1, ...; a data set's seeds count up
 # from `clfd gen-demos --seed` (0), so neither range meets them.
@@ -121,6 +131,155 @@ ENV_ID = "clfd/PandaPickPlace-v0"
 # (the start pose holds the grasp point 49 cm up).
 WORKSPACE_LOW = np.array([0.25, -0.38, 0.005])
 WORKSPACE_HIGH = np.array([0.78, 0.38, 0.5])
+
+
+@dataclass
+class EnvConfig:
+    """The environment's settings: what it is asked, whatever builds it (``clfd rl``'s
+    :class:`clfd.rl.RLConfig` takes its flags and defaults from here)."""
+
+    stage: str = choice("pick", STAGES)
+    """the stage to learn"""
+    scenes: str = choice("scripted", SCENES)
+    """training scenes: scripted (a fresh seed each episode) or the test demos'"""
+    goal: str = choice("embedding", GOALS)
+    """embedding, box (oracle: the true box position) or reach (easy: the gripper to the box)"""
+    observation: str = choice("goal", OBSERVATIONS)
+    """what the policy sees: goal (the embedding, or for an oracle its box and grasp point),
+    embedding, or state (box, grasp point, goal pad: the same for every agent, so only the
+    reward differs)"""
+    goal_embedding: str = choice("demo", GOAL_EMBEDDINGS)
+    """the embedding goal: demo (the episode's demonstration's stage end, the paper's) or mean
+    (of the training demos' stage ends, XIRL's; reward scaled so a start is about -1)"""
+    distance: str = choice("raw", DISTANCES)
+    """embedding distance on raw or L2-normalised embeddings (the geometry the losses train in)"""
+    camera: str = "front"
+    """the camera the encoder sees"""
+    reward: str = choice("dense", REWARDS)
+    """dense: -||achieved - desired||; sparse: -1 until within the threshold"""
+    threshold: float | None = field(default=None, metadata={"cli": False})
+    """the sparse reward's distance (None: 0.05 m for the oracle goals, 1.0 for embeddings)"""
+    actions: str = choice("end_effector", ACTIONS)
+    """end_effector (as Fetch and panda-gym) or joint velocities (the paper's)"""
+    yaw: bool = True
+    """end-effector actions turn the hand about the vertical too"""
+    max_steps: int = 0
+    """steps per episode (default: 0, 1.5x the longest demonstrated stage)"""
+    ee_step: float = field(default=0.02, metadata={"cli": False})
+    """metres the grasp point moves at action 1"""
+    yaw_step: float = field(default=0.1, metadata={"cli": False})
+    """radians the hand turns at action 1"""
+    max_speed: float = field(default=0.5, metadata={"cli": False})
+    """joint actions: the fraction of the URDF's velocity limits at action 1"""
+    goal_split: str = field(default="test", metadata={"cli": False})
+    """the split whose demos are the scenes of scenes=demos"""
+    embedding_dim: int = field(default=32, metadata={"cli": False})
+    """the encoder's embedding size"""
+
+    def validate(self) -> None:
+        """Raises InvalidInputError for settings no environment can have."""
+        check_choices(self)
+        if self.max_steps < 0:
+            raise InvalidInputError(
+                f"max_steps must be 0 (from the demos) or more, got {self.max_steps}"
+            )
+        steps = {"ee_step": self.ee_step, "yaw_step": self.yaw_step, "max_speed": self.max_speed}
+        if self.threshold is not None:
+            steps["threshold"] = self.threshold
+        for name, value in steps.items():  # a NaN was accepted until the first step
+            if isinstance(value, bool) or not (
+                isinstance(value, (int, float)) and math.isfinite(value) and value > 0
+            ):
+                raise InvalidInputError(f"{name} must be a positive number, got {value!r}")
+
+    def resolved_observation(self) -> str:
+        """The observation as the environment builds it: embedding, oracle or state."""
+        if self.observation == "goal":
+            return GOAL_KINDS[self.goal].observation
+        return self.observation
+
+    def needs_encoder(self) -> bool:
+        return GOAL_KINDS[self.goal].needs_encoder or self.resolved_observation() == "embedding"
+
+
+class Goal:
+    """What an episode is rewarded for reaching: the desired goal of a scene, the achieved
+    goal of a state, and the success test. One subclass per ``goal=`` value."""
+
+    observation: ClassVar[str] = "oracle"
+    """what ``observation="goal"`` means with this goal"""
+    needs_encoder: ClassVar[bool] = False
+    default_threshold: ClassVar[float] = 0.05
+
+    def __init__(self, env: PandaPickPlaceEnv) -> None:
+        self.env = env
+
+    @property
+    def dim(self) -> int:
+        return 3
+
+    def desired(self, scene: Scene) -> np.ndarray:
+        raise NotImplementedError
+
+    def achieved(self, state: dict[str, Any], embedding: np.ndarray | None) -> np.ndarray:
+        return state["box_position"]
+
+    def success(self, state: dict[str, Any], desired: np.ndarray) -> bool:
+        return stage_success(self.env.stage, state)
+
+
+class BoxGoal(Goal):
+    """The oracle: the true box position at the stage's goal frame."""
+
+    def desired(self, scene: Scene) -> np.ndarray:
+        return scene.states["box_position"][scene.goal].astype(np.float32)
+
+
+class ReachGoal(Goal):
+    """The easy task: the gripper just above the box's start; success is being within the
+    threshold of it."""
+
+    def desired(self, scene: Scene) -> np.ndarray:
+        return scene.states["box_position"][0].astype(np.float32) + np.float32([0, 0, 0.02])
+
+    def achieved(self, state: dict[str, Any], embedding: np.ndarray | None) -> np.ndarray:
+        return state["tcp_position"]
+
+    def success(self, state: dict[str, Any], desired: np.ndarray) -> bool:
+        return bool(np.linalg.norm(state["tcp_position"] - desired) < self.env.threshold)
+
+
+class EmbeddingGoal(Goal):
+    """The paper's: the embedding of the stage's goal frame from the encoder's camera (or, with
+    ``goal_embedding="mean"``, XIRL's one goal for every episode), in the goal space."""
+
+    observation: ClassVar[str] = "embedding"
+    needs_encoder: ClassVar[bool] = True
+    default_threshold: ClassVar[float] = 1.0
+
+    @property
+    def dim(self) -> int:
+        return self.env.config.embedding_dim
+
+    def desired(self, scene: Scene) -> np.ndarray:
+        env = self.env
+        if env._mean_goal is not None:
+            return env._mean_goal
+        assert env.encoder is not None
+        if scene.demo is not None:
+            frame = env.store.read_frame(scene.demo, scene.goal, env.camera)[None]
+        else:
+            assert scene.goal_snapshot is not None
+            env.sim.restore(scene.goal_snapshot)
+            frame = env._frame()
+        return env._goal_space(env.encoder(frame)[0])
+
+    def achieved(self, state: dict[str, Any], embedding: np.ndarray | None) -> np.ndarray:
+        assert embedding is not None
+        return self.env._goal_space(embedding)
+
+
+GOAL_KINDS: dict[str, type[Goal]] = {"embedding": EmbeddingGoal, "box": BoxGoal, "reach": ReachGoal}
 
 
 def _load_encoder(checkpoint: str | os.PathLike[str], embedding_dim: int, device: str) -> Encoder:
@@ -255,68 +414,31 @@ class PandaPickPlaceEnv(gym.Env):
         demos: str | os.PathLike[str],
         *,
         encoder: str | os.PathLike[str] | None = None,
-        stage: str = "pick",
-        goal: str = "embedding",
-        observation: str = "goal",
-        goal_embedding: str = "demo",
-        distance: str = "raw",
-        camera: str = "front",
-        reward: str = "dense",
-        threshold: float | None = None,
-        max_steps: int | None = None,
-        actions: str = "end_effector",
-        yaw: bool = True,
-        ee_step: float = 0.02,
-        yaw_step: float = 0.1,
-        max_speed: float = 0.5,
-        goal_split: str = "test",
-        scenes: str = "demos",
+        config: EnvConfig | None = None,
         seeds: Sequence[int] | None = None,
-        embedding_dim: int = 32,
         robot_urdf: str | os.PathLike[str] | None = "auto",
         device: str = "cpu",
         render_mode: str | None = None,
+        **settings: Any,
     ) -> None:
-        if stage not in STAGES:
-            raise InvalidInputError(f"stage must be one of {', '.join(STAGES)}, got {stage!r}")
-        if goal not in GOALS:
-            raise InvalidInputError(f"goal must be one of {', '.join(GOALS)}, got {goal!r}")
-        if observation not in OBSERVATIONS:
-            raise InvalidInputError(
-                f"observation must be one of {', '.join(OBSERVATIONS)}, got {observation!r}"
-            )
-        if observation == "goal":
-            observation = "embedding" if goal == "embedding" else "oracle"
-        if goal_embedding not in GOAL_EMBEDDINGS or distance not in DISTANCES:
-            raise InvalidInputError(
-                f"goal_embedding must be one of {', '.join(GOAL_EMBEDDINGS)} and distance one "
-                f"of {', '.join(DISTANCES)}, got {goal_embedding!r} and {distance!r}"
-            )
-        if reward not in ("dense", "sparse"):
-            raise InvalidInputError(f"reward must be dense or sparse, got {reward!r}")
-        if actions not in ACTIONS:
-            raise InvalidInputError(f"actions must be one of {', '.join(ACTIONS)}, got {actions!r}")
-        if scenes not in SCENES:
-            raise InvalidInputError(f"scenes must be one of {', '.join(SCENES)}, got {scenes!r}")
-        if seeds is not None and (scenes != "scripted" or not len(seeds)):
+        """``config`` (default: :class:`EnvConfig`'s defaults), with any of its fields given
+        as keywords on top (``stage="place"``); ``max_steps=None`` is 0, from the demos."""
+        if settings.get("max_steps", 0) is None:
+            settings["max_steps"] = 0
+        unknown = sorted(set(settings) - {f.name for f in dataclasses.fields(EnvConfig)})
+        if unknown:
+            raise TypeError(f"PandaPickPlaceEnv got unknown settings {', '.join(unknown)}")
+        config = dataclasses.replace(config or EnvConfig(), **settings)
+        config.validate()
+        if seeds is not None and (config.scenes != "scripted" or not len(seeds)):
             raise InvalidInputError("seeds needs scenes='scripted' and at least one seed")
-        if max_steps is not None and max_steps < 1:
+        if config.needs_encoder() and encoder is None:
             raise InvalidInputError(
-                f"max_steps must be at least 1 (or None: from the demos), got {max_steps}"
+                f"goal={config.goal!r} with observation={config.observation!r} needs an "
+                "encoder checkpoint (encoder=PATH)"
             )
-        if "embedding" in (goal, observation) and encoder is None:
-            raise InvalidInputError(
-                f"goal={goal!r} with observation={observation!r} needs an encoder checkpoint "
-                "(encoder=PATH)"
-            )
-        steps = {"ee_step": ee_step, "yaw_step": yaw_step, "max_speed": max_speed}
-        if threshold is not None:
-            steps["threshold"] = threshold
-        for name, value in steps.items():  # a NaN was accepted until the first step
-            if isinstance(value, bool) or not (
-                isinstance(value, (int, float)) and math.isfinite(value) and value > 0
-            ):
-                raise InvalidInputError(f"{name} must be a positive number, got {value!r}")
+        self.config = config
+        stage, camera, goal_split = config.stage, config.camera, config.goal_split
         self.store = DemoStore(os.fspath(demos))
         check_generator(self.store)
         if camera not in self.store.cameras:
@@ -331,18 +453,19 @@ class PandaPickPlaceEnv(gym.Env):
                 f"{demos}: demos {no_state[:5]} have no robot state (imported video?): the "
                 "environment needs simulated demos to reset to"
             )
-        self.stage, self.goal, self.camera, self.reward_type = stage, goal, camera, reward
-        self.observation = observation  # resolved: embedding, oracle or state
-        self.goal_embedding, self.distance = goal_embedding, distance
+        self.stage, self.camera, self.reward_type = stage, camera, config.reward
+        self.goal = GOAL_KINDS[config.goal](self)
+        self.observation = config.resolved_observation()  # embedding, oracle or state
+        self.distance = config.distance
         self.reward_scale = 1.0  # XIRL's mean goal: 1 / the training demos' start distance
-        self.scenes = scenes
+        self.scenes = config.scenes
         self.seeds = None if seeds is None else [int(x) for x in seeds]
         self.threshold = (
-            threshold if threshold is not None else (0.05 if goal != "embedding" else 1.0)
+            config.threshold if config.threshold is not None else self.goal.default_threshold
         )
-        self.max_steps = max_steps if max_steps is not None else episode_steps(self.store, stage)
-        self.actions, self.yaw, self.max_speed = actions, yaw, max_speed
-        self.ee_step, self.yaw_step = ee_step, yaw_step
+        self.max_steps = config.max_steps or episode_steps(self.store, stage)
+        self.actions, self.yaw, self.max_speed = config.actions, config.yaw, config.max_speed
+        self.ee_step, self.yaw_step = config.ee_step, config.yaw_step
         self.render_mode = render_mode
         self.robot_urdf = dataset_robot(self.store, robot_urdf)
         scene = data.manifest(self.store).get("scene")
@@ -353,22 +476,24 @@ class PandaPickPlaceEnv(gym.Env):
         )
         _, _, self.velocity_limits = self.sim.joint_limits()
         self.encoder = (
-            _load_encoder(encoder, embedding_dim, device)  # type: ignore[arg-type]
-            if "embedding" in (goal, observation)
+            _load_encoder(encoder, config.embedding_dim, device)  # type: ignore[arg-type]
+            if config.needs_encoder()
             else None
         )
         self._mean_goal: np.ndarray | None = None
-        if goal == "embedding" and goal_embedding == "mean":
+        if isinstance(self.goal, EmbeddingGoal) and config.goal_embedding == "mean":
             self._mean_goal, self.reward_scale = self._training_goal()
         # (scene, desired goal) per demo index or scripted seed; fresh random seeds are not kept.
         self._scenes: dict[tuple[str, int], tuple[Scene, np.ndarray]] = {}
         self.scene: Scene | None = None
         self._episodes = 0  # resets so far: the turn in ``seeds``
 
-        goal_dim = embedding_dim if goal == "embedding" else 3
+        goal_dim = self.goal.dim
         # Oracle features: box, grasp point, box relative to it, hand-to-box yaw; the state
         # adds the goal pad's position.
-        feature_dim = {"embedding": embedding_dim, "oracle": 10, "state": 13}[observation]
+        feature_dim = {"embedding": config.embedding_dim, "oracle": 10, "state": 13}[
+            self.observation
+        ]
         box = lambda n: spaces.Box(-np.inf, np.inf, shape=(n,), dtype=np.float32)  # noqa: E731
         self.observation_space = spaces.Dict(
             {
@@ -377,7 +502,7 @@ class PandaPickPlaceEnv(gym.Env):
                 "desired_goal": box(goal_dim),
             }
         )
-        self.action_dim = 8 if actions == "joint" else (5 if yaw else 4)
+        self.action_dim = 8 if self.actions == "joint" else (5 if self.yaw else 4)
         self.action_space = spaces.Box(-1.0, 1.0, shape=(self.action_dim,), dtype=np.float32)
         self._spec: gym.envs.registration.EnvSpec | None = None
         self._state: dict[str, Any] = {}
@@ -470,20 +595,7 @@ class PandaPickPlaceEnv(gym.Env):
         return goal, scale
 
     def _desired_goal(self, scene: Scene) -> np.ndarray:
-        if self._mean_goal is not None:
-            return self._mean_goal
-        if self.goal == "box":
-            return scene.states["box_position"][scene.goal].astype(np.float32)
-        if self.goal == "reach":  # the gripper just above the box's start
-            return scene.states["box_position"][0].astype(np.float32) + np.float32([0, 0, 0.02])
-        assert self.encoder is not None
-        if scene.demo is not None:
-            frame = self.store.read_frame(scene.demo, scene.goal, self.camera)[None]
-        else:
-            assert scene.goal_snapshot is not None
-            self.sim.restore(scene.goal_snapshot)
-            frame = self._frame()
-        return self._goal_space(self.encoder(frame)[0])
+        return self.goal.desired(scene)
 
     def _scene_for(self, options: dict[str, Any] | None) -> tuple[Scene, np.ndarray]:
         """(scene, desired goal) of the next episode: ``options["demo"]`` or
@@ -562,16 +674,13 @@ class PandaPickPlaceEnv(gym.Env):
     def render(self) -> np.ndarray | None:
         if self.render_mode != "rgb_array":
             return None
-        return self.sim.render([self.camera], 128)[0]
+        # The generator's default resolution: the pad and the box are a few pixels at 64.
+        return self.sim.render([self.camera], _native.generate_defaults()["resolution"])[0]
 
     # -- internals -----------------------------------------------------------------------------
 
     def _success(self) -> bool:
-        s = self._state
-        if self.goal == "reach":
-            distance = np.linalg.norm(s["tcp_position"] - self._desired)
-            return bool(distance < self.threshold)
-        return stage_success(self.stage, s)
+        return self.goal.success(self._state, self._desired)
 
     def _info(self, obs: dict[str, np.ndarray]) -> dict[str, Any]:
         assert self.scene is not None
@@ -629,10 +738,7 @@ class PandaPickPlaceEnv(gym.Env):
             if self.observation == "state":
                 parts.append(s["goal_position"])
             features = np.concatenate(parts).astype(np.float32)
-        if self.goal == "embedding":
-            achieved = self._goal_space(embedding)
-        else:
-            achieved = s["tcp_position"] if self.goal == "reach" else s["box_position"]
+        achieved = self.goal.achieved(s, embedding)
         return np.asarray(features, np.float32), np.asarray(achieved, np.float32)
 
     def _observe(self) -> dict[str, np.ndarray]:

@@ -62,6 +62,10 @@ __all__ = [
 ]
 
 # name -> (cameras the classifier is trained on, cameras it is tested on)
+# Full-batch epochs of every classifier fitted on frozen features: the stage classifier, its
+# baselines and the suite's phase probe.
+CLASSIFIER_EPOCHS = 500
+
 STAGE_GROUPS = {
     "seen": ("seen", "seen"),
     "seen+unseen": ("all", "all"),
@@ -274,7 +278,7 @@ def stage_classification(
     stages: StageSet,
     *,
     seen: Sequence[str],
-    epochs: int = 500,
+    epochs: int = CLASSIFIER_EPOCHS,
     hidden: int = 64,
     seed: int = 0,
 ) -> dict[str, dict[str, dict[str, Any]]]:
@@ -319,7 +323,7 @@ def stage_baselines(
     configs: Mapping[str, TrainConfig],
     *,
     seen: Sequence[str],
-    epochs: int = 500,
+    epochs: int = CLASSIFIER_EPOCHS,
     hidden: int = 64,
     seed: int = 0,
 ) -> dict[str, dict[str, dict[str, dict[str, Any]]]]:
@@ -353,7 +357,7 @@ def classify_stages(
     stages: StageSet,
     *,
     seen: Sequence[str],
-    epochs: int = 500,
+    epochs: int = CLASSIFIER_EPOCHS,
     hidden: int = 64,
     seed: int = 0,
 ) -> dict[str, dict[str, dict[str, Any]]]:

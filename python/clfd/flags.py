@@ -106,7 +106,7 @@ def add_arguments(parser: argparse.ArgumentParser | argparse._ArgumentGroup, cls
             add_arguments(group, type(default))
             continue
         flag = "--" + flag_name(f).replace("_", "-")
-        text = docs.get(f.name, "")
+        text = docs.get(f.name) or f.metadata.get("doc", "")
         if f.metadata.get("required"):
             text += " (required)"
         elif "(default" not in text and "(required" not in text:

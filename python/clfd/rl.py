@@ -46,20 +46,65 @@ from dataclasses import dataclass, field
 from typing import Any
 
 import numpy as np
+import torch
+from stable_baselines3 import DDPG
+from stable_baselines3.common.callbacks import BaseCallback
+from stable_baselines3.common.vec_env import VecEnv
+from tqdm import tqdm
 
 from clfd import DataError, InvalidInputError, flags, rundir
 from clfd.board import sb3_logger
+from clfd.env import (
+    EVAL_SEEDS,
+    TRAINING_SEEDS,
+    EnvConfig,
+    PandaPickPlaceEnv,
+    VectorPandaEnv,
+    demo_transitions,
+)
 
-__all__ = ["RLConfig", "evaluate_policy", "load_agent", "train_agent"]
+__all__ = [
+    "DemoCloningDDPG",
+    "EpisodeLog",
+    "RLConfig",
+    "Sb3VectorEnv",
+    "argument_parser",
+    "evaluate_policy",
+    "load_agent",
+    "main",
+    "make_env",
+    "plot_rewards",
+    "train_agent",
+]
 
 
 def _choice(default: str, choices: tuple[str, ...]) -> Any:
     return field(default=default, metadata={"choices": choices})
 
 
+def _with_env_settings(cls: type) -> type:
+    """Gives ``cls`` (before ``@dataclass`` makes it one) the environment's settings that are
+    flags, as :class:`clfd.env.EnvConfig` defines them (default, allowed values, help): one
+    definition for the environment and ``clfd rl``."""
+    docs = flags.field_docs(EnvConfig)
+    for f in dataclasses.fields(EnvConfig):
+        if not f.metadata.get("cli", True):
+            continue
+        cls.__annotations__[f.name] = f.type
+        metadata = {**f.metadata, "doc": docs.get(f.name, "")}
+        setattr(cls, f.name, field(default=f.default, metadata=metadata))
+    return cls
+
+
+ENV_SETTINGS = tuple(f.name for f in dataclasses.fields(EnvConfig) if f.metadata.get("cli", True))
+"""The RL settings that are the environment's (:meth:`RLConfig.env_config`)."""
+
+
 @dataclass
+@_with_env_settings
 class RLConfig:
-    """Every setting of an RL run; each is also a command-line flag (``--demo-episodes``)."""
+    """Every setting of an RL run; each is also a command-line flag (``--demo-episodes``). The
+    environment's (``--stage``, ``--goal``, ...) come from :class:`clfd.env.EnvConfig`."""
 
     data: str = field(default="", metadata={"required": True})
     """demo store: the goals and start states come from its held-out demos"""
@@ -67,35 +112,10 @@ class RLConfig:
     """checkpoint of clfd train (needed for --goal embedding)"""
     out: str = ""
     """run directory (default: runs/rl-<goal>-<stage>-s<seed>)"""
-    stage: str = _choice("pick", ("pick", "place"))
-    """the stage to learn"""
-    scenes: str = _choice("scripted", ("scripted", "demos"))
-    """training scenes: scripted (a fresh seed each episode) or the test demos'"""
-    goal: str = _choice("embedding", ("embedding", "box", "reach"))
-    """embedding, box (oracle: the true box position) or reach (easy: the gripper to the box)"""
-    observation: str = _choice("goal", ("goal", "embedding", "state"))
-    """what the policy sees: goal (the embedding, or for an oracle its box and grasp point),
-    embedding, or state (box, grasp point, goal pad: the same for every agent, so only the
-    reward differs)"""
-    goal_embedding: str = _choice("demo", ("demo", "mean"))
-    """the embedding goal: demo (the episode's demonstration's stage end, the paper's) or mean
-    (of the training demos' stage ends, XIRL's; reward scaled so a start is about -1)"""
-    distance: str = _choice("raw", ("raw", "normalised"))
-    """embedding distance on raw or L2-normalised embeddings (the geometry the losses train in)"""
-    camera: str = "front"
-    """the camera the encoder sees"""
     envs: int = 1
     """environments stepped together (images encoded in one batch, physics on all cores)"""
-    reward: str = _choice("dense", ("dense", "sparse"))
-    """dense: -||achieved - desired||; sparse: -1 until within the threshold"""
-    actions: str = _choice("end_effector", ("end_effector", "joint"))
-    """end_effector (as Fetch and panda-gym) or joint velocities (the paper's)"""
-    yaw: bool = True
-    """end-effector actions turn the hand about the vertical too"""
     episodes: int = 3000
     """training episodes"""
-    max_steps: int = 0
-    """steps per episode (default: 0, 1.5x the longest demonstrated stage)"""
     seed: int = 0
     """seed of the agent and of the training scenes"""
     robot_urdf: str = "auto"
@@ -138,15 +158,16 @@ class RLConfig:
     def run_dir(self) -> pathlib.Path:
         return pathlib.Path(self.out or f"runs/rl-{self.goal}-{self.stage}-s{self.seed}")
 
+    def env_config(self, **changes: Any) -> EnvConfig:
+        """The environment's settings of this run (with ``changes``)."""
+        return EnvConfig(**{k: getattr(self, k) for k in ENV_SETTINGS}, **changes)
+
     def validate(self) -> None:
         """Raises InvalidInputError for settings no run can have, before anything is written."""
         flags.check_choices(self)
+        self.env_config().validate()
         if self.episodes < 1:
             raise InvalidInputError(f"episodes must be at least 1, got {self.episodes}")
-        if self.max_steps < 0:
-            raise InvalidInputError(
-                f"max_steps must be 0 (from the demos) or more, got {self.max_steps}"
-            )
         if self.curve_every < 0 or self.curve_scenes < 1:
             raise InvalidInputError(
                 f"curve_every must be 0 or more and curve_scenes at least 1, got "
@@ -208,159 +229,142 @@ def make_env(config: RLConfig, evaluation: bool = False):
     """The training environment, or (``evaluation``) the held-out one: for scripted scenes
     the seeds ``EVAL_SEEDS``, ``EVAL_SEEDS + 1``, ... in turn (never a training seed); for
     demo scenes the validation demos (training takes the test demos)."""
-    from clfd.env import EVAL_SEEDS, PandaPickPlaceEnv
-
     seeds = None
     if config.scenes == "scripted" and evaluation:
         seeds = [EVAL_SEEDS + k for k in range(max(config.eval_episodes, config.curve_scenes))]
     return PandaPickPlaceEnv(
         config.data,
         encoder=config.encoder or None,
-        stage=config.stage,
-        goal=config.goal,
-        observation=config.observation,
-        goal_embedding=config.goal_embedding,
-        distance=config.distance,
-        camera=config.camera,
-        reward=config.reward,
-        max_steps=config.max_steps or None,
-        actions=config.actions,
-        yaw=config.yaw,
-        goal_split="val" if evaluation else "test",
-        scenes=config.scenes,
+        config=config.env_config(goal_split="val" if evaluation else "test"),
         seeds=seeds,
         robot_urdf=config.robot_urdf or None,
     )
 
 
-def sb3_vector_env(config: RLConfig, first=None):
+class Sb3VectorEnv(VecEnv):
+    """A :class:`clfd.env.VectorPandaEnv` behind stable-baselines3's ``VecEnv`` interface,
+    which wants lists of infos with the last observation of a finished episode in
+    ``info["terminal_observation"]``."""
+
+    def __init__(self, vector) -> None:
+        self.vector = vector
+        super().__init__(
+            vector.num_envs, vector.single_observation_space, vector.single_action_space
+        )
+        self._actions = np.zeros((vector.num_envs, *vector.single_action_space.shape))
+
+    def reset(self) -> dict[str, np.ndarray]:
+        seeds = [None if s is None else int(s) for s in self._seeds] or None
+        obs, infos = self.vector.reset(seed=seeds)
+        self.reset_infos = [self._info(infos, i) for i in range(self.num_envs)]
+        self._reset_seeds()
+        return obs
+
+    def step_async(self, actions: np.ndarray) -> None:
+        self._actions = actions
+
+    def step_wait(self):
+        obs, rewards, terminated, truncated, infos = self.vector.step(self._actions)
+        out = []
+        for i in range(self.num_envs):
+            if terminated[i] or truncated[i]:
+                info = self._info(infos["final_info"], i)
+                info["terminal_observation"] = infos["final_obs"][i]
+                info["TimeLimit.truncated"] = bool(truncated[i] and not terminated[i])
+            else:
+                info = self._info(infos, i)
+            out.append(info)
+        return obs, rewards.astype(np.float32), terminated | truncated, out
+
+    @staticmethod
+    def _info(infos: dict[str, Any], i: int) -> dict[str, Any]:
+        return {
+            k: v[i]
+            for k, v in infos.items()
+            if not k.startswith("_") and k not in ("final_obs", "final_info")
+        }
+
+    def close(self) -> None:
+        self.vector.close()
+
+    def _targets(self, indices) -> list:
+        return [self.vector.envs[i] for i in self._get_indices(indices)]
+
+    def get_attr(self, attr_name: str, indices=None) -> list[Any]:
+        return [getattr(env, attr_name) for env in self._targets(indices)]
+
+    def set_attr(self, attr_name: str, value: Any, indices=None) -> None:
+        for env in self._targets(indices):
+            setattr(env, attr_name, value)
+
+    def env_method(self, method_name: str, *args, indices=None, **kwargs) -> list[Any]:
+        return [getattr(env, method_name)(*args, **kwargs) for env in self._targets(indices)]
+
+    def env_is_wrapped(self, wrapper_class, indices=None) -> list[bool]:
+        return [isinstance(env, wrapper_class) for env in self._targets(indices)]
+
+
+def _sb3_vector_env(config: RLConfig, first=None):
     """``config.envs`` training environments as stable-baselines3's ``VecEnv``: one
     :class:`clfd.env.VectorPandaEnv` (a Gymnasium ``VectorEnv`` that encodes every env's
     image in one batch and steps the physics on all cores) behind SB3's interface, which
     wants lists of infos with the last observation of a finished episode in
     ``info["terminal_observation"]``. ``first``: an environment of ``config`` already made,
     to be the first of them."""
-    from stable_baselines3.common.vec_env import VecEnv
-
-    from clfd.env import VectorPandaEnv
-
-    class Sb3VectorEnv(VecEnv):
-        def __init__(self, vector: VectorPandaEnv) -> None:
-            self.vector = vector
-            super().__init__(
-                vector.num_envs, vector.single_observation_space, vector.single_action_space
-            )
-            self._actions = np.zeros((vector.num_envs, *vector.single_action_space.shape))
-
-        def reset(self) -> dict[str, np.ndarray]:
-            seeds = [None if s is None else int(s) for s in self._seeds] or None
-            obs, infos = self.vector.reset(seed=seeds)
-            self.reset_infos = [self._info(infos, i) for i in range(self.num_envs)]
-            self._reset_seeds()
-            return obs
-
-        def step_async(self, actions: np.ndarray) -> None:
-            self._actions = actions
-
-        def step_wait(self):
-            obs, rewards, terminated, truncated, infos = self.vector.step(self._actions)
-            out = []
-            for i in range(self.num_envs):
-                if terminated[i] or truncated[i]:
-                    info = self._info(infos["final_info"], i)
-                    info["terminal_observation"] = infos["final_obs"][i]
-                    info["TimeLimit.truncated"] = bool(truncated[i] and not terminated[i])
-                else:
-                    info = self._info(infos, i)
-                out.append(info)
-            return obs, rewards.astype(np.float32), terminated | truncated, out
-
-        @staticmethod
-        def _info(infos: dict[str, Any], i: int) -> dict[str, Any]:
-            return {
-                k: v[i]
-                for k, v in infos.items()
-                if not k.startswith("_") and k not in ("final_obs", "final_info")
-            }
-
-        def close(self) -> None:
-            self.vector.close()
-
-        def _targets(self, indices) -> list:
-            return [self.vector.envs[i] for i in self._get_indices(indices)]
-
-        def get_attr(self, attr_name: str, indices=None) -> list[Any]:
-            return [getattr(env, attr_name) for env in self._targets(indices)]
-
-        def set_attr(self, attr_name: str, value: Any, indices=None) -> None:
-            for env in self._targets(indices):
-                setattr(env, attr_name, value)
-
-        def env_method(self, method_name: str, *args, indices=None, **kwargs) -> list[Any]:
-            return [getattr(env, method_name)(*args, **kwargs) for env in self._targets(indices)]
-
-        def env_is_wrapped(self, wrapper_class, indices=None) -> list[bool]:
-            return [isinstance(env, wrapper_class) for env in self._targets(indices)]
-
     envs = [first] if first is not None else []
     envs += [make_env(config) for _ in range(config.envs - len(envs))]
     return Sb3VectorEnv(VectorPandaEnv(envs))
 
 
-def demo_cloning_ddpg():
+class DemoCloningDDPG(DDPG):
     """stable-baselines3's DDPG plus the behaviour-cloning loss of Nair et al. 2018
     ("Overcoming Exploration in RL with Demonstrations") with their Q filter: after each of
     DDPG's updates, one more actor step on ``demo_cloning * ||pi(s) - a_demo||^2`` over a batch
     of demo transitions, counted only where the critic rates the demo's action above the
     policy's. With ``demo_cloning = 0`` (or no demos) it is DDPG unchanged."""
-    import torch
-    from stable_baselines3 import DDPG
 
-    class DemoCloningDDPG(DDPG):
-        demo_cloning: float = 0.0
-        q_filter: bool = False
-        demo_obs: dict[str, torch.Tensor] | None = None
-        demo_actions: torch.Tensor | None = None
+    demo_cloning: float = 0.0
+    q_filter: bool = False
+    demo_obs: dict[str, torch.Tensor] | None = None
+    demo_actions: torch.Tensor | None = None
 
-        def set_demos(
-            self,
-            obs: dict[str, np.ndarray],
-            actions: np.ndarray,
-            weight: float,
-            q_filter: bool = False,
-        ) -> None:
-            self.demo_obs = {k: torch.as_tensor(v) for k, v in obs.items()}
-            self.demo_actions = torch.as_tensor(actions)
-            self.demo_cloning, self.q_filter = weight, q_filter
+    def set_demos(
+        self,
+        obs: dict[str, np.ndarray],
+        actions: np.ndarray,
+        weight: float,
+        q_filter: bool = False,
+    ) -> None:
+        self.demo_obs = {k: torch.as_tensor(v) for k, v in obs.items()}
+        self.demo_actions = torch.as_tensor(actions)
+        self.demo_cloning, self.q_filter = weight, q_filter
 
-        def _excluded_save_params(self) -> list[str]:
-            return [*super()._excluded_save_params(), "demo_obs", "demo_actions"]
+    def _excluded_save_params(self) -> list[str]:
+        return [*super()._excluded_save_params(), "demo_obs", "demo_actions"]
 
-        def train(self, gradient_steps: int, batch_size: int = 100) -> None:
-            super().train(gradient_steps, batch_size)
-            if self.demo_actions is None or not self.demo_cloning:
-                return
-            for _ in range(gradient_steps):
-                pick = torch.randint(len(self.demo_actions), (batch_size,))
-                obs = {k: v[pick] for k, v in self.demo_obs.items()}
-                demo = self.demo_actions[pick]
-                action = self.actor(obs)
-                error = ((action - demo) ** 2).sum(dim=1)
-                if self.q_filter:
-                    with torch.no_grad():
-                        q_demo = self.critic.q1_forward(obs, demo)
-                        better = (q_demo > self.critic.q1_forward(obs, action)).squeeze(1)
-                    error = better.float() * error
-                loss = self.demo_cloning * error.mean()
-                self.actor.optimizer.zero_grad()
-                loss.backward()
-                self.actor.optimizer.step()
-                self.logger.record("train/demo_cloning_loss", loss.item())
-
-    return DemoCloningDDPG
+    def train(self, gradient_steps: int, batch_size: int = 100) -> None:
+        super().train(gradient_steps, batch_size)
+        if self.demo_actions is None or not self.demo_cloning:
+            return
+        for _ in range(gradient_steps):
+            pick = torch.randint(len(self.demo_actions), (batch_size,))
+            obs = {k: v[pick] for k, v in self.demo_obs.items()}
+            demo = self.demo_actions[pick]
+            action = self.actor(obs)
+            error = ((action - demo) ** 2).sum(dim=1)
+            if self.q_filter:
+                with torch.no_grad():
+                    q_demo = self.critic.q1_forward(obs, demo)
+                    better = (q_demo > self.critic.q1_forward(obs, action)).squeeze(1)
+                error = better.float() * error
+            loss = self.demo_cloning * error.mean()
+            self.actor.optimizer.zero_grad()
+            loss.backward()
+            self.actor.optimizer.step()
+            self.logger.record("train/demo_cloning_loss", loss.item())
 
 
-def add_demo_episodes(
+def _add_demo_episodes(
     model, env, episodes: int, noise: float = 0.0, seed: int = 0
 ) -> tuple[dict[str, np.ndarray], np.ndarray]:
     """Puts ``episodes`` demo episodes in the model's replay buffer, each replayed through
@@ -372,8 +376,6 @@ def add_demo_episodes(
     :func:`clfd.env.demo_transitions`). A buffer of ``n`` parallel environments takes them
     ``n`` at a time (every demo episode lasts ``env.max_steps``), so ``episodes`` is rounded
     up to a multiple of ``n``."""
-    from clfd.env import EVAL_SEEDS, TRAINING_SEEDS, demo_transitions
-
     parallel = model.replay_buffer.n_envs
     episodes = -(-episodes // parallel) * parallel
     rng = np.random.default_rng(seed)
@@ -412,105 +414,102 @@ def add_demo_episodes(
     return stacked, np.stack([t[5] for t in transitions])
 
 
-def _episode_logger(
-    path: pathlib.Path,
-    total: int,
-    progress: bool,
-    rows: list[dict[str, Any]],
-    curve: list[dict[str, Any]],
-):
-    from stable_baselines3.common.callbacks import BaseCallback
-    from tqdm import tqdm
+class EpisodeLog(BaseCallback):
+    """Appends one row per finished episode to episodes.csv; saves checkpoints, which
+    carry the rows too (a kill between the two files loses no episode's row)."""
 
-    class EpisodeLog(BaseCallback):
-        """Appends one row per finished episode to episodes.csv; saves checkpoints, which
-        carry the rows too (a kill between the two files loses no episode's row)."""
+    def __init__(
+        self,
+        path: pathlib.Path,
+        total: int,
+        progress: bool,
+        rows: list[dict[str, Any]],
+        curve: list[dict[str, Any]],
+    ) -> None:
+        super().__init__()
+        self.path, self.total = path, total
+        self.rows: list[dict[str, Any]] = rows
+        self.curve: list[dict[str, Any]] = curve  # held-out points, see measure()
+        self.curve_every, self.curve_scenes, self.eval_env = 0, 0, None
+        self.reward: np.ndarray | None = None  # per environment, the running episode's
+        self.steps: np.ndarray | None = None
+        self.bar = tqdm(
+            total=total,
+            initial=len(self.rows),
+            desc="episodes",
+            disable=not progress,
+            leave=False,
+        )
+        self.save_every: int = 0
+        self.checkpoint: pathlib.Path | None = None
 
-        def __init__(self) -> None:
-            super().__init__()
-            self.rows: list[dict[str, Any]] = rows
-            self.curve: list[dict[str, Any]] = curve  # held-out points, see measure()
-            self.curve_every, self.curve_scenes, self.eval_env = 0, 0, None
-            self.reward: np.ndarray | None = None  # per environment, the running episode's
-            self.steps: np.ndarray | None = None
-            self.bar = tqdm(
-                total=total,
-                initial=len(self.rows),
-                desc="episodes",
-                disable=not progress,
-                leave=False,
-            )
-            self.save_every: int = 0
-            self.checkpoint: pathlib.Path | None = None
-
-        def _on_step(self) -> bool:
-            rewards, dones = self.locals["rewards"], self.locals["dones"]
-            if self.reward is None or self.steps is None:
-                self.reward, self.steps = np.zeros(len(dones)), np.zeros(len(dones), int)
-            self.reward += rewards
-            self.steps += 1
-            for i in np.flatnonzero(dones):
-                if len(self.rows) >= total:
-                    break
-                info = self.locals["infos"][i]
-                self.rows.append(
-                    {
-                        "episode": len(self.rows),
-                        "steps": int(self.steps[i]),
-                        "reward": float(self.reward[i]),
-                        "success": int(info["is_success"]),
-                        "scene_seed": int(info["scene_seed"]),
-                    }
-                )
-                recent = self.rows[-100:]
-                self.bar.update(1)
-                self.bar.set_postfix(
-                    reward=f"{self.reward[i]:.1f}",
-                    success=f"{np.mean([r['success'] for r in recent]):.2f}",
-                )
-                self.reward[i], self.steps[i] = 0.0, 0
-                if self.curve_every and len(self.rows) % self.curve_every == 0:
-                    self.measure()
-                if self.save_every and len(self.rows) % self.save_every == 0:
-                    self.save()
-            return len(self.rows) < total
-
-        def _on_training_start(self) -> None:
-            if self.curve_every and not self.curve:
-                self.measure()  # the untrained policy: where the curve starts
-
-        def measure(self) -> None:
-            """One point of the held-out curve: the deterministic policy (no exploration
-            noise) on the same curve_scenes held-out scenes every time."""
-            evaluation = evaluate_policy(self.model, self.eval_env, self.curve_scenes, 10_000)
-            self.curve.append(
+    def _on_step(self) -> bool:
+        rewards, dones = self.locals["rewards"], self.locals["dones"]
+        if self.reward is None or self.steps is None:
+            self.reward, self.steps = np.zeros(len(dones)), np.zeros(len(dones), int)
+        self.reward += rewards
+        self.steps += 1
+        for i in np.flatnonzero(dones):
+            if len(self.rows) >= self.total:
+                break
+            info = self.locals["infos"][i]
+            self.rows.append(
                 {
                     "episode": len(self.rows),
-                    "env_steps": sum(r["steps"] for r in self.rows),
-                    "success_rate": evaluation["success_rate"],
-                    "mean_reward": evaluation["mean_reward"],
+                    "steps": int(self.steps[i]),
+                    "reward": float(self.reward[i]),
+                    "success": int(info["is_success"]),
+                    "scene_seed": int(info["scene_seed"]),
                 }
             )
+            recent = self.rows[-100:]
+            self.bar.update(1)
+            self.bar.set_postfix(
+                reward=f"{self.reward[i]:.1f}",
+                success=f"{np.mean([r['success'] for r in recent]):.2f}",
+            )
+            self.reward[i], self.steps[i] = 0.0, 0
+            if self.curve_every and len(self.rows) % self.curve_every == 0:
+                self.measure()
+            if self.save_every and len(self.rows) % self.save_every == 0:
+                self.save()
+        return len(self.rows) < self.total
 
-        def save(self) -> None:
-            tmp = path.with_name(path.name + ".partial")
-            with rundir.open_new(tmp, "w", newline="") as f:
-                writer = csv.DictWriter(f, list(EPISODE_FIELDS))
+    def _on_training_start(self) -> None:
+        if self.curve_every and not self.curve:
+            self.measure()  # the untrained policy: where the curve starts
+
+    def measure(self) -> None:
+        """One point of the held-out curve: the deterministic policy (no exploration
+        noise) on the same curve_scenes held-out scenes every time."""
+        evaluation = evaluate_policy(self.model, self.eval_env, self.curve_scenes, 10_000)
+        self.curve.append(
+            {
+                "episode": len(self.rows),
+                "env_steps": sum(r["steps"] for r in self.rows),
+                "success_rate": evaluation["success_rate"],
+                "mean_reward": evaluation["mean_reward"],
+            }
+        )
+
+    def save(self) -> None:
+        path = self.path
+        tmp = path.with_name(path.name + ".partial")
+        with rundir.open_new(tmp, "w", newline="") as f:
+            writer = csv.DictWriter(f, list(EPISODE_FIELDS))
+            writer.writeheader()
+            writer.writerows(self.rows)
+        if self.curve:
+            curve = path.with_name("heldout.csv")
+            with rundir.open_new(curve.with_name("heldout.csv.partial"), "w", newline="") as f:
+                writer = csv.DictWriter(f, list(CURVE_FIELDS))
                 writer.writeheader()
-                writer.writerows(self.rows)
-            if self.curve:
-                curve = path.with_name("heldout.csv")
-                with rundir.open_new(curve.with_name("heldout.csv.partial"), "w", newline="") as f:
-                    writer = csv.DictWriter(f, list(CURVE_FIELDS))
-                    writer.writeheader()
-                    writer.writerows(self.curve)
-                os.replace(curve.with_name("heldout.csv.partial"), curve)
-            if self.checkpoint is not None:
-                state = {**_agent_state(self.model), "episodes": self.rows, "curve": self.curve}
-                _save_tensors(state, self.checkpoint)
-            os.replace(tmp, path)
-
-    return EpisodeLog()
+                writer.writerows(self.curve)
+            os.replace(curve.with_name("heldout.csv.partial"), curve)
+        if self.checkpoint is not None:
+            state = {**_agent_state(self.model), "episodes": self.rows, "curve": self.curve}
+            _save_tensors(state, self.checkpoint)
+        os.replace(tmp, path)
 
 
 # The rows a checkpoint carries beside the agent: episodes.csv's and the held-out curve's.
@@ -538,8 +537,6 @@ _REPLAY_ARRAYS = ("actions", "rewards", "dones", "timeouts", "ep_start", "ep_len
 
 def _agent_state(model) -> dict[str, Any]:
     """Everything a resume needs: networks, optimisers, counters and the replay buffer."""
-    import torch
-
     buffer = model.replay_buffer
     replay: dict[str, Any] = {k: torch.from_numpy(getattr(buffer, k)) for k in _REPLAY_ARRAYS}
     for group in ("observations", "next_observations"):
@@ -567,8 +564,6 @@ def _agent_state(model) -> dict[str, Any]:
 def _restore_agent(model, state: dict[str, Any], path: pathlib.Path) -> None:
     """Loads :func:`_agent_state` into a model built with the run's settings; a file of
     another run (other shapes) or a crafted one (other keys or types) is refused by name."""
-    import torch
-
     try:
         model.policy.load_state_dict(state["policy"])
         model.actor.optimizer.load_state_dict(state["actor_optimizer"])
@@ -608,8 +603,6 @@ def _restore_agent(model, state: dict[str, Any], path: pathlib.Path) -> None:
 
 def _save_tensors(state: dict[str, Any], path: pathlib.Path) -> None:
     """torch.save to a temporary file, then rename: a kill never leaves a half file."""
-    import torch
-
     tmp = path.with_name(path.name + ".partial")
     with rundir.open_new(tmp) as f:
         torch.save(state, f)
@@ -694,7 +687,7 @@ def plot_rewards(curves: dict[str, list[float]], path: pathlib.Path, title: str)
     save_curves(fig, ax, path, title=title, xlabel="episode", ylabel="accumulated reward")
 
 
-def plot_heldout(
+def _plot_heldout(
     curves: dict[str, list[list[dict[str, Any]]]], path: pathlib.Path, title: str
 ) -> None:
     """Held-out success against env steps: per agent the mean over its runs (seeds) and,
@@ -719,8 +712,6 @@ def plot_heldout(
 
 def train_agent(config: RLConfig) -> dict[str, Any]:
     """Trains (or resumes, or finds finished) one agent; returns its result."""
-    import torch
-
     # The networks are small MLPs: more threads only add synchronisation (measured: a 256x256
     # update took 88 ms with 2 threads on a busy 2-core machine).
     threads = torch.get_num_threads()
@@ -744,7 +735,7 @@ def _build_model(config: RLConfig, env, max_steps: int, buffer_size: int):
         algorithm, exploration = SAC, {}
     else:
         noise = NormalActionNoise(np.zeros(action_dim), config.action_noise * np.ones(action_dim))
-        algorithm, exploration = demo_cloning_ddpg(), {"action_noise": noise}
+        algorithm, exploration = DemoCloningDDPG, {"action_noise": noise}
     return algorithm(
         "MultiInputPolicy",
         env,
@@ -793,7 +784,7 @@ def _train_agent(config: RLConfig) -> dict[str, Any]:
         return _read_result(run_dir / "result.json")
     # Refuses bad data, encoder or camera before anything is written.
     single = make_env(config)  # demo episodes run in it; with --envs it is the first of them
-    env = single if config.envs == 1 else sb3_vector_env(config, first=single)
+    env = single if config.envs == 1 else _sb3_vector_env(config, first=single)
     # Evaluation (demo scenes: the val demos) must be possible: find out now, not after training.
     eval_env = make_env(config, evaluation=True)
     with rundir.exclusive(run_dir, "clfd rl"):
@@ -837,7 +828,7 @@ def _train_holding_the_run(config: RLConfig, run_dir: pathlib.Path, single, env,
         rows = (config.episodes + config.demo_episodes + config.envs) * single.max_steps
         model = _build_model(config, env, single.max_steps, min(10**6, rows))
         if config.demo_episodes:
-            obs, actions = add_demo_episodes(
+            obs, actions = _add_demo_episodes(
                 model, single, config.demo_episodes, config.demo_noise, config.seed
             )
             if config.algorithm == "ddpg":
@@ -846,9 +837,7 @@ def _train_holding_the_run(config: RLConfig, run_dir: pathlib.Path, single, env,
             with rundir.open_new(tmp) as f:
                 np.savez(f, actions=actions, **{f"obs/{k}": v for k, v in obs.items()})
             os.replace(tmp, run_dir / "demos.npz")
-    log = _episode_logger(
-        run_dir / "episodes.csv", config.episodes, config.progress, episodes, curve
-    )
+    log = EpisodeLog(run_dir / "episodes.csv", config.episodes, config.progress, episodes, curve)
     log.save_every, log.checkpoint = config.checkpoint_every, checkpoint
     log.curve_every, log.curve_scenes, log.eval_env = (
         config.curve_every,
@@ -902,7 +891,7 @@ def _train_holding_the_run(config: RLConfig, run_dir: pathlib.Path, single, env,
     )
     plot_rewards({label: rewards}, run_dir / "rewards.png", f"{config.stage} stage")
     if log.curve:
-        plot_heldout({label: [log.curve]}, run_dir / "heldout.png", f"{config.stage} stage")
+        _plot_heldout({label: [log.curve]}, run_dir / "heldout.png", f"{config.stage} stage")
     rundir.write_json(run_dir / "result.json", result)
     for leftover in (checkpoint, run_dir / "demos.npz"):
         leftover.unlink(missing_ok=True)  # the run is complete: policy.pt is what stays

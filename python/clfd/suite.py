@@ -56,7 +56,7 @@ from clfd import metrics, rundir
 from clfd.config import TrainConfig
 from clfd.data import DemoStore
 from clfd.embed import Encoder, load_checkpoint
-from clfd.evaluate import classify, mean_interval, unit_rows
+from clfd.evaluate import CLASSIFIER_EPOCHS, classify, mean_interval, unit_rows
 from clfd.sampling import FrameIndex
 
 __all__ = [
@@ -257,7 +257,7 @@ def phase_classification(
     *,
     fraction: float,
     seed: int,
-    epochs: int = 300,
+    epochs: int = CLASSIFIER_EPOCHS,
 ) -> float:
     """Accuracy (percent) on the test rows of a linear probe fitted on the training rows of
     ``ceil(fraction * demos)`` train demos (at least 1) drawn with ``seed``."""
@@ -294,7 +294,7 @@ def run_suite(
     *,
     seen: Sequence[str],
     seeds: Sequence[int] = (0, 1, 2),
-    classifier_epochs: int = 300,
+    classifier_epochs: int = CLASSIFIER_EPOCHS,
     progress: bool = False,
 ) -> dict[str, Any]:
     """Every figure of the suite for one encoder (see the module): a JSON-ready dict with

@@ -44,6 +44,8 @@ __all__ = ["LAYOUTS", "find_sequences", "import_videos"]
 log = logging.getLogger(__name__)
 
 LAYOUTS = ("pouring", "frames", "videos", "lerobot")
+# The generator's: imported and generated data sets are the same size unless asked otherwise.
+DEFAULT_RESOLUTION: int = _native.generate_defaults()["resolution"]
 _POURING_SPLITS = {
     "train": "train",
     "val": "val",
@@ -128,7 +130,7 @@ def import_videos(
     out: str | pathlib.Path,
     *,
     layout: str = "videos",
-    resolution: int = 128,
+    resolution: int = DEFAULT_RESOLUTION,
     fps: float | None = None,
     splits: Sequence[int] = (8, 1, 1),
     seed: int = 0,
@@ -281,7 +283,12 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("src", help="folder of recordings")
     parser.add_argument("--out", required=True, help="data set directory to write")
     parser.add_argument("--layout", choices=LAYOUTS, default="videos")
-    parser.add_argument("--res", type=int, default=128, help="image side in pixels")
+    parser.add_argument(
+        "--res",
+        type=int,
+        default=DEFAULT_RESOLUTION,
+        help="image side in pixels (default: %(default)s)",
+    )
     parser.add_argument("--fps", type=float, default=None, help="resample videos to this rate")
     parser.add_argument("--splits", default="8/1/1", help="train/val/test proportions")
     parser.add_argument("--seed", type=int, default=0, help="seed of the split draw")

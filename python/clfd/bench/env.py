@@ -77,7 +77,9 @@ def main() -> None:
         ("physics only (`Sim.step`, random joint velocities)", physics)
     ]
     for actions in ("joint", "end_effector"):
-        oracle = PandaPickPlaceEnv(path, goal="box", actions=actions, max_steps=10**9)
+        oracle = PandaPickPlaceEnv(
+            path, goal="box", actions=actions, max_steps=10**9, scenes="demos"
+        )
         oracle.reset(seed=0)
         dim = oracle.action_dim
         rows.append(
@@ -90,7 +92,9 @@ def main() -> None:
 
     def single_env_rate(n: int, optimize: bool = True) -> float:
         torch.set_num_threads(n)
-        single = PandaPickPlaceEnv(path, encoder=encoder, camera=args.camera, max_steps=10**9)
+        single = PandaPickPlaceEnv(
+            path, encoder=encoder, camera=args.camera, max_steps=10**9, scenes="demos"
+        )
         single.encoder.optimize = optimize
         single.reset(seed=0)
         return _rate(lambda: single.step(actions_of(1, 5)[0]), args.seconds)
@@ -106,7 +110,9 @@ def main() -> None:
             )
     for n in sorted({1, threads}):
         torch.set_num_threads(n)
-        vec = make_vector_env(path, args.envs, encoder=encoder, camera=args.camera, max_steps=10**9)
+        vec = make_vector_env(
+            path, args.envs, encoder=encoder, camera=args.camera, max_steps=10**9, scenes="demos"
+        )
         vec.reset(seed=0)
         rows.append(
             (

@@ -18,6 +18,7 @@ import torch
 from clfd import DataError, rundir
 from clfd.config import TrainConfig
 from clfd.encoders import ProjectionHead, build_encoder
+from clfd.evaluate import CLASSIFIER_EPOCHS
 from clfd.methods import METHODS
 from clfd.rl import RLConfig
 from clfd.train import (
@@ -48,7 +49,7 @@ class StageConfig:
     """training images of the linear classifier"""
     test_images: int = 200
     """its test images"""
-    epochs: int = 500
+    epochs: int = CLASSIFIER_EPOCHS
     """its full-batch epochs"""
 
 

@@ -2,9 +2,7 @@
 //! readback per batch of views.
 
 use super::camera::{mat, Look};
-use super::gpu::{
-    CameraUniform, VisualUniform, CAMERA_SLOT, COLOR_FORMAT, DEPTH_FORMAT, DISTANCE_FORMAT,
-};
+use super::gpu::{CameraUniform, VisualUniform, CAMERA_SLOT};
 use super::image::{downsample, Image};
 use super::Renderer;
 use crate::{SimError, World};
@@ -12,80 +10,7 @@ use crate::{SimError, World};
 /// Largest width or height accepted for one view.
 pub const MAX_RESOLUTION: u32 = 4096;
 
-pub(super) struct Target {
-    colour: wgpu::Texture,
-    distance: wgpu::Texture,
-    depth: wgpu::TextureView,
-    readback: wgpu::Buffer,
-    distance_readback: wgpu::Buffer,
-    /// Bytes per row of both readbacks (colour and distance are 4 bytes per pixel).
-    padded_row: u32,
-}
-
 impl Renderer {
-    fn target(&mut self, width: u32, height: u32, views: u32) -> &Target {
-        self.targets
-            .entry((width, height, views))
-            .or_insert_with(|| {
-                let size = wgpu::Extent3d {
-                    width,
-                    height: height * views,
-                    depth_or_array_layers: 1,
-                };
-                let colour = self.device.create_texture(&wgpu::TextureDescriptor {
-                    label: Some("colour target"),
-                    size,
-                    mip_level_count: 1,
-                    sample_count: 1,
-                    dimension: wgpu::TextureDimension::D2,
-                    format: COLOR_FORMAT,
-                    usage: wgpu::TextureUsages::RENDER_ATTACHMENT | wgpu::TextureUsages::COPY_SRC,
-                    view_formats: &[],
-                });
-                let distance = self.device.create_texture(&wgpu::TextureDescriptor {
-                    label: Some("distance target"),
-                    size,
-                    mip_level_count: 1,
-                    sample_count: 1,
-                    dimension: wgpu::TextureDimension::D2,
-                    format: DISTANCE_FORMAT,
-                    usage: wgpu::TextureUsages::RENDER_ATTACHMENT | wgpu::TextureUsages::COPY_SRC,
-                    view_formats: &[],
-                });
-                let depth = self
-                    .device
-                    .create_texture(&wgpu::TextureDescriptor {
-                        label: Some("depth target"),
-                        size,
-                        mip_level_count: 1,
-                        sample_count: 1,
-                        dimension: wgpu::TextureDimension::D2,
-                        format: DEPTH_FORMAT,
-                        usage: wgpu::TextureUsages::RENDER_ATTACHMENT,
-                        view_formats: &[],
-                    })
-                    .create_view(&Default::default());
-                let padded_row = (width * 4).div_ceil(wgpu::COPY_BYTES_PER_ROW_ALIGNMENT)
-                    * wgpu::COPY_BYTES_PER_ROW_ALIGNMENT;
-                let buffer = |label| {
-                    self.device.create_buffer(&wgpu::BufferDescriptor {
-                        label: Some(label),
-                        size: padded_row as u64 * (height * views) as u64,
-                        usage: wgpu::BufferUsages::MAP_READ | wgpu::BufferUsages::COPY_DST,
-                        mapped_at_creation: false,
-                    })
-                };
-                Target {
-                    colour,
-                    distance,
-                    depth,
-                    readback: buffer("colour readback"),
-                    distance_readback: buffer("distance readback"),
-                    padded_row,
-                }
-            })
-    }
-
     /// Starts rendering `cameras` (empty = all) of the world as it is now and returns at
     /// once; [`Renderer::finish`] waits for the images. Step the world in between to overlap
     /// physics with rendering: the images show the world at `begin`.

@@ -4,7 +4,6 @@ use std::collections::HashMap;
 
 use bytemuck::{Pod, Zeroable};
 
-use super::frame::Target;
 use super::mesh::{tessellate, SEGMENTS};
 use crate::config::{CameraConfig, RenderConfig};
 use crate::scene::{Lod, Scene};
@@ -371,6 +370,83 @@ impl Renderer {
     /// The names of the configured cameras.
     pub fn camera_names(&self) -> Vec<&str> {
         self.cameras.iter().map(|c| c.name.as_str()).collect()
+    }
+}
+
+/// The stacked viewports of one (width, height, views): colour, distance and depth targets and
+/// their readback buffers, made once and kept.
+pub(super) struct Target {
+    pub(super) colour: wgpu::Texture,
+    pub(super) distance: wgpu::Texture,
+    pub(super) depth: wgpu::TextureView,
+    pub(super) readback: wgpu::Buffer,
+    pub(super) distance_readback: wgpu::Buffer,
+    /// Bytes per row of both readbacks (colour and distance are 4 bytes per pixel).
+    pub(super) padded_row: u32,
+}
+
+impl Renderer {
+    pub(super) fn target(&mut self, width: u32, height: u32, views: u32) -> &Target {
+        self.targets
+            .entry((width, height, views))
+            .or_insert_with(|| {
+                let size = wgpu::Extent3d {
+                    width,
+                    height: height * views,
+                    depth_or_array_layers: 1,
+                };
+                let colour = self.device.create_texture(&wgpu::TextureDescriptor {
+                    label: Some("colour target"),
+                    size,
+                    mip_level_count: 1,
+                    sample_count: 1,
+                    dimension: wgpu::TextureDimension::D2,
+                    format: COLOR_FORMAT,
+                    usage: wgpu::TextureUsages::RENDER_ATTACHMENT | wgpu::TextureUsages::COPY_SRC,
+                    view_formats: &[],
+                });
+                let distance = self.device.create_texture(&wgpu::TextureDescriptor {
+                    label: Some("distance target"),
+                    size,
+                    mip_level_count: 1,
+                    sample_count: 1,
+                    dimension: wgpu::TextureDimension::D2,
+                    format: DISTANCE_FORMAT,
+                    usage: wgpu::TextureUsages::RENDER_ATTACHMENT | wgpu::TextureUsages::COPY_SRC,
+                    view_formats: &[],
+                });
+                let depth = self
+                    .device
+                    .create_texture(&wgpu::TextureDescriptor {
+                        label: Some("depth target"),
+                        size,
+                        mip_level_count: 1,
+                        sample_count: 1,
+                        dimension: wgpu::TextureDimension::D2,
+                        format: DEPTH_FORMAT,
+                        usage: wgpu::TextureUsages::RENDER_ATTACHMENT,
+                        view_formats: &[],
+                    })
+                    .create_view(&Default::default());
+                let padded_row = (width * 4).div_ceil(wgpu::COPY_BYTES_PER_ROW_ALIGNMENT)
+                    * wgpu::COPY_BYTES_PER_ROW_ALIGNMENT;
+                let buffer = |label| {
+                    self.device.create_buffer(&wgpu::BufferDescriptor {
+                        label: Some(label),
+                        size: padded_row as u64 * (height * views) as u64,
+                        usage: wgpu::BufferUsages::MAP_READ | wgpu::BufferUsages::COPY_DST,
+                        mapped_at_creation: false,
+                    })
+                };
+                Target {
+                    colour,
+                    distance,
+                    depth,
+                    readback: buffer("colour readback"),
+                    distance_readback: buffer("distance readback"),
+                    padded_row,
+                }
+            })
     }
 }
 
