@@ -20,8 +20,8 @@ Each episode is judged against one demonstration of the task in its own scene (a
   (``Sim.scripted_demo``: the same run ``clfd gen-demos`` would record for that seed), a new
   scene every episode drawn from ``[TRAINING_SEEDS, EVAL_SEEDS)``, or ``seeds`` in turn
   (evaluation takes ``EVAL_SEEDS``, ``EVAL_SEEDS + 1``, ...); its goal frame rendered and
-  encoded here. This is how an agent
-  trains on as many scenes as it has episodes, and is judged on scenes it never saw;
+  encoded here. This is how an agent trains on as many scenes as it has episodes, and is
+  judged on scenes it never saw;
 - ``scenes="demos"``: one of the data set's ``goal_split`` demos (test split), its goal frame
   read from the store.
 
