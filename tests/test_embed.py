@@ -126,12 +126,12 @@ def test_runs_and_checkpoints_with_the_flat_settings_of_before_17_still_resume_a
 ):
     # Before #17 config.json held every method's settings, flat (cmc_negatives, tcc_frames),
     # and checkpoints None for the parts a method does not have.
-    from clfd.config import FLAT_SETTINGS, TrainConfig
+    from clfd.config import TrainConfig, flat_settings
 
     record = json.loads((run / "config.json").read_text())
     assert "cmc" not in record and "tcn" not in record  # a CLfD run records CLfD's only
     flat = {k: v for k, v in record.items() if k != "clfd"}
-    for name, (method, setting) in FLAT_SETTINGS.items():
+    for name, (method, setting) in flat_settings().items():
         flat[name] = getattr(TrainConfig(), method).__dict__[setting]
     flat.update(record["clfd"])
     assert "cmc_negatives" in flat and "triplet_normalize" in flat and "temperature" in flat

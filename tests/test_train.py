@@ -349,16 +349,18 @@ def _ddp_gradients(rank: int, world: int, method: str, init_file: str, out: str)
     """One training step's gradients (encoder frozen in eval mode, so batch norm does not
     depend on the batch split) on rank ``rank``'s slice of a fixed global batch of 16."""
     import torch.distributed as dist
-    from clfd.encoders import ProjectionHead
-    from clfd.train import Trainable, _loss
+    from clfd.methods import METHODS, CMCSettings
+    from clfd.train import Trainable
 
     if world > 1:
         dist.init_process_group("gloo", init_method=f"file://{init_file}", rank=rank,
                                 world_size=world)  # fmt: skip
     torch.manual_seed(0)
-    model = Trainable(build_encoder("resnet18"), ProjectionHead() if method == "clfd" else None)
+    config = TrainConfig(data="-", method=method, cmc=CMCSettings(negatives=8))
+    encoder = build_encoder("resnet18")
+    objective = METHODS[method](config, ["front", "top", "overhead"], range(40))  # 40 steps
+    model = Trainable(encoder, objective.head)
     model.eval()
-    cmc = CMCLoss(3, 40, 32, negatives=8, seed=0)
     g = torch.Generator().manual_seed(1)
     images = torch.randn(3, 16, 3, 32, 32, generator=g)  # anchor, positive, negative
     batch = {"index": torch.randperm(40, generator=g)[:16],
@@ -369,11 +371,11 @@ def _ddp_gradients(rank: int, world: int, method: str, init_file: str, out: str)
     local = {k: v[rows] for k, v in batch.items()}
     ddp = torch.nn.parallel.DistributedDataParallel(model) if world > 1 else model
     h, z = ddp(torch.cat([images[v, rows] for v in range(3)]))
-    config = TrainConfig(data="-", method=method)
-    _loss(config, cmc, h, z, n, local).backward()
+    objective.loss(h, z, n, local).backward()
+    banks = objective.banks.banks.clone() if method == "cmc" else torch.zeros(1)
     if rank == 0:
         grads = {k: p.grad.clone() for k, p in model.named_parameters() if p.grad is not None}
-        torch.save({"grads": grads, "banks": cmc.banks.clone()}, out)
+        torch.save({"grads": grads, "banks": banks}, out)
     if world > 1:
         dist.destroy_process_group()
 

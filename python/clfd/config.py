@@ -20,10 +20,10 @@ from clfd.methods import METHODS
 if TYPE_CHECKING:
     from clfd.data import DemoStore
 
-__all__ = ["TrainConfig", "load_config"]
+__all__ = ["TrainConfig", "flat_settings", "load_config"]
 
 
-def _flat_settings() -> dict[str, tuple[str, str]]:
+def flat_settings() -> dict[str, tuple[str, str]]:
     """Flat name (flag, old config.json key) -> (method, field): ``"cmc_negatives"`` ->
     ``("cmc", "negatives")``, over the methods registered now."""
     return {
@@ -137,7 +137,7 @@ class TrainConfig:
     @classmethod
     def unknown_keys(cls, values: dict[str, Any]) -> list[str]:
         """The keys of ``values`` that :meth:`from_dict` does not know, sorted."""
-        known = {f.name for f in dataclasses.fields(cls)} | set(_flat_settings())
+        known = {f.name for f in dataclasses.fields(cls)} | set(flat_settings())
         unknown = set(values) - known
         for name in _settings_fields(cls):
             if isinstance(values.get(name), dict):
@@ -168,7 +168,7 @@ class TrainConfig:
                 nested[method].update(
                     (k, v) for k, v in given.items() if f"{method}.{k}" not in unknown
                 )
-        flat = _flat_settings()
+        flat = flat_settings()
         for name, value in values.items():
             if name in flat and flat[name][0] in nested:
                 method, setting = flat[name]

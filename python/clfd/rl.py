@@ -209,20 +209,11 @@ def _check_resumable(run_dir: pathlib.Path, config: RLConfig) -> None:
     saved = {**dataclasses.asdict(RLConfig()), "actions": "joint", "scenes": "demos"}
     saved.update(rundir.read_json(saved_path))
     mine = dataclasses.asdict(config)
-    changed = {
-        k: (saved.get(k), v)
-        for k, v in mine.items()
-        if k not in RESUMABLE_CHANGES and saved.get(k) != v
-    }
-    finished = run_dir / "result.json"
-    if finished.exists() and saved.get("episodes") != config.episodes:
-        changed["episodes"] = (saved.get("episodes"), config.episodes)
-    if changed:
-        detail = ", ".join(f"{k}: {a!r} -> {b!r}" for k, (a, b) in changed.items())
-        raise DataError(
-            f"{run_dir} holds a run with other settings ({detail}); use another --out "
-            "or delete the directory"
-        )
+    saved = {k: v for k, v in saved.items() if k in mine}  # a setting since removed
+    may_change = set(RESUMABLE_CHANGES)
+    if (run_dir / "result.json").exists():  # a finished run cannot train more episodes
+        may_change.discard("episodes")
+    rundir.refuse_other_settings(run_dir, "a run", saved, mine, may_change=may_change)
 
 
 def make_env(config: RLConfig, evaluation: bool = False):

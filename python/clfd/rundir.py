@@ -41,6 +41,7 @@ __all__ = [
     "read_cache",
     "read_json",
     "read_text",
+    "refuse_other_settings",
     "write_json",
     "write_text",
     "writing",
@@ -260,6 +261,35 @@ def load_arrays(path: str | os.PathLike[str]) -> dict[str, np.ndarray]:
         raise DataError(f"{path} is unreadable ({e})") from None
     except Exception as e:  # zipfile.BadZipFile and friends
         raise DataError(f"{path} is unreadable ({type(e).__name__}: {e})") from None
+
+
+def refuse_other_settings(
+    directory: str | os.PathLike[str],
+    what: str,
+    saved: dict[str, Any],
+    mine: dict[str, Any],
+    *,
+    may_change: set[str] = frozenset(),  # type: ignore[assignment]
+    shown: dict[str, str] | None = None,
+) -> None:
+    """The one resume check of every command that resumes (``clfd train``, ``rl``,
+    ``import-videos``): raises DataError naming each setting in which ``mine`` differs from
+    ``saved`` (what the directory's first run recorded), except those in ``may_change``.
+    ``shown`` gives the words for a setting too long to print (``sequences``)."""
+    changed = {
+        k: (saved.get(k), mine.get(k))
+        for k in {**saved, **mine}
+        if k not in may_change and saved.get(k) != mine.get(k)
+    }
+    if changed:
+        words = shown or {}
+        detail = ", ".join(
+            words.get(k, f"{k}: {a!r} -> {b!r}") for k, (a, b) in sorted(changed.items())
+        )
+        raise DataError(
+            f"{directory} holds {what} with other settings ({detail}); use another --out or "
+            "delete the directory"
+        )
 
 
 def one_line(error: BaseException) -> str:

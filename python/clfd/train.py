@@ -154,18 +154,9 @@ def _check_resumable(run_dir: pathlib.Path, config: TrainConfig, store: DemoStor
     # this one has what they meant, and one from before #17 flat keys (cmc_negatives). Only
     # the run's method's settings count: the flat view names them as the flags do.
     theirs = TrainConfig.from_dict(saved, strict=False).resolved(store).flat()
-    mine = config.flat()
-    changed = {
-        k: (theirs.get(k), mine.get(k))
-        for k in {**theirs, **mine}
-        if k not in RESUMABLE_CHANGES and theirs.get(k) != mine.get(k)
-    }
-    if changed:
-        detail = ", ".join(f"{k}: {a!r} -> {b!r}" for k, (a, b) in changed.items())
-        raise clfd.DataError(
-            f"{run_dir} holds a run with other settings ({detail}); use another --out "
-            "or delete the directory"
-        )
+    rundir.refuse_other_settings(
+        run_dir, "a run", theirs, config.flat(), may_change=RESUMABLE_CHANGES
+    )
 
 
 def _save_atomically(state: dict[str, Any], path: pathlib.Path) -> None:

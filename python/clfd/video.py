@@ -261,17 +261,10 @@ def _check_resumable_import(out: pathlib.Path, settings: dict[str, object]) -> N
             saved = rundir.read_json(path)
         except DataError as e:
             raise DataError(f"{e}: delete {out} to import again") from None
-        changed = [k for k in settings if saved.get(k) != settings[k]]
-        if changed:
-            detail = ", ".join(
-                f"{k}: {saved.get(k)!r} -> {settings[k]!r}" if k != "sequences" else
-                "the sequences or their splits"
-                for k in changed
-            )  # fmt: skip
-            raise DataError(
-                f"{out} holds an import with other settings ({detail}); use another --out "
-                "or delete it"
-            )
+        saved = {k: v for k, v in saved.items() if k in settings}
+        rundir.refuse_other_settings(
+            out, "an import", saved, settings, shown={"sequences": "the sequences or their splits"}
+        )
         return
     if out.exists() and any(out.glob("demo_*.mcap")):
         return  # an import from before settings were recorded: nothing to compare against
