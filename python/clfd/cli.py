@@ -122,6 +122,12 @@ def gen_demos(args: argparse.Namespace) -> int:
     return 1 if report["given_up"] else 0
 
 
+def _require(**values: object) -> None:
+    missing = [f"--{name}" for name, value in values.items() if not value]
+    if missing:
+        raise clfd.InvalidInputError(f"{' and '.join(missing)} required")
+
+
 def _ints(flag: str, text: str, count: int, form: str) -> tuple[int, ...]:
     parts = text.split("/")
     if len(parts) != count or not all(p.strip().isdigit() for p in parts):
@@ -129,18 +135,61 @@ def _ints(flag: str, text: str, count: int, form: str) -> tuple[int, ...]:
     return tuple(int(p) for p in parts)
 
 
+@dataclass
+class EmbedArgs:
+    """``clfd embed``'s flags."""
+
+    checkpoint: str = field(default="", metadata={"required": True})
+    """best.pt or last.pt of a run"""
+    data: str = field(default="", metadata={"required": True})
+    """data set directory"""
+    split: str = field(default="test", metadata={"choices": ("train", "val", "test", "all")})
+    """the split to embed"""
+    cameras: list[str] | None = None
+    """cameras to embed (default: all)"""
+    out: str = ""
+    """output .npz (default: beside the checkpoint)"""
+
+    def validate(self) -> None:
+        flags.check_choices(self)
+        _require(checkpoint=self.checkpoint, data=self.data)
+
+
 def embed(args: argparse.Namespace) -> int:
     """Writes the embeddings of every frame of every camera of a split (.npz)."""
     from clfd.embed import embed_split
 
-    out = args.out or f"{args.checkpoint.rsplit('.', 1)[0]}-{args.split}-embeddings.npz"
-    split = None if args.split == "all" else args.split
-    cameras = args.cameras.split(",") if args.cameras else None
-    path = embed_split(args.checkpoint, args.data, out, split=split, cameras=cameras)
+    settings = EmbedArgs(**flags.given(args, EmbedArgs))
+    settings.validate()
+    checkpoint = settings.checkpoint
+    out = settings.out or f"{checkpoint.rsplit('.', 1)[0]}-{settings.split}-embeddings.npz"
+    split = None if settings.split == "all" else settings.split
+    path = embed_split(checkpoint, settings.data, out, split=split, cameras=settings.cameras)
     with np.load(path) as f:
         shape = f["embeddings"].shape
     print(f"{path}: {shape[0]} steps x {shape[1]} cameras x {shape[2]}-d embeddings")
     return 0
+
+
+@dataclass
+class EvaluateArgs:
+    """``clfd evaluate``'s flags."""
+
+    checkpoint: list[str] = field(default_factory=list, metadata={"required": True, "nargs": "+"})
+    """best.pt of one or more runs"""
+    data: str = field(default="", metadata={"required": True})
+    """data set directory"""
+    suite: bool = False
+    """also run the temporal suite"""
+    seen: list[str] | None = None
+    """seen cameras (default: those each encoder trained on)"""
+    seeds: list[str] = field(default_factory=lambda: ["0", "1", "2"])
+    """label-draw seeds for the suite (default: 0,1,2)"""
+    out: str = ""
+    """write the results here (.json)"""
+
+    def validate(self) -> None:
+        _require(checkpoint=self.checkpoint, data=self.data)
 
 
 def evaluate(args: argparse.Namespace) -> int:
@@ -154,14 +203,16 @@ def evaluate(args: argparse.Namespace) -> int:
     from clfd.embed import Encoder
     from clfd.evaluate import alignment_error, mean_interval
 
+    args = EvaluateArgs(**flags.given(args, EvaluateArgs))  # type: ignore[assignment]
+    args.validate()
     store = DemoStore(args.data)
     check_generator(store)
-    given = args.seen.split(",") if args.seen else None
+    given = args.seen or None
     try:
-        seeds = [int(x) for x in args.seeds.split(",") if x.strip()]
+        seeds = [int(x) for x in args.seeds]
     except ValueError:
         raise clfd.InvalidInputError(
-            f"--seeds must be comma-separated integers, e.g. 0,1,2; got {args.seeds!r}"
+            f"--seeds must be comma-separated integers, e.g. 0,1,2; got {','.join(args.seeds)!r}"
         ) from None
     runs, errors = [], []
     for checkpoint in args.checkpoint:
@@ -246,21 +297,8 @@ def main(argv: list[str] | None = None) -> int:
         help="verify the data set DIR (or --out), as clfd-gen-demos --check DIR",
     )
     commands.add_parser("train", help="train an encoder (CLfD, TCN, CMC or TCC); see clfd train -h")
-    emb = commands.add_parser("embed", help=_help(embed))
-    emb.add_argument("--checkpoint", required=True, help="best.pt or last.pt of a run")
-    emb.add_argument("--data", required=True, help="data set directory")
-    emb.add_argument("--split", default="test", help="train, val, test or all")
-    emb.add_argument("--cameras", default=None, help="comma-separated (default: all)")
-    emb.add_argument("--out", default=None, help="output .npz (default: beside the checkpoint)")
-    ev = commands.add_parser("evaluate", help=_help(evaluate))
-    ev.add_argument("--checkpoint", required=True, nargs="+", help="best.pt of one or more runs")
-    ev.add_argument("--data", required=True, help="data set directory")
-    ev.add_argument("--suite", action="store_true", help="also run the temporal suite")
-    ev.add_argument(
-        "--seen", default=None, help="seen cameras (default: those each encoder trained on)"
-    )
-    ev.add_argument("--seeds", default="0,1,2", help="label-draw seeds for the suite")
-    ev.add_argument("--out", default=None, help="write the results here (.json)")
+    flags.add_arguments(commands.add_parser("embed", help=_help(embed)), EmbedArgs)
+    flags.add_arguments(commands.add_parser("evaluate", help=_help(evaluate)), EvaluateArgs)
     rep = commands.add_parser(
         "reproduce", help="the whole chain: data, training, evaluation, report"
     )

@@ -7,7 +7,8 @@ is itself a dataclass (a method's settings in :class:`clfd.config.TrainConfig`) 
 of flags, one per field of it, each named by its ``metadata={"flag": ...}`` (flat:
 ``--cmc-negatives``). A field typed ``X | None`` (default ``None``: "not given", so that
 another default applies, a profile's or the simulator's) is a flag of type ``X``;
-``metadata={"shown": ...}`` is the default its help shows then.
+``metadata={"shown": ...}`` is the default its help shows then. ``metadata={"nargs": "+"}``
+takes several space-separated values (a shell glob: ``--checkpoint runs/*/best.pt``).
 
 A flag left unset parses to ``None``, so that a config file's value (``clfd train --config``)
 or the field's default applies: :func:`given`. Checking the values is the dataclass's own
@@ -118,7 +119,12 @@ def add_arguments(parser: argparse.ArgumentParser | argparse._ArgumentGroup, cls
         choices = f.metadata.get("choices")
         metavar = "{" + ",".join(choices) + "}" if choices else None
         kind = str(f.type).removesuffix(" | None")  # None: "not given", as an unset flag
-        if kind == "bool":
+        if f.metadata.get("nargs"):  # several values, space-separated (a shell glob)
+            parser.add_argument(
+                flag, nargs=f.metadata["nargs"], required=f.metadata.get("required", False),
+                metavar=flag_name(f).upper(), help=text,
+            )  # fmt: skip
+        elif kind == "bool":
             parser.add_argument(flag, action=argparse.BooleanOptionalAction, help=text)
         elif kind == "list[str]":
             allowed = f" of {','.join(choices)}" if choices else ""
