@@ -237,21 +237,23 @@ def test_every_method_lowers_validation_alignment_error_below_the_untrained_enco
 @pytest.mark.parametrize("precision", PRECISIONS)
 def test_tcc_lowers_its_own_objective_on_every_precision_path(small_demos, tmp_path, precision):
     # Regression test for #31: the cross-view alignment bound TCC was held to failed on fp32.
-    rows, _ = _learn(small_demos, tmp_path, "tcc", precision)
+    # At the others' lr 1e-4, 5 epochs left a Zen 4's fp32 path at 0.94x (session 11), and lr
+    # 1e-3 its bf16 path at 0.98x: at lr 3e-4 (the paper's) and 8 epochs, 0.63-0.75x there.
+    rows, _ = _learn(small_demos, tmp_path, "tcc", precision, epochs=8, lr=3e-4)
     store = data.DemoStore(small_demos)
     trained, config = load_checkpoint(tmp_path / "run/last.pt")
     torch.manual_seed(config.seed)  # as train() builds the encoder it starts from
     untrained = build_encoder(config.encoder, embedding_dim=config.embedding_dim).eval()
     before, after = tcc_objective(untrained, config, store), tcc_objective(trained, config, store)
-    assert after < 0.85 * before, (before, after, rows)  # 0.50-0.71x measured, 3 seeds
+    assert after < 0.85 * before, (before, after, rows)
     assert "cmc" not in torch.load(tmp_path / "run/best.pt", weights_only=False)
 
 
-def _learn(small_demos, tmp_path, method: str, precision: str):
-    """5 short epochs of ``method`` on the small data set in ``precision`` (``auto`` is skipped
-    where it is fp32: the fp32 case covers it)."""
+def _learn(small_demos, tmp_path, method: str, precision: str, epochs: int = 5, lr: float = 1e-4):
+    """``epochs`` short epochs of ``method`` on the small data set in ``precision`` (``auto`` is
+    skipped where it is fp32: the fp32 case covers it)."""
     config = _config(
-        small_demos, tmp_path / "run", method=method, epochs=5, lr=1e-4, frame_stride=3,
+        small_demos, tmp_path / "run", method=method, epochs=epochs, lr=lr, frame_stride=3,
         precision=precision,
     )  # fmt: skip
     config.cameras = ["front", "top", "overhead"]
@@ -259,7 +261,7 @@ def _learn(small_demos, tmp_path, method: str, precision: str):
         pytest.skip("precision auto is fp32 on this CPU: the fp32 case covers it")
     result = train(config)
     rows = [json.loads(line) for line in (tmp_path / "run/metrics.jsonl").read_text().splitlines()]
-    assert [r["epoch"] for r in rows] == [0, 1, 2, 3, 4, 5]
+    assert [r["epoch"] for r in rows] == list(range(epochs + 1))
     assert all(r["images_per_s"] > 0 for r in rows[1:])
     assert all(r["val_alignment_error_raw"] > 0 for r in rows)
     return rows, result
