@@ -8,7 +8,7 @@ import sys
 
 import clfd
 import pytest
-from clfd import env, rl, train
+from clfd import cli, env
 from clfd.rl import RLConfig
 
 
@@ -96,22 +96,27 @@ def _help(parser) -> dict[str, str]:
     return texts
 
 
-def test_train_and_rl_flags_all_have_help_choices_and_say_which_are_required():
+def test_every_commands_flags_have_help_choices_and_say_which_are_required():
     # Every flag printed "(default: )" or nothing; --method took any string until validate.
-    for parser in (train.argument_parser(), rl.argument_parser()):
+    # import-videos and export-lerobot had raw argparse flags with no default shown (#30).
+    for name in cli._commands():
+        parser = cli.command_parser(name)
         for flag, text in _help(parser).items():
             assert text and not text.endswith("(default: )"), (parser.prog, flag, text)
             if flag not in ("-h", "--help", "--config"):
-                assert "(default: " in text or "(required)" in text, (parser.prog, flag, text)
-        assert _help(parser)["--data"].endswith("(required)")
-    usage = " ".join(train.argument_parser().format_help().split())
+                assert "(default: " in text or "(required" in text, (parser.prog, flag, text)
+    for name in ("train", "rl", "import-videos", "export-lerobot"):
+        required = "--data" if name in ("train", "rl") else "--out"
+        assert _help(cli.command_parser(name))[required].endswith("(required)"), name
+    train_parser, rl_parser = cli.command_parser("train"), cli.command_parser("rl")
+    usage = " ".join(train_parser.format_help().split())
     assert "--method {clfd,tcn,cmc,tcc}" in usage and "--encoder {resnet18,tcn}" in usage
     assert "--data-resolution" not in usage  # recorded by the trainer, not a setting
-    train_help = _help(train.argument_parser())
+    train_help = _help(train_parser)
     assert train_help["--batch-size"] == "pairs per batch and process (default: 32)"
     assert train_help["--cameras"].endswith("(default: all of the data set's)")
     assert train_help["--augment"].endswith("(default: off)")
-    rl_usage = " ".join(rl.argument_parser().format_help().split())
+    rl_usage = " ".join(rl_parser.format_help().split())
     assert "--goal {embedding,box,reach}" in rl_usage and "--stage {pick,place}" in rl_usage
     result = _clfd("train", "-h")
     assert result.returncode == 0 and "--method {clfd,tcn,cmc,tcc}" in result.stdout

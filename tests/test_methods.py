@@ -12,10 +12,11 @@ import pytest
 import torch
 import torch.nn.functional as F
 from clfd import InvalidInputError
+from clfd.cli import command_parser
 from clfd.config import TrainConfig
 from clfd.flags import setting
 from clfd.methods import METHODS, PairMethod
-from clfd.train import argument_parser, train
+from clfd.train import train
 
 
 @dataclass
@@ -88,7 +89,7 @@ def test_a_method_registered_in_one_line_trains_checkpoints_and_resumes(
 
 
 def test_a_registered_method_is_a_choice_with_its_settings_checked(cosine):
-    assert "cosine" in argument_parser().format_help()
+    assert "cosine" in command_parser("train").format_help()
     config = TrainConfig(data="-", method="cosine")
     assert config.settings == CosineSettings()
     assert config.flat()["cosine_weight"] == 1.0 and "cosine" not in config.record()
@@ -98,7 +99,7 @@ def test_a_registered_method_is_a_choice_with_its_settings_checked(cosine):
 
 def test_every_built_in_method_has_its_settings_as_a_config_field_and_flags():
     fields = {f.name: f for f in dataclasses.fields(TrainConfig)}
-    help_text = argument_parser().format_help()
+    help_text = command_parser("train").format_help()
     for name, method in METHODS.items():
         assert isinstance(fields[name].default_factory(), method.settings_class)  # type: ignore[misc]
         assert f"--method {name})" in help_text  # its flag group

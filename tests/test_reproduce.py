@@ -4,11 +4,13 @@ from __future__ import annotations
 
 import dataclasses
 import json
+import pathlib
 import re
 
 import numpy as np
 import pytest
-from clfd import data
+from clfd import InvalidInputError, data
+from clfd.data import DemoStore
 from clfd.evaluate import (
     StageSet,
     classify,
@@ -21,11 +23,13 @@ from clfd.methods import METHODS
 from clfd.reproduce import (
     PROFILES,
     STEPS_PER_DEMO,
+    ReproduceArgs,
     StageConfig,
     claims_table,
     estimate_training_seconds,
     reproduce,
 )
+from clfd.reproduce.stages import seen_cameras
 
 PNG_MAGIC = b"\x89PNG\r\n\x1a\n"
 
@@ -123,6 +127,7 @@ def test_reproduce_runs_the_whole_chain_and_resumes(tiny_demos, tmp_path):
         ),
         rl_methods=None,  # every method's agent, for the claims table's RL row
         seeds=(0, 1),
+        seen_cameras=("front", "top"),  # of the tiny set's front, wrist, top
     )
     out = tmp_path / "report"
     path = reproduce(profile, out, data_dir=tiny_demos, progress=False)
@@ -184,6 +189,19 @@ def test_reproduce_runs_the_whole_chain_and_resumes(tiny_demos, tmp_path):
     reproduce(profile, out, data_dir=tiny_demos, progress=False)
     assert before == {p: p.stat().st_mtime for p in [*out.rglob("*.pt"), *out.glob("eval/suite-*")]}
     assert path.read_text().count("## Temporal evaluation suite") == 1
+
+
+def test_seen_cameras_the_data_set_lacks_are_refused_naming_its_cameras(tiny_demos):
+    # The seen cameras fell back to the store's first three (wrist, front, top), a second
+    # definition that disagreed with the profile's (#30).
+    store = DemoStore(tiny_demos)
+    quick = PROFILES["quick"]
+    with pytest.raises(InvalidInputError, match=r"has cameras front, wrist, top.*--seen"):
+        seen_cameras(quick, store, pathlib.Path(tiny_demos))
+    chosen = ReproduceArgs(seen=["front", "top"]).profile_to_run()
+    assert seen_cameras(chosen, store, pathlib.Path(tiny_demos)) == ["front", "top"]
+    with pytest.raises(InvalidInputError, match="two or more"):
+        seen_cameras(dataclasses.replace(quick, seen_cameras=("top",)), store, tiny_demos)
 
 
 def test_training_time_estimate_follows_the_profile():

@@ -1,4 +1,10 @@
-"""The ``clfd`` command line: one subcommand per pipeline stage, and ``reproduce`` for all."""
+"""The ``clfd`` command line: one subcommand per pipeline stage, and ``reproduce`` for all.
+
+Every subcommand is one entry of :func:`_commands`: its handler ``run(args)``, what adds its
+flags (one Args dataclass through :mod:`clfd.flags`: a flag per field, its help the field's
+docstring) and its help line. The handler reads its settings back with ``flags.given`` into the
+same dataclass, whose ``validate()`` checks them; errors become one
+``clfd <command>: error: ...`` line (:func:`main`)."""
 
 from __future__ import annotations
 
@@ -7,6 +13,7 @@ import logging
 import pathlib
 import platform
 import sys
+from collections.abc import Callable
 from dataclasses import dataclass, field
 
 import numpy as np
@@ -24,14 +31,32 @@ def info() -> None:
     print(f"metric kernels: {metrics.instruction_set()}")
 
 
-def demo(out: str) -> int:
-    """The main job on a small default: the quick reproduction (data, training, evaluation,
-    report), about 15 minutes on 2 CPU cores; prints the alignment table at the end."""
-    from clfd import reproduce
+@dataclass
+class InfoArgs:
+    """``clfd info`` takes no flags."""
 
+
+def info_command(args: argparse.Namespace) -> int:
+    """Prints versions and what the native kernels run with."""
+    info()
+    return 0
+
+
+@dataclass
+class DemoArgs:
+    """``clfd demo``'s flags."""
+
+    out: str = "reports/quick"
+    """report directory"""
+
+
+def demo(args: argparse.Namespace) -> int:
+    """The main job on a small default: the quick reproduction (data, training, evaluation,
+    report), about 15 minutes on 2 CPU cores; prints the claims table at the end."""
+    out = DemoArgs(**flags.given(args, DemoArgs)).out
     info()
     print(f"\nrunning the quick reproduction into {out} (resumable; see its report.md)\n")
-    return reproduce.main(["--profile", "quick", "--out", out])
+    return main(["reproduce", "--profile", "quick", "--out", out])
 
 
 _GENERATE = clfd._native.generate_defaults()  # the simulator's defaults, for the help only
@@ -69,6 +94,10 @@ class GenDemosArgs:
     robot_urdf: str = "auto"
     """auto (the config's, CLFD_PANDA_URDF, example-robot-data's Panda, else the bundled one),
     bundled, or a URDF path; recorded in the manifest"""
+    check: str | None = field(
+        default=None, metadata={"nargs": "?", "const": "", "metavar": "DIR", "shown": "off"}
+    )
+    """verify the data set DIR (or --out) instead of generating, as clfd-gen-demos --check DIR"""
 
 
 def gen_demos(args: argparse.Namespace) -> int:
@@ -76,8 +105,8 @@ def gen_demos(args: argparse.Namespace) -> int:
     from clfd import data
 
     settings = GenDemosArgs(**flags.given(args, GenDemosArgs))
-    if args.check is not None:  # `--check DIR` or `--out DIR --check`, as clfd-gen-demos
-        target = settings.out if args.check is True else args.check
+    if settings.check is not None:  # `--check DIR` or `--out DIR --check`, as clfd-gen-demos
+        target = settings.check or settings.out
         if not target:
             raise clfd.InvalidInputError("--check needs a directory (--check DIR)")
         problems = data.verify(target)
@@ -275,48 +304,58 @@ def _log_to_stderr() -> None:
         logger.propagate = False
 
 
+def _commands() -> dict[str, tuple[Callable[[argparse.Namespace], int], Callable, str]]:
+    """Every subcommand: its handler, what adds its flags (one Args dataclass through
+    :mod:`clfd.flags` each) and its one-line help."""
+    from clfd import lerobot, reproduce, rl, train, video  # torch loads here, not on import
+
+    def dataclass_flags(cls: type) -> Callable[[argparse.ArgumentParser], None]:
+        return lambda parser: flags.add_arguments(parser, cls)
+
+    return {
+        "info": (info_command, dataclass_flags(InfoArgs), _help(info)),
+        "demo": (demo, dataclass_flags(DemoArgs), _help(demo)),
+        "gen-demos": (gen_demos, dataclass_flags(GenDemosArgs), _help(gen_demos)),
+        "train": (train.run, train.add_arguments, _help(train.run)),
+        "embed": (embed, dataclass_flags(EmbedArgs), _help(embed)),
+        "evaluate": (evaluate, dataclass_flags(EvaluateArgs), _help(evaluate)),
+        "reproduce": (reproduce.run, reproduce.add_arguments, _help(reproduce.run)),
+        "import-videos": (video.run, dataclass_flags(video.ImportVideosArgs), _help(video.run)),
+        "export-lerobot": (
+            lerobot.run,
+            dataclass_flags(lerobot.ExportLerobotArgs),
+            _help(lerobot.run),
+        ),
+        "rl": (rl.run, rl.add_arguments, _help(rl.run)),
+    }
+
+
+def _first_line(text: str) -> str:
+    return text.split("\n\n")[0].strip()
+
+
+def parser() -> argparse.ArgumentParser:
+    """The ``clfd`` parser, one subparser per command."""
+    top = argparse.ArgumentParser(prog="clfd", description=__doc__)
+    top.add_argument("--version", action="version", version=f"clfd {clfd.__version__}")
+    subparsers = top.add_subparsers(dest="command", required=True)
+    for name, (_, add_flags, text) in _commands().items():
+        add_flags(subparsers.add_parser(name, help=_first_line(text), description=text))
+    return top
+
+
+def command_parser(name: str) -> argparse.ArgumentParser:
+    """The parser of one subcommand (``clfd NAME``)."""
+    subparsers = next(a for a in parser()._actions if isinstance(a, argparse._SubParsersAction))
+    return subparsers.choices[name]
+
+
 def main(argv: list[str] | None = None) -> int:
-    from clfd import lerobot, reproduce, video  # torch loads here, not on `import clfd.cli`
-
     _log_to_stderr()
-
-    parser = argparse.ArgumentParser(prog="clfd", description=__doc__)
-    parser.add_argument("--version", action="version", version=f"clfd {clfd.__version__}")
-    commands = parser.add_subparsers(dest="command", required=True)
-    commands.add_parser("info", help=_help(info))
-    demo_parser = commands.add_parser("demo", help=_help(demo))
-    demo_parser.add_argument("--out", default="reports/quick", help="report directory")
-    gen = commands.add_parser("gen-demos", help=_help(gen_demos))
-    flags.add_arguments(gen, GenDemosArgs)  # unset flags stay None: the simulator's defaults
-    gen.add_argument(
-        "--check",
-        nargs="?",
-        const=True,
-        default=None,
-        metavar="DIR",
-        help="verify the data set DIR (or --out), as clfd-gen-demos --check DIR",
-    )
-    commands.add_parser("train", help="train an encoder (CLfD, TCN, CMC or TCC); see clfd train -h")
-    flags.add_arguments(commands.add_parser("embed", help=_help(embed)), EmbedArgs)
-    flags.add_arguments(commands.add_parser("evaluate", help=_help(evaluate)), EvaluateArgs)
-    rep = commands.add_parser(
-        "reproduce", help="the whole chain: data, training, evaluation, report"
-    )
-    reproduce.add_arguments(rep)
-    imp = commands.add_parser("import-videos", help="convert multi-view recordings into a store")
-    video.add_arguments(imp)
-    lerobot_parser = commands.add_parser(
-        "export-lerobot", help="write a data set as a LeRobotDataset (v3.0)"
-    )
-    lerobot.add_arguments(lerobot_parser)
-    commands.add_parser("rl", help="DDPG + HER on embedding rewards; see clfd rl -h")
-    tokens = sys.argv[1:] if argv is None else list(argv)
-    if tokens and tokens[0] in ("train", "rl"):  # they parse their own flags
-        args = argparse.Namespace(command=tokens[0], rest=tokens[1:])
-    else:
-        args = parser.parse_args(tokens)
+    commands = _commands()
+    args = parser().parse_args(sys.argv[1:] if argv is None else list(argv))
     try:
-        return _dispatch(args)
+        return commands[args.command][0](args)
     except (ValueError, OSError, FloatingPointError, RuntimeError) as e:
         print(f"clfd {args.command}: error: {e}", file=sys.stderr)
         return 2
@@ -325,31 +364,6 @@ def main(argv: list[str] | None = None) -> int:
             f"clfd {args.command}: interrupted; rerun the same command to resume", file=sys.stderr
         )
         return 130
-
-
-def _dispatch(args: argparse.Namespace) -> int:
-    from clfd import lerobot, reproduce, rl, train, video
-
-    if args.command == "import-videos":
-        return video.run(args)
-    if args.command == "export-lerobot":
-        return lerobot.run(args)
-    if args.command == "rl":
-        return rl.main(args.rest)
-    if args.command == "train":
-        return train.main(args.rest)
-    if args.command == "reproduce":
-        return reproduce.run(args)
-    if args.command == "gen-demos":
-        return gen_demos(args)
-    if args.command == "embed":
-        return embed(args)
-    if args.command == "evaluate":
-        return evaluate(args)
-    if args.command == "demo":
-        return demo(args.out)
-    info()
-    return 0
 
 
 if __name__ == "__main__":

@@ -8,7 +8,10 @@ of flags, one per field of it, each named by its ``metadata={"flag": ...}`` (fla
 ``--cmc-negatives``). A field typed ``X | None`` (default ``None``: "not given", so that
 another default applies, a profile's or the simulator's) is a flag of type ``X``;
 ``metadata={"shown": ...}`` is the default its help shows then. ``metadata={"nargs": "+"}``
-takes several space-separated values (a shell glob: ``--checkpoint runs/*/best.pt``).
+takes several space-separated values (a shell glob: ``--checkpoint runs/*/best.pt``);
+``metadata={"positional": True}`` makes the field an argument without a flag (``clfd
+export-lerobot DATA``); ``metadata={"nargs": "?", "const": ...}`` a flag whose value may be left
+out (``--check`` or ``--check DIR``).
 
 A flag left unset parses to ``None``, so that a config file's value (``clfd train --config``)
 or the field's default applies: :func:`given`. Checking the values is the dataclass's own
@@ -108,7 +111,9 @@ def add_arguments(parser: argparse.ArgumentParser | argparse._ArgumentGroup, cls
             continue
         flag = "--" + flag_name(f).replace("_", "-")
         text = docs.get(f.name) or f.metadata.get("doc", "")
-        if f.metadata.get("required"):
+        if f.metadata.get("positional"):
+            pass
+        elif f.metadata.get("required"):
             text += " (required)"
         elif "(default" not in text and "(required" not in text:
             shown = f.metadata.get("shown", default)
@@ -119,7 +124,17 @@ def add_arguments(parser: argparse.ArgumentParser | argparse._ArgumentGroup, cls
         choices = f.metadata.get("choices")
         metavar = "{" + ",".join(choices) + "}" if choices else None
         kind = str(f.type).removesuffix(" | None")  # None: "not given", as an unset flag
-        if f.metadata.get("nargs"):  # several values, space-separated (a shell glob)
+        if f.metadata.get("positional"):
+            parser.add_argument(flag_name(f), metavar=flag_name(f).upper(), help=text)
+        elif f.metadata.get("nargs") == "?":  # the flag alone means its const
+            parser.add_argument(
+                flag,
+                nargs="?",
+                const=f.metadata["const"],
+                metavar=f.metadata.get("metavar", flag_name(f).upper()),
+                help=text,
+            )
+        elif f.metadata.get("nargs"):  # several values, space-separated (a shell glob)
             parser.add_argument(
                 flag, nargs=f.metadata["nargs"], required=f.metadata.get("required", False),
                 metavar=flag_name(f).upper(), help=text,

@@ -35,6 +35,7 @@ store's image-only demos have no place for them.
 from __future__ import annotations
 
 import argparse
+import dataclasses
 import json
 import os
 import pathlib
@@ -45,10 +46,17 @@ from typing import Any
 
 import numpy as np
 
-from clfd import DataError, InvalidInputError, inputs, rundir
+from clfd import DataError, InvalidInputError, flags, inputs, rundir
 from clfd.recording import Recording, video_duration
 
-__all__ = ["CODEBASE_VERSION", "DEFAULT_TASK", "export", "find_episodes"]
+__all__ = [
+    "CODEBASE_VERSION",
+    "DEFAULT_TASK",
+    "ExportLerobotArgs",
+    "export",
+    "find_episodes",
+    "run",
+]
 
 CODEBASE_VERSION = "v3.0"
 DEFAULT_TASK = "pick the red box and place it on the green goal"
@@ -551,15 +559,29 @@ def _episode_splits(info: dict[str, Any], n: int, src: pathlib.Path) -> list[str
     return splits
 
 
-def add_arguments(parser: argparse.ArgumentParser) -> None:
-    parser.add_argument("data", help="demo data set directory")
-    parser.add_argument("--out", required=True, help="LeRobotDataset directory to write")
-    parser.add_argument("--task", default=DEFAULT_TASK, help="the episodes' task string")
-    parser.add_argument("--crf", type=int, default=18, help="H.264 quality (lower: better)")
+@dataclasses.dataclass
+class ExportLerobotArgs:
+    """``clfd export-lerobot``'s flags."""
+
+    data: str = dataclasses.field(default="", metadata={"positional": True})
+    """demo data set directory"""
+    out: str = dataclasses.field(default="", metadata={"required": True})
+    """LeRobotDataset directory to write"""
+    task: str = DEFAULT_TASK
+    """the episodes' task string"""
+    crf: int = 18
+    """H.264 quality (lower: better)"""
+
+    def validate(self) -> None:
+        if not self.out:
+            raise InvalidInputError("--out is required")
 
 
 def run(args: argparse.Namespace) -> int:
-    report = export(args.data, args.out, task=args.task, crf=args.crf)
+    """Writes a data set as a LeRobotDataset (v3.0)."""
+    settings = ExportLerobotArgs(**flags.given(args, ExportLerobotArgs))
+    settings.validate()
+    report = export(settings.data, settings.out, task=settings.task, crf=settings.crf)
     print(
         f"{report['path']}: LeRobotDataset {CODEBASE_VERSION}, {report['episodes']} episodes, "
         f"{report['frames']} frames, cameras {', '.join(report['cameras'])}"

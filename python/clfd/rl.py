@@ -68,12 +68,12 @@ __all__ = [
     "EpisodeLog",
     "RLConfig",
     "Sb3VectorEnv",
-    "argument_parser",
+    "add_arguments",
     "evaluate_policy",
     "load_agent",
-    "main",
     "make_env",
     "plot_rewards",
+    "run",
     "train_agent",
 ]
 
@@ -889,28 +889,18 @@ def _train_holding_the_run(config: RLConfig, run_dir: pathlib.Path, single, env,
     return result
 
 
-def argument_parser() -> argparse.ArgumentParser:
+def add_arguments(parser: argparse.ArgumentParser) -> None:
     """``clfd rl``'s flags: one per :class:`RLConfig` field (:mod:`clfd.flags`)."""
-    parser = argparse.ArgumentParser(prog="clfd rl", description=__doc__.split("\n\n")[0])
     flags.add_arguments(parser, RLConfig)
-    return parser
 
 
-def main(argv: list[str] | None = None) -> int:
-    parser = argument_parser()
-    args = parser.parse_args(argv)
+def run(args: argparse.Namespace) -> int:
+    """DDPG + HER on embedding rewards: trains (or resumes) one agent and evaluates it."""
     config = RLConfig(**flags.given(args, RLConfig))
     if not config.data:
-        parser.error("--data DIR is required (the demos the goals come from)")
-    try:
-        config.validate()
-    except ValueError as e:
-        parser.error(str(e))
-    try:
-        result = train_agent(config)
-    except DataError as e:  # the data set or the run directory: one line, no usage
-        print(f"clfd rl: error: {e}", file=sys.stderr)
-        return 2
+        raise InvalidInputError("--data DIR is required (the demos the goals come from)")
+    config.validate()
+    result = train_agent(config)
     print(
         f"{config.run_dir()}: {result['episodes']} episodes, success over the last 100: "
         f"{100 * result['train_success_last_100']:.0f} %, evaluation on "
@@ -920,4 +910,6 @@ def main(argv: list[str] | None = None) -> int:
 
 
 if __name__ == "__main__":
-    sys.exit(main())
+    parser = argparse.ArgumentParser(prog="clfd rl", description=run.__doc__)
+    add_arguments(parser)
+    sys.exit(run(parser.parse_args()))

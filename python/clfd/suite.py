@@ -69,7 +69,6 @@ __all__ = [
     "phase_progress",
     "phase_progression",
     "phase_retrieval",
-    "add_to_report",
     "evaluate_runs",
     "r_squared",
     "report_section",
@@ -595,19 +594,3 @@ def _nan_from_null(tree: Any) -> Any:
     if isinstance(tree, list):
         return [_nan_from_null(v) for v in tree]
     return tree
-
-
-def add_to_report(report: pathlib.Path, section: Sequence[str]) -> None:
-    """Inserts ``section`` into ``report.md`` before its ``## Pictures`` heading (at the end
-    when there is none), replacing an earlier copy of the section."""
-    lines = report.read_text().splitlines()
-    title = section[0]
-    if title in lines:  # a rerun: drop the old copy
-        start = lines.index(title)
-        end = next(
-            (i for i in range(start + 1, len(lines)) if lines[i].startswith("## ")), len(lines)
-        )
-        del lines[start:end]
-    at = lines.index("## Pictures") if "## Pictures" in lines else len(lines)
-    lines[at:at] = list(section)
-    rundir.write_text(report, "\n".join(lines) + "\n")

@@ -55,19 +55,17 @@ from clfd.methods import METHODS
 from clfd.methods.base import pair_plan
 from clfd.sampling import FrameIndex, Preprocess, identity_collate
 
-__all__ = ["TrainResult", "train"]
+__all__ = ["TrainResult", "add_arguments", "run", "train"]
 
 # Settings that may change when a run is resumed (the rest must match the run's config.json).
 RESUMABLE_CHANGES = {"epochs", "progress", "workers", "out", "device", "tensorboard"}
 
 
-def argument_parser() -> argparse.ArgumentParser:
+def add_arguments(parser: argparse.ArgumentParser) -> None:
     """``clfd train``'s flags: ``--config FILE``, then one per :class:`TrainConfig` field; a
     flag left unset keeps the file's value (:mod:`clfd.flags`)."""
-    parser = argparse.ArgumentParser(prog="clfd train", description=__doc__.split("\n\n")[0])
     parser.add_argument("--config", default=None, help="TOML/JSON/YAML file of settings")
     flags.add_arguments(parser, TrainConfig)
-    return parser
 
 
 # ----------------------------------------------------------------------------------------------
@@ -434,8 +432,8 @@ def _train(config: TrainConfig) -> TrainResult:
     return TrainResult(run_dir, best_error, best_epoch, config.epochs, history)
 
 
-def main(argv: list[str] | None = None) -> int:
-    args = argument_parser().parse_args(argv)
+def run(args: argparse.Namespace) -> int:
+    """Trains (or resumes) one encoder: CLfD, TCN, CMC or TCC (see clfd train -h)."""
     config = load_config(args.config, flags.given(args, TrainConfig))
     result = train(config)
     if int(os.environ.get("RANK", "0")) == 0:
@@ -448,5 +446,7 @@ def main(argv: list[str] | None = None) -> int:
     return 0
 
 
-if __name__ == "__main__":
-    sys.exit(main())
+if __name__ == "__main__":  # python -m clfd.train, as torchrun runs it
+    parser = argparse.ArgumentParser(prog="clfd train", description=run.__doc__)
+    add_arguments(parser)
+    sys.exit(run(parser.parse_args()))

@@ -32,14 +32,15 @@ import pathlib
 import re
 import sys
 from collections.abc import Sequence
+from dataclasses import dataclass, field
 from typing import Any
 
 import numpy as np
 
-from clfd import DataError, InvalidInputError, _native, rundir
+from clfd import DataError, InvalidInputError, _native, flags, rundir
 from clfd.recording import VIDEO_SUFFIXES, Recording, read_view, video_fps
 
-__all__ = ["LAYOUTS", "find_sequences", "import_videos"]
+__all__ = ["LAYOUTS", "ImportVideosArgs", "find_sequences", "import_videos", "run"]
 
 log = logging.getLogger(__name__)
 
@@ -272,48 +273,64 @@ def _check_resumable_import(out: pathlib.Path, settings: dict[str, object]) -> N
     rundir.write_json(path, settings)
 
 
-def add_arguments(parser: argparse.ArgumentParser) -> None:
-    parser.add_argument("src", help="folder of recordings")
-    parser.add_argument("--out", required=True, help="data set directory to write")
-    parser.add_argument("--layout", choices=LAYOUTS, default="videos")
-    parser.add_argument(
-        "--res",
-        type=int,
-        default=DEFAULT_RESOLUTION,
-        help="image side in pixels (default: %(default)s)",
-    )
-    parser.add_argument("--fps", type=float, default=None, help="resample videos to this rate")
-    parser.add_argument("--splits", default="8/1/1", help="train/val/test proportions")
-    parser.add_argument("--seed", type=int, default=0, help="seed of the split draw")
-    parser.add_argument(
-        "--tolerance",
-        type=float,
-        default=0.05,
-        help="largest length difference between views, as a fraction",
-    )
-    parser.add_argument("--png", action="store_true", help="store PNG instead of raw RGB")
+@dataclass
+class ImportVideosArgs:
+    """``clfd import-videos``'s flags."""
+
+    src: str = field(default="", metadata={"positional": True})
+    """folder of recordings"""
+    out: str = field(default="", metadata={"required": True})
+    """data set directory to write"""
+    layout: str = field(default="videos", metadata={"choices": LAYOUTS})
+    """pouring (videos/<split>/<seq>_view<i>.mov), frames (<seq>/<view>/ images), videos
+    (<seq>/ one video per view), lerobot (a LeRobotDataset v3.0)"""
+    res: int = DEFAULT_RESOLUTION
+    """image side in pixels"""
+    fps: float | None = field(default=None, metadata={"shown": "every frame"})
+    """resample videos to this rate"""
+    splits: str = "8/1/1"
+    """train/val/test proportions (frames and videos layouts)"""
+    seed: int = 0
+    """seed of the split draw"""
+    tolerance: float = 0.05
+    """largest length difference between views, as a fraction"""
+    png: bool = False
+    """store PNG instead of raw RGB"""
+
+    def validate(self) -> None:
+        flags.check_choices(self)
+        if not self.out:
+            raise InvalidInputError("--out is required")
+        parts = self.splits.split("/")
+        if len(parts) != 3 or not all(p.strip().isdigit() for p in parts):
+            raise InvalidInputError(
+                f"--splits must be train/val/test, e.g. 8/1/1, got {self.splits!r}"
+            )
 
 
 def run(args: argparse.Namespace) -> int:
+    """Converts multi-view recordings into a demo store."""
+    settings = ImportVideosArgs(**flags.given(args, ImportVideosArgs))
+    settings.validate()
     report = import_videos(
-        args.src,
-        args.out,
-        layout=args.layout,
-        resolution=args.res,
-        fps=args.fps,
-        splits=[int(x) for x in args.splits.split("/")],
-        seed=args.seed,
-        tolerance=args.tolerance,
-        png=args.png,
+        settings.src,
+        settings.out,
+        layout=settings.layout,
+        resolution=settings.res,
+        fps=settings.fps,
+        splits=[int(x) for x in settings.splits.split("/")],
+        seed=settings.seed,
+        tolerance=settings.tolerance,
+        png=settings.png,
     )
     print(
-        f"{args.out}: {report['demos']} demos ({report['skipped']} already there), "
+        f"{settings.out}: {report['demos']} demos ({report['skipped']} already there), "
         f"{report['frames']} frames; trimmed: {', '.join(report['trimmed']) or 'none'}"
     )
     return 0
 
 
 if __name__ == "__main__":
-    parser = argparse.ArgumentParser(prog="clfd import-videos", description=__doc__)
-    add_arguments(parser)
+    parser = argparse.ArgumentParser(prog="clfd import-videos", description=run.__doc__)
+    flags.add_arguments(parser, ImportVideosArgs)
     sys.exit(run(parser.parse_args()))

@@ -14,7 +14,7 @@ Every stage keeps its results in ``DIR`` (``runs/``, ``eval/``, ``rl/``), so a r
 kill stopped it and only redoes what is missing.
 """
 
-from clfd.reproduce.command import ReproduceArgs, add_arguments, main, run
+from clfd.reproduce.command import ReproduceArgs, add_arguments, run
 from clfd.reproduce.profiles import (
     PROFILES,
     STEPS_PER_DEMO,
@@ -39,7 +39,6 @@ __all__ = [
     "claims_table",
     "estimate_training_seconds",
     "fit_to_budget",
-    "main",
     "reproduce",
     "run",
     "training_run",

@@ -2,6 +2,6 @@
 
 import sys
 
-from clfd.reproduce.command import main
+from clfd import cli
 
-sys.exit(main())
+sys.exit(cli.main(["reproduce", *sys.argv[1:]]))

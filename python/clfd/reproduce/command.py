@@ -34,6 +34,8 @@ class ReproduceArgs:
     """training epochs (default: the profile's)"""
     methods: list[str] | None = field(default=None, metadata={"choices": METHODS})
     """methods to train (default: the profile's)"""
+    seen: list[str] | None = field(default=None, metadata={"shown": ",".join(Profile.seen_cameras)})
+    """the cameras encoders train on; the others are unseen"""
     suite: bool | None = None
     """run the temporal evaluation suite on every run (default: the profile's; quick: no)"""
     progress: bool = True
@@ -54,18 +56,11 @@ class ReproduceArgs:
             profile = dataclasses.replace(profile, train=settings)
         if self.methods:
             profile = dataclasses.replace(profile, methods=tuple(self.methods))
+        if self.seen:
+            profile = dataclasses.replace(profile, seen_cameras=tuple(self.seen))
         if self.suite is not None:
             profile = dataclasses.replace(profile, suite=self.suite)
         return profile
-
-
-def main(argv: list[str] | None = None) -> int:
-    parser = argparse.ArgumentParser(
-        prog="clfd reproduce",
-        description="the whole chain in one command: data, training, evaluation, report",
-    )
-    add_arguments(parser)
-    return run(parser.parse_args(argv))
 
 
 def add_arguments(parser: argparse.ArgumentParser) -> None:
@@ -73,6 +68,7 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
 
 
 def run(args: argparse.Namespace) -> int:
+    """The whole chain: data, training, evaluation, report."""
     settings = ReproduceArgs(**flags.given(args, ReproduceArgs))
     settings.validate()
     profile = settings.profile_to_run()

@@ -1,7 +1,7 @@
 """The report of a reproduction, ``report.md``: the claims table with its verdicts, the
 tables beside the paper's numbers, the pictures, the statistics, the environment and the
-configs; written by :func:`write_report` from what ``clfd reproduce``'s stages left in its
-directory (``runs/``, ``eval/``, ``rl/``)."""
+configs, the temporal suite's section where it ran; rendered by :func:`write_report` from the
+one object the stages fill, :class:`Reproduction`."""
 
 from __future__ import annotations
 
@@ -9,12 +9,13 @@ import json
 import os
 import pathlib
 import platform
+from dataclasses import dataclass, field
 from typing import TYPE_CHECKING, Any
 
 import numpy as np
 
 import clfd
-from clfd import PHASES, data, metrics, rundir
+from clfd import PHASES, data, metrics, rundir, suite
 from clfd.embed import Encoder
 from clfd.evaluate import (
     STAGE_GROUPS,
@@ -31,7 +32,7 @@ from clfd.evaluate import (
 if TYPE_CHECKING:
     from clfd.reproduce.profiles import Profile
 
-__all__ = ["claims_table", "figures", "read_jsonl", "run_name", "write_report"]
+__all__ = ["Reproduction", "claims_table", "figures", "read_jsonl", "run_name", "write_report"]
 
 # The paper's numbers (Tables 1 and 2), shown beside ours and labelled as the paper's.
 PAPER_ALIGNMENT = {
@@ -41,6 +42,43 @@ PAPER_ALIGNMENT = {
     ("Pouring", "tcn"): {"tcn": 26.74, "cmc": 24.57, "clfd": 19.84},
 }
 PAPER_STAGE = {"seen": 100.0, "seen+unseen": 99.41, "unseen": 98.69}  # CLfD, TCN encoder
+
+
+@dataclass
+class Reproduction:
+    """What the stages of a reproduction found (:mod:`clfd.reproduce.stages` fills it, stage
+    by stage), all :func:`write_report` renders."""
+
+    profile: Profile
+    out: pathlib.Path
+    data_path: pathlib.Path
+    store: data.DemoStore
+    seen: list[str]
+    unseen: list[str]
+    runs: list[tuple[str, str, int]]
+    """(method, encoder, seed) of every training run"""
+    results: dict[str, dict[str, Any]] = field(default_factory=dict)
+    """the evaluation row of each run, by run name"""
+    stage_sets: dict[int, StageSet] = field(default_factory=dict)
+    """the stage-classification draw of each seed (none without robot state)"""
+    baselines: dict[int, dict[str, Any]] = field(default_factory=dict)
+    """the stage-classification baselines of each seed"""
+    suites: dict[str, list[dict[str, Any]]] | None = None
+    """the temporal suite of each method/encoder's runs (None: the profile runs no suite)"""
+    rl_results: dict[str, list[dict[str, Any]]] = field(default_factory=dict)
+    """each agent's runs, by method (and ``oracle``)"""
+    figures: dict[str, str] = field(default_factory=dict)
+    """caption -> PNG file name in ``out``"""
+    wall: dict[str, float] = field(default_factory=dict)
+    """seconds each stage took in this invocation"""
+
+    def results_json(self) -> dict[str, Any]:
+        """``results.json``: the evaluation rows, the baselines and the agents' results."""
+        rl_rows = {
+            label: [{k: v for k, v in r.items() if k != "rewards"} for r in agent_runs]
+            for label, agent_runs in self.rl_results.items()
+        }
+        return {"runs": self.results, "stage_baselines": self.baselines, "rl": rl_rows}
 
 
 def run_name(method: str, encoder: str, seed: int) -> str:
@@ -352,21 +390,13 @@ def _phase_table(
     return lines + [""]
 
 
-def write_report(
-    profile: Profile,
-    out: pathlib.Path,
-    store: data.DemoStore,
-    data_path: pathlib.Path,
-    seen: list[str],
-    unseen: list[str],
-    runs: list,
-    results: dict[str, dict[str, Any]],
-    figures: dict[str, str],
-    wall: dict[str, float],
-    stage_sets: dict[int, StageSet],
-    rl_results: dict[str, list[dict[str, Any]]],
-    baselines: dict[int, dict[str, Any]],
-) -> pathlib.Path:
+def write_report(reproduction: Reproduction) -> pathlib.Path:
+    """Writes ``report.md`` into ``reproduction.out`` and returns its path."""
+    profile, out, store = reproduction.profile, reproduction.out, reproduction.store
+    seen, unseen, runs = reproduction.seen, reproduction.unseen, reproduction.runs
+    results, stage_sets = reproduction.results, reproduction.stage_sets
+    baselines, rl_results = reproduction.baselines, reproduction.rl_results
+    figures = dict(reproduction.figures)
     manifest = data.manifest(store)
     source = manifest.get("source", "clfd-sim")
     dataset = "PickPlace" if source.startswith("clfd-sim") else source
@@ -374,7 +404,7 @@ def write_report(
     lines = [f"# CLfD reproduction: `{profile.name}` profile", ""]
     lines += [f"> {note}" for note in profile.notes] + [""]
     lines += [
-        f"Data: `{data_path}`, {len(store)} demos ({manifest.get('source', '?')}), "
+        f"Data: `{reproduction.data_path}`, {len(store)} demos ({manifest.get('source', '?')}), "
         f"{store.width}x{store.height} px, cameras {', '.join(store.cameras)}. Encoders are "
         f"trained on the seen cameras **{', '.join(seen)}**; unseen: {', '.join(unseen) or '-'}. "
         "Encoders start from random initialisation (no ImageNet weights on this machine; the "
@@ -578,6 +608,8 @@ def write_report(
         ]
         figures["Accumulated reward per episode (DDPG + HER, first seed)"] = "rl-rewards.png"
 
+    if reproduction.suites is not None:
+        lines += ["", *suite.report_section(reproduction.suites)]
     lines += ["", "## Pictures", ""]
     for caption, name in figures.items():
         lines += [f"**{caption}**", "", f"![{caption}]({name})", ""]
@@ -598,7 +630,7 @@ def write_report(
     lines += [
         "",
         "Wall time of this invocation (a resumed run only counts what it redid): "
-        + ", ".join(f"{k} {v:.0f} s" for k, v in wall.items())
+        + ", ".join(f"{k} {v:.0f} s" for k, v in reproduction.wall.items())
         + ".",
     ]
     lines += ["", "## Environment", "", f"- rendering adapter: {_adapter()}"]

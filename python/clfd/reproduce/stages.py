@@ -16,7 +16,7 @@ from typing import Any
 
 import numpy as np
 
-from clfd import data, rundir, suite
+from clfd import InvalidInputError, data, rundir, suite
 from clfd.embed import load_checkpoint
 from clfd.evaluate import (
     StageSet,
@@ -25,11 +25,9 @@ from clfd.evaluate import (
     stage_classification,
 )
 from clfd.reproduce.profiles import Profile, training_run
-from clfd.reproduce.report import figures, read_jsonl, run_name, write_report
+from clfd.reproduce.report import Reproduction, figures, read_jsonl, run_name, write_report
 from clfd.rl import plot_rewards, train_agent
-from clfd.train import (
-    train,
-)
+from clfd.train import train
 
 # Bump when an evaluation row changes shape: cached rows of another format are recomputed.
 EVAL_FORMAT = 3  # 3: stage cells carry by_demo and by_phase counts (#27)
@@ -60,63 +58,55 @@ def _reproduce(
     progress: bool,
 ) -> pathlib.Path:
     rundir.write_json(out / "profile.json", dataclasses.asdict(profile))
-    wall: dict[str, float] = {}
     say = (lambda msg: print(msg, file=sys.stderr, flush=True)) if progress else (lambda m: None)
 
     start = time.perf_counter()
     data_path = make_data(profile, out, data_dir, say=say, progress=progress)
     store = data.DemoStore(str(data_path))
     data.check_generator(store)
-    seen = [c for c in profile.seen_cameras if c in store.cameras]
-    if len(seen) < 2:
-        seen = list(store.cameras[:3])
-    unseen = [c for c in store.cameras if c not in seen]
-    wall["data"] = time.perf_counter() - start
+    seen = seen_cameras(profile, store, data_path)
+    r = Reproduction(
+        profile=profile,
+        out=out,
+        data_path=data_path,
+        store=store,
+        seen=seen,
+        unseen=[c for c in store.cameras if c not in seen],
+        runs=[(m, e, s) for e in profile.encoders for m in profile.methods for s in profile.seeds],
+    )
+    r.wall["data"] = time.perf_counter() - start
 
     start = time.perf_counter()
-    runs = [(m, e, s) for e in profile.encoders for m in profile.methods for s in profile.seeds]
-    train_encoders(profile, out, data_path, runs, seen, say=say, progress=progress)
-    wall["training"] = time.perf_counter() - start
+    train_encoders(profile, out, data_path, r.runs, seen, say=say, progress=progress)
+    r.wall["training"] = time.perf_counter() - start
 
     start = time.perf_counter()
-    results, stage_sets, baselines = evaluate_encoders(profile, out, store, runs, seen, say=say)
-    wall["evaluation"] = time.perf_counter() - start
+    evaluate_encoders(r, say=say)
+    r.wall["evaluation"] = time.perf_counter() - start
 
     start = time.perf_counter()
-    rl_results = train_agents(profile, out, data_path, store, seen, say=say, progress=progress)
-    wall["reinforcement learning"] = time.perf_counter() - start
+    r.rl_results = train_agents(profile, out, data_path, store, seen, say=say, progress=progress)
+    r.wall["reinforcement learning"] = time.perf_counter() - start
 
     start = time.perf_counter()
     say("[5/5] report")
-    pictures = figures(profile, out, store, runs, seen)
-    wall["report"] = time.perf_counter() - start
-    path = write_report(
-        profile,
-        out,
-        store,
-        data_path,
-        seen,
-        unseen,
-        runs,
-        results,
-        pictures,
-        wall,
-        stage_sets,
-        rl_results,
-        baselines,
-    )
-    rl_rows = {
-        label: [{k: v for k, v in r.items() if k != "rewards"} for r in agent_runs]
-        for label, agent_runs in rl_results.items()
-    }
-    if profile.suite:  # the temporal suite, as its own section (clfd.suite)
-        say("[5/5] temporal evaluation suite")
-        suites = suite.evaluate_runs(out, store, runs, seen=seen, seeds=profile.seeds, say=say)
-        suite.add_to_report(path, suite.report_section(suites))
-    rundir.write_json(
-        out / "results.json", {"runs": results, "stage_baselines": baselines, "rl": rl_rows}
-    )
+    r.figures = figures(profile, out, store, r.runs, seen)
+    r.wall["report"] = time.perf_counter() - start
+    path = write_report(r)
+    rundir.write_json(out / "results.json", r.results_json())
     return path
+
+
+def seen_cameras(profile: Profile, store: data.DemoStore, data_path: pathlib.Path) -> list[str]:
+    """The profile's seen cameras (``--seen``), refused unless the data set has them all."""
+    missing = [c for c in profile.seen_cameras if c not in store.cameras]
+    if missing or len(profile.seen_cameras) < 2:
+        raise InvalidInputError(
+            f"{data_path} has cameras {', '.join(store.cameras)}; the seen cameras "
+            f"{', '.join(profile.seen_cameras)} need to be two or more of them: name the cameras "
+            f"to train on with --seen (e.g. --seen {','.join(store.cameras[:2])})"
+        )
+    return list(profile.seen_cameras)
 
 
 def make_data(
@@ -174,21 +164,15 @@ def train_encoders(
         )
 
 
-def evaluate_encoders(
-    profile: Profile,
-    out: pathlib.Path,
-    store: data.DemoStore,
-    runs: list[Run],
-    seen: list[str],
-    *,
-    say: Say,
-) -> tuple[dict[str, dict[str, Any]], dict[int, StageSet], dict[int, dict[str, Any]]]:
+def evaluate_encoders(r: Reproduction, *, say: Say) -> None:
     """Stage 3: each run's best checkpoint evaluated (test-split alignment error, stage
     classification where the demos have robot state), each row cached in
-    ``out/eval/<run>.json``, and per seed the stage classification of the baselines
+    ``out/eval/<run>.json``; per seed the stage classification of the baselines
     (:func:`clfd.evaluate.stage_baselines`: untrained encoders, raw pixels, time only), cached
-    in ``out/eval/baselines-s<seed>.json``; returns the rows by run name, the stage sets by
-    seed and the baselines by seed."""
+    in ``out/eval/baselines-s<seed>.json``; and, where the profile asks, the temporal suite
+    (:func:`clfd.suite.evaluate_runs`). Fills ``r``'s results, stage sets, baselines and
+    suites."""
+    profile, out, store, runs, seen = r.profile, r.out, r.store, r.runs, r.seen
     has_stages = all(d["has_robot_state"] for d in store.demos())
     stage_sets: dict[int, StageSet] = {}
     if has_stages:  # one draw per seed: the seed follows every random choice of a run
@@ -257,7 +241,9 @@ def evaluate_encoders(
             store, stage_sets[seed], configs, seen=seen, epochs=profile.stage.epochs, seed=seed
         )
         rundir.write_json(cached, {"format": EVAL_FORMAT, "stage": baselines[seed]})
-    return results, stage_sets, baselines
+    r.results, r.stage_sets, r.baselines = results, stage_sets, baselines
+    if profile.suite:
+        r.suites = suite.evaluate_runs(out, store, runs, seen=seen, seeds=profile.seeds, say=say)
 
 
 def train_agents(
