@@ -25,7 +25,7 @@ from clfd.env import (
     make_vector_env,
     stage_success,
 )
-from clfd.rl import RLConfig, main, train_agent
+from clfd.rl import RLConfig, train_agent
 from clfd.train import train
 
 
@@ -362,12 +362,18 @@ def test_end_effector_replay_carries_the_box_and_tolerates_noise_on_the_real_pan
             assert transitions[-1][4]["is_success"], (stage, k)
 
 
-def test_rl_refuses_no_episodes_and_a_run_directory_with_other_settings(small_demos, tmp_path):
+def test_rl_refuses_no_episodes_and_a_run_directory_with_other_settings(
+    small_demos, tmp_path, capsys
+):
+    from clfd import cli
+
     for episodes in (0, -3):
         with pytest.raises(ValueError, match="episodes must be at least 1"):
             train_agent(RLConfig(data=small_demos, goal="box", episodes=episodes))
-        with pytest.raises(SystemExit):
-            main(["--data", small_demos, "--goal", "box", "--episodes", str(episodes)])
+        argv = ["rl", "--data", small_demos, "--goal", "box", "--episodes", str(episodes)]
+        assert cli.main(argv) == 2
+        err = capsys.readouterr().err.strip().splitlines()
+        assert err == [f"clfd rl: error: episodes must be at least 1, got {episodes}"], err
     out = tmp_path / "run"
     out.mkdir()
     saved = {"data": small_demos, "goal": "box", "stage": "place", "episodes": 1}
