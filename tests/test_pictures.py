@@ -131,9 +131,11 @@ def twenty_demos(tmp_path_factory: pytest.TempPathFactory) -> str:
     return str(out)
 
 
-def _recorded_calibrations(path: pathlib.Path, steps: set[int]) -> dict[int, dict]:
+def _recorded_calibrations(
+    path: pathlib.Path, steps: set[int], cameras: list[str] = CAMERAS
+) -> dict[int, dict]:
     """{step: {camera: calibration}} from a demo file's /tf and camera calibrations."""
-    topics = ["/tf"] + [f"/camera/{c}/calibration" for c in CAMERAS]
+    topics = ["/tf"] + [f"/camera/{c}/calibration" for c in cameras]
     seen: dict[str, int] = {}
     frames: dict[int, dict] = {s: {} for s in steps}
     intrinsics: dict[int, dict] = {s: {} for s in steps}
@@ -152,7 +154,7 @@ def _recorded_calibrations(path: pathlib.Path, steps: set[int]) -> dict[int, dic
     out: dict[int, dict] = {}
     for step in steps:
         out[step] = {}
-        for camera in CAMERAS:
+        for camera in cameras:
             t = frames[step][camera]
             out[step][camera] = {
                 "K": intrinsics[step][camera],
@@ -188,6 +190,41 @@ def test_every_demo_shows_the_pad_at_its_goal_and_ends_with_the_box_on_it(twenty
                 if camera != "wrist":  # fixed cameras frame the whole workspace
                     assert seen[0] == 2, f"demo {d}, step {step}, {camera}: {seen}"
     assert_mostly_visible(counts, f"{SEEDS} demos")
+
+
+def test_random_cameras_are_recorded_per_demo_and_show_the_pad_and_the_box(tmp_path):
+    # #28: cameras at viewpoints drawn per demo, recorded like the fixed ones.
+    out = tmp_path / "random"
+    data.generate(
+        out, demos=4, resolution=RES, seed=300, jobs=2, splits=(1, 0, 0), robot_urdf=None,
+        progress=False, random_cameras=3,
+    )  # fmt: skip
+    store = data.DemoStore(str(out))
+    random = ["random0", "random1", "random2"]
+    assert store.cameras == CAMERAS + random
+    assert data.manifest(store)["scene"]["random_cameras"]["count"] == 3
+    counts, eyes = [], []
+    for d, info in enumerate(store.demos()):
+        states, last = store.states(d), info["steps"] - 1
+        calibrations = _recorded_calibrations(
+            out / f"demo_{info['index']:05d}.mcap", {0, last}, random
+        )
+        eyes.append([calibrations[0][c]["translation"] for c in random])
+        for step in (0, last):
+            for camera in random:
+                assert calibrations[step][camera] == calibrations[0][camera], "it moved"
+                counts.append(
+                    check_image(
+                        store.read_frame(d, step, camera),
+                        calibrations[step][camera],
+                        states["box_position"][step],
+                        states["goal_position"][step],
+                        f"demo {d}, step {step}, {camera}",
+                    )  # fmt: skip
+                )
+    assert len({tuple(map(tuple, e)) for e in eyes}) == 4, "each demo draws its own viewpoints"
+    assert sum(n for n, _ in counts) >= 0.75 * 2 * len(counts), "the random views miss the task"
+    assert_mostly_visible(counts, "random cameras")
 
 
 def test_the_manifest_records_the_generator_and_old_data_sets_are_refused(twenty_demos, tmp_path):

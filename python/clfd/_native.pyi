@@ -309,6 +309,7 @@ def generate_demos(
     robot_urdf: str | None = None,
     search: list[str] = ...,
     progress: bool | None = None,
+    random_cameras: int | None = None,
 ) -> GenerateReport:
     """Generates (or resumes) a data set; returns the run's report. ``robot_urdf`` (``auto``,
     ``bundled`` or a path) is resolved as :func:`resolve_robot_urdf` resolves it with

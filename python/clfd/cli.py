@@ -94,6 +94,9 @@ class GenDemosArgs:
     robot_urdf: str = "auto"
     """auto (the config's, CLFD_PANDA_URDF, example-robot-data's Panda, else the bundled one),
     bundled, or a URDF path; recorded in the manifest"""
+    random_cameras: int | None = field(default=None, metadata={"shown": "the config's, 0"})
+    """K more cameras, random0..random{K-1}, at viewpoints drawn per demo (the config's
+    [random_cameras] sets their distribution; docs/data.md)"""
     check: str | None = field(
         default=None, metadata={"nargs": "?", "const": "", "metavar": "DIR", "shown": "off"}
     )
@@ -142,6 +145,7 @@ def gen_demos(args: argparse.Namespace) -> int:
         splits=splits,  # type: ignore[arg-type]
         config=config,
         robot_urdf=robot,
+        random_cameras=settings.random_cameras,
     )
     print(
         f"{settings.out}: wrote {report['written']} demos ({report['skipped']} already there), "

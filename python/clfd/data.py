@@ -82,6 +82,7 @@ def generate(
     config: str | os.PathLike[str] | None = None,
     robot_urdf: str | os.PathLike[str] | None = "auto",
     progress: bool | None = None,
+    random_cameras: int | None = None,
 ) -> dict[str, Any]:
     """Generates (or resumes) a data set of scripted demos; see ``clfd-gen-demos --help``.
 
@@ -94,6 +95,10 @@ def generate(
     the bundled low-poly Panda; ``None``: the bundled one; a path: any Panda-like URDF) and
     is recorded in the manifest (name, path, SHA-256) with the scene config.
 
+    ``random_cameras``: K cameras named ``random0`` ... ``random{K-1}`` after the scene's,
+    each at a viewpoint drawn per demo from the config's ``[random_cameras]`` distribution
+    (docs/data.md), over the config's count; ``cameras=None`` records them with the rest.
+
     Returns the run's report: written, skipped (already there), failed_seeds, given_up,
     frames, seconds.
 
@@ -102,7 +107,8 @@ def generate(
         DataError: the output exists with other settings, or a file cannot be written.
     """
     for name, value, least in (("demos", demos, 1), ("resolution", resolution, 1),
-                               ("seed", seed, 0), ("jobs", jobs, 0)):  # fmt: skip
+                               ("seed", seed, 0), ("jobs", jobs, 0),
+                               ("random_cameras", random_cameras, 0)):  # fmt: skip
         if value is not None and (
             isinstance(value, bool) or not isinstance(value, int) or value < least
         ):
@@ -128,6 +134,7 @@ def generate(
         config=os.fspath(config) if config else None,
         robot_urdf=resolve_robot(robot_urdf, config) or "bundled",
         progress=progress,
+        random_cameras=random_cameras,
     )
 
 

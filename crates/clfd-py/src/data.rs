@@ -263,7 +263,7 @@ fn robot_info<'py>(py: Python<'py>, urdf: Option<PathBuf>) -> PyResult<Bound<'py
 #[pyfunction]
 #[pyo3(signature = (out, *, demos = None, resolution = None, cameras = None, seed = None,
     jobs = None, shard = None, png = None, splits = None, config = None, robot_urdf = None,
-    search = Vec::new(), progress = None))]
+    search = Vec::new(), progress = None, random_cameras = None))]
 #[allow(clippy::too_many_arguments)]
 fn generate_demos<'py>(
     py: Python<'py>,
@@ -280,8 +280,12 @@ fn generate_demos<'py>(
     robot_urdf: Option<String>,
     search: Vec<PathBuf>,
     progress: Option<bool>,
+    random_cameras: Option<usize>,
 ) -> PyResult<Bound<'py, PyDict>> {
     let mut scene = scene_config(config)?;
+    if let Some(count) = random_cameras {
+        scene.random_cameras.count = count;
+    }
     scene.robot.urdf = clfd_sim::resolve_robot_urdf(robot_urdf.as_deref(), &scene.robot, &search);
     let d = clfd_sim::GenerateOptions::default();
     let options = clfd_sim::GenerateOptions {

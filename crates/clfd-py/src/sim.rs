@@ -257,7 +257,7 @@ impl Sim {
         let out = PyDict::new(py);
         for (name, frame) in renderer.camera_frames(world) {
             let k = renderer
-                .camera_intrinsics(name, resolution, resolution)
+                .camera_intrinsics(world, name, resolution, resolution)
                 .expect("a camera the renderer lists");
             let (t, r) = (frame.translation, frame.rotation);
             let camera = PyDict::new(py);

@@ -22,6 +22,8 @@ pub struct SceneConfig {
     pub render: RenderConfig,
     /// The cameras, by name. Defaults: `wrist`, `front`, `top`, `overhead`, `right`.
     pub cameras: Vec<CameraConfig>,
+    /// Extra cameras at viewpoints drawn per demo, after `cameras` (none by default).
+    pub random_cameras: RandomCameras,
 }
 
 impl Default for SceneConfig {
@@ -35,6 +37,7 @@ impl Default for SceneConfig {
             placement: Default::default(),
             render: Default::default(),
             cameras: CameraConfig::defaults(),
+            random_cameras: Default::default(),
         }
     }
 }
@@ -118,6 +121,54 @@ impl CameraConfig {
                 45.0,
             ),
         ]
+    }
+}
+
+/// `count` world cameras named `random0`, `random1`, ..., each at a viewpoint drawn from the
+/// reset seed (so one demo has one set of viewpoints, every demo another, and the same seed
+/// the same): the eye on a shell around `target` (distance in `radius`; elevation above the
+/// table plane and azimuth about z, from +x towards +y, in degrees: the front camera sits at
+/// azimuth 0, the right one at -90, the overhead one at 180), looking at `target` moved by up
+/// to `target_jitter` per axis, rolled by up to `roll_deg` about the viewing direction, with a
+/// vertical field of view drawn in `fov_y_deg`. No random camera looks within `min_angle_deg`
+/// of the viewing direction of a camera of `keep_away_from` (world cameras: a held-out view
+/// stays held out); draws that do are redrawn.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+#[serde(default, deny_unknown_fields)]
+pub struct RandomCameras {
+    pub count: usize,
+    pub radius: [f32; 2],
+    pub elevation_deg: [f32; 2],
+    pub azimuth_deg: [f32; 2],
+    pub target: [f32; 3],
+    pub target_jitter: f32,
+    pub fov_y_deg: [f32; 2],
+    pub roll_deg: f32,
+    pub keep_away_from: Vec<String>,
+    pub min_angle_deg: f32,
+}
+
+impl Default for RandomCameras {
+    fn default() -> Self {
+        Self {
+            count: 0,
+            radius: [0.9, 1.5],
+            elevation_deg: [15.0, 75.0],
+            azimuth_deg: [-180.0, 180.0],
+            target: [0.48, 0.0, 0.05],
+            target_jitter: 0.08,
+            fov_y_deg: [40.0, 55.0],
+            roll_deg: 10.0,
+            keep_away_from: vec!["right".into()],
+            min_angle_deg: 20.0,
+        }
+    }
+}
+
+impl RandomCameras {
+    /// The name of random camera `index`.
+    pub fn name(index: usize) -> String {
+        format!("random{index}")
     }
 }
 
@@ -399,8 +450,43 @@ impl SceneConfig {
                 "placement region is too small for min_separation".into(),
             ));
         }
+        let r = &self.random_cameras;
+        let ordered = |range: [f32; 2]| range[0] <= range[1];
+        let valid = [
+            ordered(r.radius) && r.radius[0] > 0.0,
+            ordered(r.elevation_deg) && r.elevation_deg[0] >= 0.0 && r.elevation_deg[1] < 90.0,
+            ordered(r.azimuth_deg),
+            ordered(r.fov_y_deg) && r.fov_y_deg[0] > 0.0 && r.fov_y_deg[1] < 180.0,
+            r.target_jitter >= 0.0 && r.roll_deg >= 0.0,
+            (0.0..90.0).contains(&r.min_angle_deg),
+        ];
+        if valid.contains(&false) {
+            return Err(SimError::Config(
+                "random_cameras: needs radius [low, high] > 0, elevation_deg within [0, 90), \
+                 fov_y_deg within (0, 180), azimuth_deg [low, high], target_jitter and \
+                 roll_deg >= 0, min_angle_deg within [0, 90)"
+                    .into(),
+            ));
+        }
+        for name in &r.keep_away_from {
+            match self.cameras.iter().find(|c| &c.name == name) {
+                Some(c) if c.mount == CameraMount::World => {}
+                Some(_) => {
+                    return Err(SimError::Config(format!(
+                        "random_cameras.keep_away_from: {name:?} moves with the hand, so it \
+                         has no fixed viewing direction to keep away from"
+                    )))
+                }
+                None => {
+                    return Err(SimError::Config(format!(
+                        "random_cameras.keep_away_from: no camera {name:?}"
+                    )))
+                }
+            }
+        }
+        let all = self.all_cameras();
         let mut names = std::collections::HashSet::new();
-        for cam in &self.cameras {
+        for cam in &all {
             // The name becomes a topic and, in an export, a folder (#33).
             if !clfd_data::is_safe_name(&cam.name) {
                 return Err(SimError::Config(format!(
@@ -411,7 +497,7 @@ impl SceneConfig {
             }
             if !names.insert(cam.name.as_str()) {
                 return Err(SimError::Config(format!(
-                    "camera {:?} is defined twice",
+                    "camera {:?} is defined twice (random cameras are named random0, random1, ...)",
                     cam.name
                 )));
             }
@@ -428,6 +514,28 @@ impl SceneConfig {
             ));
         }
         Ok(())
+    }
+
+    /// Every camera a renderer of this scene draws: `cameras`, then the random ones (their
+    /// eye, target and field of view here are placeholders: the renderer draws them per seed).
+    pub fn all_cameras(&self) -> Vec<CameraConfig> {
+        let r = &self.random_cameras;
+        let mut all = self.cameras.clone();
+        all.extend((0..r.count).map(|i| CameraConfig {
+            name: RandomCameras::name(i),
+            mount: CameraMount::World,
+            eye: [
+                r.target[0] + r.radius[0],
+                r.target[1],
+                r.target[2] + r.radius[0],
+            ],
+            target: r.target,
+            up: [0.0, 0.0, 1.0],
+            fov_y: (r.fov_y_deg[0] + r.fov_y_deg[1]) / 2.0,
+            near: 0.02,
+            far: 5.0,
+        }));
+        all
     }
 
     /// Physics steps per control step.

@@ -234,7 +234,7 @@ fn new_manifest(options: &GenerateOptions) -> Result<Manifest, SimError> {
     let robot = crate::robot_info(crate::robot::urdf_source(&options.scene.robot).as_deref())?;
     let mut scene = options.scene.clone();
     scene.robot.urdf = robot.urdf.as_ref().map(PathBuf::from);
-    let all: Vec<String> = scene.cameras.iter().map(|c| c.name.clone()).collect();
+    let all: Vec<String> = scene.all_cameras().into_iter().map(|c| c.name).collect();
     let cameras = if options.cameras.is_empty() {
         all.clone()
     } else {
@@ -359,15 +359,25 @@ impl Run<'_> {
     ) -> Result<bool, SimError> {
         let manifest = &self.manifest;
         let (cameras, res) = (&manifest.cameras, manifest.width);
-        let calibrations = cameras
-            .iter()
-            .map(|c| renderer.camera_intrinsics(c, res, res))
-            .collect::<Option<Vec<_>>>()
-            .ok_or_else(|| SimError::Config("camera list changed".into()))?;
-        let mut writer = DemoWriter::for_demo(&self.options.out, manifest, index, true)?
-            .with_calibrations(calibrations)?;
         let names: Vec<&str> = cameras.iter().map(String::as_str).collect();
+        // Opened at the first step: the calibrations (a random camera's field of view) are
+        // those of the demo's seed, which the reset sets.
+        let mut writer: Option<DemoWriter> = None;
         let summary = record_demo(world, seed, |world, state, action, phase| {
+            let writer = match &mut writer {
+                Some(writer) => writer,
+                None => {
+                    let calibrations = cameras
+                        .iter()
+                        .map(|c| renderer.camera_intrinsics(world, c, res, res))
+                        .collect::<Option<Vec<_>>>()
+                        .ok_or_else(|| SimError::Config("camera list changed".into()))?;
+                    writer.insert(
+                        DemoWriter::for_demo(&self.options.out, manifest, index, true)?
+                            .with_calibrations(calibrations)?,
+                    )
+                }
+            };
             let images = renderer.render(world, &names, res, res)?;
             let images: Vec<&[u8]> = images.iter().map(|i| i.rgb.as_slice()).collect();
             let mut robot = RobotRecord::from(state);
@@ -382,6 +392,7 @@ impl Run<'_> {
             })?;
             Ok(())
         })?;
+        let writer = writer.expect("record_demo calls back at the reset");
         if !summary.success {
             return Ok(false); // dropping the writer deletes the partial file
         }

@@ -18,7 +18,7 @@ mod world;
 
 pub use config::{
     CameraConfig, CameraMount, CubeConfig, DomainRandomization, GoalConfig, PhysicsConfig,
-    PlacementConfig, RenderConfig, RobotConfig, SceneConfig, TableConfig,
+    PlacementConfig, RandomCameras, RenderConfig, RobotConfig, SceneConfig, TableConfig,
 };
 pub use demonstrator::{record_demo, DemoSummary, Demonstrator, Phase};
 pub use error::SimError;

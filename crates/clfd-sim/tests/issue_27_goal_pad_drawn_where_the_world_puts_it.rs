@@ -172,3 +172,23 @@ fn every_demo_ends_with_the_box_drawn_on_the_pad() {
     }
     assert_mostly_visible(seen, "4 demos");
 }
+
+#[test]
+fn random_cameras_show_the_pad_and_the_box_where_the_world_puts_them() {
+    // The cameras of #28, drawn per seed, get the same pixel check.
+    let mut config = SceneConfig::default();
+    config.random_cameras.count = 8;
+    let mut world = World::new(config).unwrap();
+    let mut renderer = renderer(&world);
+    let mut seen = Seen::default();
+    for seed in 0..20 {
+        world.reset(seed);
+        seen = add(
+            seen,
+            check_pixels(&world, &mut renderer, &format!("seed {seed}")),
+        );
+    }
+    // 13 cameras and 2 objects a seed: the random views frame the workspace, so most see both.
+    assert!(seen.in_view >= 20 * 20, "only {seen:?} objects in view");
+    assert_mostly_visible(seen, "20 seeds of 8 random cameras");
+}

@@ -250,16 +250,18 @@ fn pinhole(frame: &clfd_sim::Pose, k: &clfd_data::CameraIntrinsics, point: [f32;
 fn recorded_camera_frames_and_intrinsics_project_like_the_renderer() {
     // Regression test for #18: Foxglove's 3D panel places cameras from these; they must agree
     // with the image, for hand-mounted and randomized cameras too.
+    // And for random cameras (#28), whose pose and field of view change per seed.
     let mut config = SceneConfig::default();
     config.render.randomization = Some(Default::default());
+    config.random_cameras.count = 3;
     let (mut world, renderer) = world_and_renderer(config);
     let (w, h) = (128u32, 96u32);
     for seed in 0..3 {
         let state = world.reset(seed);
         let frames = renderer.camera_frames(&world);
-        assert_eq!(frames.len(), 5, "one optical frame per camera");
+        assert_eq!(frames.len(), 8, "one optical frame per camera");
         for (camera, frame) in &frames {
-            let k = renderer.camera_intrinsics(camera, w, h).unwrap();
+            let k = renderer.camera_intrinsics(&world, camera, w, h).unwrap();
             let mut checked = 0;
             for point in [state.box_position, state.goal_position, state.tcp_position] {
                 let Some((col, row)) = renderer.project(&world, camera, point, w, h) else {
@@ -280,5 +282,116 @@ fn recorded_camera_frames_and_intrinsics_project_like_the_renderer() {
             );
         }
     }
-    assert!(renderer.camera_intrinsics("nowhere", w, h).is_none());
+    assert!(renderer
+        .camera_intrinsics(&world, "nowhere", w, h)
+        .is_none());
+}
+
+/// The viewing direction (optical z) of a camera's frame.
+fn forward(frame: &clfd_sim::Pose) -> [f32; 3] {
+    let z = frame.rotation * clfd_sim::Vector::Z;
+    [z.x, z.y, z.z]
+}
+
+#[test]
+fn random_cameras_are_drawn_per_seed_and_keep_away_from_held_out_views() {
+    let mut config = SceneConfig::default();
+    config.random_cameras.count = 12;
+    let r = config.random_cameras.clone();
+    let (mut world, renderer) = world_and_renderer(config);
+    let names = renderer.camera_names();
+    assert_eq!(names.len(), 17);
+    assert_eq!(&names[5..7], ["random0", "random1"]);
+    let frames_of = |world: &World| -> Vec<(String, clfd_sim::Pose)> {
+        renderer
+            .camera_frames(world)
+            .into_iter()
+            .map(|(name, pose)| (name.to_owned(), pose))
+            .collect()
+    };
+    world.reset(0);
+    let first = frames_of(&world);
+    let right = forward(&first.iter().find(|(n, _)| n == "right").unwrap().1);
+    let mut closest = 180.0f32;
+    let mut eyes = Vec::new();
+    for seed in 0..20 {
+        world.reset(seed);
+        for (name, pose) in frames_of(&world).iter().skip(5) {
+            let f = forward(pose);
+            let cos = f[0] * right[0] + f[1] * right[1] + f[2] * right[2];
+            closest = closest.min(cos.clamp(-1.0, 1.0).acos().to_degrees());
+            let t = pose.translation;
+            let above = t.z - r.target[2];
+            let distance = (t - clfd_sim::Vector::from_array(r.target)).length();
+            assert!(
+                above > 0.0 && distance < r.radius[1] + 0.2 && distance > r.radius[0] - 0.2,
+                "seed {seed}, {name}: eye {t:?} is off the shell"
+            );
+            eyes.push([t.x, t.y, t.z]);
+        }
+    }
+    assert!(
+        closest >= r.min_angle_deg,
+        "a random camera looks {closest:.1} degrees from the held-out right camera"
+    );
+    assert!(
+        closest < 45.0,
+        "no draw came near the right camera: is the shell covered?"
+    );
+    eyes.sort_by(|a, b| a.partial_cmp(b).unwrap());
+    eyes.dedup();
+    assert_eq!(
+        eyes.len(),
+        240,
+        "every seed and camera has its own viewpoint"
+    );
+    world.reset(0);
+    let again = frames_of(&world);
+    for ((_, a), (_, b)) in first.iter().zip(&again) {
+        assert_eq!(
+            a.translation, b.translation,
+            "the same seed, the same viewpoints"
+        );
+    }
+    world.reset(5);
+    let other = frames_of(&world);
+    for ((name, a), (_, b)) in first[1..5].iter().zip(&other[1..5]) {
+        assert_eq!(
+            a.translation, b.translation,
+            "{name}: a fixed world camera moved"
+        );
+    }
+}
+
+#[test]
+fn bad_random_camera_settings_are_clear_errors() {
+    let with = |edit: fn(&mut clfd_sim::RandomCameras)| {
+        let mut config = SceneConfig::default();
+        config.random_cameras.count = 2;
+        edit(&mut config.random_cameras);
+        World::new(config)
+            .err()
+            .map(|e| e.to_string())
+            .unwrap_or_default()
+    };
+    assert!(with(|_| {}).is_empty(), "the defaults are valid");
+    let wrist = with(|r| r.keep_away_from = vec!["wrist".into()]);
+    assert!(wrist.contains("moves with the hand"), "{wrist}");
+    let unknown = with(|r| r.keep_away_from = vec!["left".into()]);
+    assert!(unknown.contains("no camera \"left\""), "{unknown}");
+    for bad in [
+        with(|r| r.elevation_deg = [10.0, 95.0]),
+        with(|r| r.radius = [1.0, 0.5]),
+        with(|r| r.min_angle_deg = 90.0),
+    ] {
+        assert!(bad.contains("random_cameras: needs"), "{bad}");
+    }
+    let mut clash = SceneConfig::default();
+    clash.random_cameras.count = 1;
+    clash.cameras[1].name = "random0".into();
+    let err = World::new(clash)
+        .err()
+        .expect("two cameras named random0")
+        .to_string();
+    assert!(err.contains("defined twice"), "{err}");
 }

@@ -3,6 +3,7 @@
 //!     clfd-gen-demos --out DIR [--demos N] [--res R] [--cameras all|wrist,front,...]
 //!                    [--seed S] [--jobs N] [--shard i/n] [--png] [--splits train/val/test]
 //!                    [--config scene.toml] [--robot-urdf auto|bundled|PATH]
+//!                    [--random-cameras K]
 //!     clfd-gen-demos --check DIR          (or --out DIR --check)
 //!
 //! The defaults are [`GenerateOptions::default`]'s (`--help` prints them).
@@ -25,7 +26,9 @@ fn usage() -> String {
     format!(
         "usage: clfd-gen-demos --out DIR [--demos {}] [--res {}] [--cameras all|a,b] \
          [--seed {}] [--jobs N (0 = one per core)] [--shard {}/{}] [--png] \
-         [--splits {}] [--config F] [--robot-urdf auto|bundled|PATH]\n       \
+         [--splits {}] [--config F] [--robot-urdf auto|bundled|PATH] \
+         [--random-cameras K (cameras random0.. at viewpoints drawn per demo; the config's \
+         [random_cameras] sets their distribution)]\n       \
          clfd-gen-demos --check DIR",
         d.demos,
         d.resolution,
@@ -41,6 +44,7 @@ fn run() -> Result<ExitCode, String> {
     let mut out: Option<PathBuf> = None;
     let mut check: Option<PathBuf> = None;
     let mut robot_urdf: Option<String> = None;
+    let mut random_cameras: Option<usize> = None;
     let mut options = GenerateOptions::default();
     while let Some(flag) = it.next() {
         let mut value = || {
@@ -89,6 +93,7 @@ fn run() -> Result<ExitCode, String> {
                     .map_err(|_| format!("--splits {v}: expected train/val/test"))?;
             }
             "--robot-urdf" => robot_urdf = Some(value()?),
+            "--random-cameras" => random_cameras = Some(number(value()?, "--random-cameras")?),
             "--config" => {
                 options.scene = SceneConfig::from_toml_file(&PathBuf::from(value()?))
                     .map_err(|e| e.to_string())?
@@ -126,6 +131,9 @@ fn run() -> Result<ExitCode, String> {
         });
     }
     options.out = out.ok_or(format!("--out is required\n{}", usage()))?;
+    if let Some(count) = random_cameras {
+        options.scene.random_cameras.count = count; // over the config's, whatever the order
+    }
     let search = python_site_packages();
     let why = robot_choice(robot_urdf.as_deref(), &options.scene.robot, &search);
     options.scene.robot.urdf =

@@ -48,6 +48,75 @@ pub(super) struct Look {
     pub(super) background: [f32; 3],
     /// Per configured camera: eye and target offsets.
     pub(super) camera_offsets: Vec<(Vec3, Vec3)>,
+    /// The random cameras' viewpoints ([`crate::RandomCameras`]), in their order.
+    pub(super) random_views: Vec<View>,
+}
+
+/// Where a random camera is this demo.
+#[derive(Debug, Clone, Copy)]
+pub(super) struct View {
+    eye: Vec3,
+    target: Vec3,
+    up: Vec3,
+    fov_y: f32,
+}
+
+/// `count` viewpoints drawn from `seed` (see [`crate::RandomCameras`]); `avoid` are the
+/// viewing directions (unit) they must keep `min_angle_deg` from.
+fn random_views(r: &crate::RandomCameras, avoid: &[Vec3], seed: u64) -> Vec<View> {
+    let mut rng = SplitMix64(seed ^ 0x7261_6e64_5f63_616d);
+    let min_cos = r.min_angle_deg.to_radians().cos();
+    let mut draw = || {
+        let azimuth = rng.uniform(r.azimuth_deg).to_radians();
+        let elevation = rng.uniform(r.elevation_deg).to_radians();
+        let radius = rng.uniform(r.radius);
+        let j = r.target_jitter;
+        let target = Vec3::from_array(r.target)
+            + Vec3::new(
+                rng.uniform([-j, j]),
+                rng.uniform([-j, j]),
+                rng.uniform([-j, j]),
+            );
+        let eye = target
+            + radius
+                * Vec3::new(
+                    elevation.cos() * azimuth.cos(),
+                    elevation.cos() * azimuth.sin(),
+                    elevation.sin(),
+                );
+        let roll = rng.uniform([-r.roll_deg, r.roll_deg]).to_radians();
+        let forward = (target - eye).normalize();
+        let up = rapier3d::math::Rotation::from_axis_angle(forward, roll) * Vec3::Z;
+        let fov_y = rng.uniform(r.fov_y_deg);
+        // The largest cosine to a held-out direction: below min_cos, the draw is far enough.
+        let nearest = avoid.iter().map(|a| a.dot(forward)).fold(-1.0, f32::max);
+        (
+            View {
+                eye,
+                target,
+                up,
+                fov_y,
+            },
+            nearest,
+        )
+    };
+    (0..r.count)
+        .map(|_| {
+            // Redraw while too close; after many tries keep the farthest draw (only a shell
+            // that a held-out direction nearly covers gets there).
+            let mut best = draw();
+            for _ in 0..1000 {
+                if best.1 <= min_cos {
+                    break;
+                }
+                let next = draw();
+                if next.1 < best.1 {
+                    best = next;
+                }
+            }
+            best.0
+        })
+        .collect()
 }
 
 impl Renderer {
@@ -61,6 +130,7 @@ impl Renderer {
             table_colour: table,
             background: r.background,
             camera_offsets: vec![(Vec3::ZERO, Vec3::ZERO); self.cameras.len()],
+            random_views: random_views(&self.random_cameras, &self.held_out, world.seed()),
         };
         let Some(dr) = &r.randomization else {
             return look;
@@ -119,6 +189,9 @@ impl Renderer {
     fn eye_target_up(&self, index: usize, look: &Look, world: &World) -> (Vec3, Vec3, Vec3) {
         let camera = &self.cameras[index];
         let (eye_offset, target_offset) = look.camera_offsets[index];
+        if let Some(view) = self.random_view(index, look) {
+            return (view.eye + eye_offset, view.target + target_offset, view.up);
+        }
         let mount = match camera.mount {
             CameraMount::World => Pose::IDENTITY,
             CameraMount::Hand => world.hand_pose(),
@@ -129,11 +202,23 @@ impl Renderer {
         (eye, target, up)
     }
 
+    /// Camera `index`'s viewpoint this demo, if it is a random camera.
+    fn random_view<'a>(&self, index: usize, look: &'a Look) -> Option<&'a View> {
+        look.random_views
+            .get(index.checked_sub(self.cameras.len() - look.random_views.len())?)
+    }
+
+    /// Vertical field of view of camera `index` this demo, degrees.
+    fn fov_y(&self, index: usize, look: &Look) -> f32 {
+        self.random_view(index, look)
+            .map_or(self.cameras[index].fov_y, |view| view.fov_y)
+    }
+
     pub(super) fn view_proj(&self, index: usize, look: &Look, world: &World, aspect: f32) -> Mat4 {
         let camera = &self.cameras[index];
         let (eye, target, up) = self.eye_target_up(index, look, world);
-        perspective(camera.fov_y.to_radians(), aspect, camera.near, camera.far)
-            * look_at(eye, target, up)
+        let fov_y = self.fov_y(index, look);
+        perspective(fov_y.to_radians(), aspect, camera.near, camera.far) * look_at(eye, target, up)
     }
 
     /// Every configured camera's optical frame in the world, now (as rendered, domain
@@ -157,17 +242,20 @@ impl Renderer {
     }
 
     /// The pinhole intrinsics of `camera` in a `width x height` image (pixel centres at
-    /// integer coordinates), or `None` for an unknown camera.
+    /// integer coordinates) in `world`'s demo (a random camera's field of view is drawn per
+    /// demo), or `None` for an unknown camera.
     pub fn camera_intrinsics(
         &self,
+        world: &World,
         camera: &str,
         width: u32,
         height: u32,
     ) -> Option<clfd_data::CameraIntrinsics> {
-        let camera = self.cameras.iter().find(|c| c.name == camera)?;
+        let index = self.cameras.iter().position(|c| c.name == camera)?;
+        let fov_y = self.fov_y(index, &self.look(world));
         // The projection scales y by 1 / tan(fov_y / 2) over the half height and x the same
         // over the half width divided by the aspect: square pixels.
-        let f = f64::from(height) / 2.0 / (f64::from(camera.fov_y).to_radians() / 2.0).tan();
+        let f = f64::from(height) / 2.0 / (f64::from(fov_y).to_radians() / 2.0).tan();
         Some(clfd_data::CameraIntrinsics {
             fx: f,
             fy: f,

@@ -5,6 +5,8 @@ use std::collections::HashMap;
 use bytemuck::{Pod, Zeroable};
 
 use super::mesh::{tessellate, SEGMENTS};
+use rapier3d::glamx::Vec3;
+
 use crate::config::{CameraConfig, RenderConfig};
 use crate::scene::{Lod, Scene};
 use crate::{SimError, World};
@@ -124,7 +126,11 @@ pub struct Renderer {
     pub(super) visual_buffer: wgpu::Buffer,
     pub(super) camera_buffer: wgpu::Buffer,
     pub(super) scene: Scene,
+    /// The scene's cameras, then its random ones ([`crate::SceneConfig::all_cameras`]).
     pub(super) cameras: Vec<CameraConfig>,
+    pub(super) random_cameras: crate::RandomCameras,
+    /// The viewing directions the random cameras keep away from (unit, world).
+    pub(super) held_out: Vec<Vec3>,
     pub(super) max_cameras: usize,
     pub(super) targets: HashMap<(u32, u32, u32), Target>,
     pub(super) adapter: String,
@@ -223,7 +229,8 @@ impl Renderer {
             usage: wgpu::BufferUsages::STORAGE | wgpu::BufferUsages::COPY_DST,
             mapped_at_creation: false,
         });
-        let max_cameras = config.cameras.len().max(1);
+        let cameras = config.all_cameras();
+        let max_cameras = cameras.len().max(1);
         let camera_buffer = device.create_buffer(&wgpu::BufferDescriptor {
             label: Some("cameras"),
             size: CAMERA_SLOT * max_cameras as u64,
@@ -339,7 +346,15 @@ impl Renderer {
             visual_buffer,
             camera_buffer,
             scene,
-            cameras: config.cameras.clone(),
+            cameras,
+            random_cameras: config.random_cameras.clone(),
+            held_out: config
+                .random_cameras
+                .keep_away_from
+                .iter()
+                .filter_map(|name| config.cameras.iter().find(|c| &c.name == name))
+                .map(|c| (Vec3::from_array(c.target) - Vec3::from_array(c.eye)).normalize())
+                .collect(),
             targets: HashMap::new(),
             adapter: adapter_name,
             settings: config.render.clone(),
@@ -367,7 +382,7 @@ impl Renderer {
         self.index_count / 3
     }
 
-    /// The names of the configured cameras.
+    /// The names of the cameras, the random ones last.
     pub fn camera_names(&self) -> Vec<&str> {
         self.cameras.iter().map(|c| c.name.as_str()).collect()
     }
