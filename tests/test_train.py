@@ -168,6 +168,28 @@ def test_view_pairs_read_the_planned_frames_from_two_cameras(tiny_demos):
         FrameIndex(store, "holdout")
 
 
+def test_augmentation_draws_each_image_anew_is_seeded_and_follows_its_settings(tiny_demos):
+    # #28: SimCLR's augmentation, drawn independently for the two views of a pair.
+    store = data.DemoStore(tiny_demos)
+    frame = store.read_frame(0, 5, "front")
+    frames = np.stack([frame, frame])
+    plain = Preprocess(store.width, "unit")(frames)
+    augment = Preprocess(store.width, "unit", augment=True)
+    a = augment(frames, seed=3)
+    assert a.shape == plain.shape
+    assert not torch.allclose(a[0], a[1]), "the two copies got the same draw"
+    assert not torch.allclose(a[0], plain[0])
+    assert torch.equal(a, augment(frames, seed=3)), "the same seed, the same draw"
+    assert not torch.equal(a, augment(frames, seed=4))
+    # Its strength is a setting: no crop and no jitter leave the image as it was.
+    off = Preprocess(store.width, "unit", augment=True, crop_scale=1.0, jitter=0.0)(frames, seed=3)
+    torch.testing.assert_close(off, plain, atol=1e-5, rtol=0)
+    mild = Preprocess(store.width, "unit", augment=True, crop_scale=0.95, jitter=0.05)
+    assert (mild(frames, seed=3) - plain).abs().mean() < (a - plain).abs().mean()
+    with pytest.raises(Exception, match="augment_crop_scale must be in"):
+        TrainConfig(data=tiny_demos, augment_crop_scale=0.0).validate()
+
+
 def _config(tiny_demos, out, **changes) -> TrainConfig:
     settings = dict(
         data=tiny_demos,

@@ -81,7 +81,14 @@ class TrainConfig:
     normalization: str = choice("imagenet", ("imagenet", "centered", "unit"))
     """pixel normalisation"""
     augment: bool = False
-    """random resized crops and colour jitter"""
+    """random resized crops and colour jitter, drawn independently for every image of a pair
+    (SimCLR's); off by default, as the paper trains without it"""
+    augment_crop_scale: float = 0.7
+    """with --augment: the smallest fraction of the image's area a crop keeps (aspect ratio
+    3/4 to 4/3, resized back)"""
+    augment_jitter: float = 0.4
+    """with --augment: brightness, contrast and saturation factors drawn in [1 - j, 1 + j],
+    hue shifted by up to j / 4"""
     frame_stride: int = 1
     """train on every n-th step per epoch (the offset drawn per epoch)"""
     eval_every: int = 1
@@ -125,6 +132,11 @@ class TrainConfig:
             if getattr(self, name) < 1:
                 raise InvalidInputError(f"{name} must be at least 1, got {getattr(self, name)}")
         check_positive("lr", self.lr)
+        if not 0 < self.augment_crop_scale <= 1 or not 0 <= self.augment_jitter < 1:
+            raise InvalidInputError(
+                "augment_crop_scale must be in (0, 1] and augment_jitter in [0, 1), got "
+                f"{self.augment_crop_scale} and {self.augment_jitter}"
+            )
         if self.image_size < 0:
             raise InvalidInputError(f"image_size must not be negative, got {self.image_size}")
         for name in _settings_fields(self):

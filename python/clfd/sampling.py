@@ -181,13 +181,17 @@ def _draw_far_step(
 class Preprocess:
     """uint8 ``B x H x W x 3`` frames to the encoder's float ``B x 3 x S x S`` input.
 
-    Augmentation (random resized crop and colour jitter) is off by default, as the paper
-    trains without it; when on, it is seeded per batch so that resumed runs repeat it.
+    Augmentation (random resized crop keeping at least ``crop_scale`` of the area, and colour
+    jitter of strength ``jitter``: :class:`clfd.config.TrainConfig`'s ``augment_*``) is off by
+    default, as the paper trains without it; when on, every image gets its own draw (the two
+    views of a pair differ), seeded per batch so that resumed runs repeat it.
     """
 
     image_size: int
     normalization: str = "imagenet"
     augment: bool = False
+    crop_scale: float = 0.7
+    jitter: float = 0.4
 
     def __post_init__(self) -> None:
         if self.normalization not in NORMALIZATIONS:
@@ -210,14 +214,14 @@ class Preprocess:
         std_t = torch.tensor(std).view(1, 3, 1, 1)
         return x.sub_(mean_t).div_(std_t).contiguous()
 
-    @staticmethod
-    def _augment(x: torch.Tensor, seed: int) -> torch.Tensor:
+    def _augment(self, x: torch.Tensor, seed: int) -> torch.Tensor:
         from torchvision.transforms import v2
 
+        j = self.jitter
         transform = v2.Compose(
             [
-                v2.RandomResizedCrop(x.shape[-2:], scale=(0.7, 1.0), antialias=True),
-                v2.ColorJitter(0.4, 0.4, 0.4, 0.1),
+                v2.RandomResizedCrop(x.shape[-2:], scale=(self.crop_scale, 1.0), antialias=True),
+                v2.ColorJitter(j, j, j, j / 4),
             ]
         )
         state = torch.get_rng_state()

@@ -234,7 +234,13 @@ def _train(config: TrainConfig) -> TrainResult:
     # must not leave a config.json that then refuses the corrected rerun as "other settings".
     frames = FrameIndex(store, "train")
     FrameIndex(store, "val")  # validation and best.pt need val demos
-    preprocess = Preprocess(config.image_size, config.normalization, augment=config.augment)
+    preprocess = Preprocess(
+        config.image_size,
+        config.normalization,
+        augment=config.augment,
+        crop_scale=config.augment_crop_scale,
+        jitter=config.augment_jitter,
+    )
     samples = len(pair_plan(config, frames, cameras, 1).shard(rank, world, config.batch_size))
     if samples < config.batch_size:
         raise clfd.InvalidInputError(
