@@ -157,6 +157,16 @@ def test_reproduce_runs_the_whole_chain_and_resumes(tiny_demos, tmp_path):
             assert sum(n for _, n in group[counts].values()) == group["n"], group
             assert sum(c for c, _ in group[counts].values()) == group["correct"], group
     assert "Seen: front, top; unseen: wrist" in report
+    # Invariance measured directly (#28): seen<->unseen alignment, seen->unseen per camera.
+    pairs = _table_rows(report, "| encoder | method | seen<->seen | seen<->unseen | seen<->wrist")
+    assert len(pairs) == 8 and all(cell.match(c) for r in pairs for c in r[2:]), pairs
+    per_camera = _table_rows(report, "| features | wrist |")
+    assert len(per_camera) == 8 + 4 and all(cell.match(r[1]) for r in per_camera), per_camera
+    transfer = json.loads((out / "eval/clfd-tcn-s0.json").read_text())["stage"]["mlp"]
+    by_camera = transfer["seen->unseen"]["by_camera"]
+    assert list(by_camera) == ["wrist"]
+    assert sum(n for _, n in by_camera["wrist"].values()) == transfer["seen->unseen"]["n"]
+    assert sorted(transfer["seen"]["by_camera"]) == ["front", "top"]
     rl = _table_rows(report, "| agent | seeds")
     assert [r[0] for r in rl] == ["clfd", "tcn", "cmc", "tcc", "oracle"]
     assert all(r[1] == "1" and cell.match(r[2]) for r in rl), rl  # quick: RL on one seed

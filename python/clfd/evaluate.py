@@ -41,6 +41,7 @@ from clfd.sampling import FrameIndex, Preprocess
 __all__ = [
     "STAGE_GROUPS",
     "alignment_error",
+    "alignment_error_groups",
     "alignment_errors",
     "StageSet",
     "classify",
@@ -96,6 +97,29 @@ def alignment_errors(embeddings: list[list[np.ndarray]]) -> dict[str, float]:
         "normalised": float(metrics.alignment_error_set(unit_rows(embeddings))),
         "raw": float(metrics.alignment_error_set(embeddings)),
     }
+
+
+def alignment_error_groups(
+    embeddings: list[list[np.ndarray]], cameras: Sequence[str], seen: Sequence[str]
+) -> dict[str, float]:
+    """Alignment error (percent, L2-normalised embeddings) by kind of camera pair, from
+    ``embeddings[demo][camera]`` over ``cameras``: ``seen<->seen`` (every ordered pair of seen
+    cameras: the Table 1 figure), ``seen<->unseen`` (every ordered pair of one seen and one
+    unseen camera, both ways: do the features match a view the encoder never saw?) and
+    ``seen<->CAMERA`` per unseen camera. Means over the pairs of every demo."""
+    _, pairs = metrics.alignment_error_set(unit_rows(embeddings), return_pairs=True)
+    is_seen = np.array([c in seen for c in cameras])
+    query, reference = pairs[:, 1].astype(int), pairs[:, 2].astype(int)
+    groups = {
+        "seen<->seen": is_seen[query] & is_seen[reference],
+        "seen<->unseen": is_seen[query] != is_seen[reference],
+    }
+    for c, name in enumerate(cameras):
+        if not is_seen[c]:
+            groups[f"seen<->{name}"] = (is_seen[query] & (reference == c)) | (
+                (query == c) & is_seen[reference]
+            )
+    return {name: float(pairs[rows, 3].mean()) for name, rows in groups.items() if rows.any()}
 
 
 def alignment_error(
@@ -367,8 +391,10 @@ def classify_stages(
     group's training rows and scored on its test rows. Each cell holds ``accuracy``
     (percent), ``correct``, ``n`` (test images), ``ci95`` (Wilson, as if the images were
     independent), ``by_demo`` (``[correct, n]`` per test demo position, for a bootstrap over
-    demos) and ``by_phase`` (``[correct, n]`` per demonstrator phase, :data:`clfd.PHASES`);
-    groups with no camera (no unseen cameras) are left out."""
+    demos), ``by_phase`` (``[correct, n]`` per demonstrator phase, :data:`clfd.PHASES`) and
+    ``by_camera`` (per test camera, ``{demo: [correct, n]}``: the seen->unseen accuracy of
+    each unseen camera, with its own bootstrap); groups with no camera (no unseen cameras)
+    are left out."""
     unknown = sorted(set(seen) - set(stages.cameras))
     if unknown:
         raise InvalidInputError(f"seen cameras {unknown} are not in the data set {stages.cameras}")
@@ -411,6 +437,11 @@ def classify_stages(
                 "ci95": list(wilson_interval(correct, n)),
                 "by_demo": counts(stages.test[test_rows, 0], str),
                 "by_phase": counts(test_phases[test_rows], lambda k: names[k]),
+                "by_camera": {
+                    stages.cameras[c]: counts(stages.test[test_rows, 0][on], str, right[on])
+                    for c in np.unique(stages.test[test_rows, 2])
+                    for on in [stages.test[test_rows, 2] == c]
+                },
             }
     return result
 

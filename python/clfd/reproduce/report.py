@@ -390,6 +390,99 @@ def _phase_table(
     return lines + [""]
 
 
+def _camera_proportion(cells: list[dict[str, Any]], camera: str) -> dict[str, Any] | None:
+    """:func:`_demo_proportion` of the test images of one ``camera`` in stage cells, or None
+    where a cell has none."""
+    per_camera = [c.get("by_camera", {}).get(camera) for c in cells]
+    if not all(per_camera):
+        return None
+    return _demo_proportion(
+        [
+            {
+                "correct": sum(v[0] for v in by_demo.values()),
+                "n": sum(v[1] for v in by_demo.values()),
+                "by_demo": by_demo,
+                "by_phase": {},
+            }
+            for by_demo in per_camera
+        ]
+    )
+
+
+def _invariance(
+    profile: Profile,
+    results: dict[str, dict[str, Any]],
+    baselines: dict[int, dict[str, Any]],
+    unseen: list[str],
+) -> list[str]:
+    """Does a method's embedding transfer to cameras it never saw? Test alignment error
+    between a seen and an unseen camera beside seen<->seen, and the seen->unseen stage
+    accuracy of each unseen camera."""
+    pairs = ["seen<->seen", "seen<->unseen", *(f"seen<->{c}" for c in unseen)]
+    lines = [
+        "## Viewpoint invariance (beyond the paper)",
+        "",
+        "Test alignment error (percent, L2-normalised embeddings) between cameras of the same "
+        "test demo, by kind of pair: *seen<->seen* is Table 1's; *seen<->unseen* matches "
+        "frames of a camera the encoder never trained on against a seen one (both ways); "
+        "*ratio*: seen<->unseen over seen<->seen, mean over seeds (1: as good as between seen "
+        "cameras). 95 % t-intervals over seeds.",
+        "",
+        "| encoder | method | " + " | ".join(pairs) + " | ratio |",
+        "|---|---|" + "---|" * (len(pairs) + 1),
+    ]
+    for encoder in profile.encoders:
+        for method in profile.methods:
+            rows = [
+                results[run_name(method, encoder, s)]["test_alignment_error_groups"]
+                for s in profile.seeds
+            ]
+            cells = [
+                _cell(mean_interval([r[k] for r in rows], bounds=(0.0, 100.0)))
+                if all(k in r for r in rows)
+                else "-"
+                for k in pairs
+            ]
+            ratio = mean_interval(
+                [r["seen<->unseen"] / max(r["seen<->seen"], 1e-9) for r in rows], bounds=(0, 1e9)
+            )
+            lines.append(
+                f"| {encoder} | {method.upper()} | " + " | ".join(cells) + f" | {_cell(ratio)} |"
+            )
+    if baselines:  # stage sets were drawn
+        lines += [
+            "",
+            "Stage classification trained on the seen cameras and tested on each unseen camera "
+            "(MLP, percent; intervals as in Table 2: a bootstrap over test demos widened to "
+            "the t-interval over seeds). The wrist camera moves with the hand: its view is "
+            "egocentric, unlike any fixed camera's.",
+            "",
+            "| features | " + " | ".join(unseen) + " |",
+            "|---|" + "---|" * len(unseen),
+        ]
+        labelled = [
+            (
+                f"{encoder} {method.upper()}",
+                [results[run_name(method, encoder, s)]["stage"] for s in profile.seeds],
+            )
+            for encoder in profile.encoders
+            for method in profile.methods
+        ]
+        seeds = sorted(baselines)
+        names = sorted(baselines[seeds[0]], key=lambda n: (not n.startswith("untrained"), n))
+        labelled += [
+            (f"*{BASELINE_LABELS.get(n, n.replace('-', ' '))}*", [baselines[s][n] for s in seeds])
+            for n in names
+        ]
+        for label, stage_rows in labelled:
+            cells = [r["mlp"].get("seen->unseen") for r in stage_rows]
+            summaries = [_camera_proportion(cells, c) if all(cells) else None for c in unseen]
+            lines.append(
+                f"| {label} | " + " | ".join(_cell(x) if x else "-" for x in summaries) + " |"
+            )
+    return lines + [""]
+
+
 def write_report(reproduction: Reproduction) -> pathlib.Path:
     """Writes ``report.md`` into ``reproduction.out`` and returns its path."""
     profile, out, store = reproduction.profile, reproduction.out, reproduction.store
@@ -541,6 +634,8 @@ def write_report(reproduction: Reproduction) -> pathlib.Path:
             "Skipped: the data set has no stage labels "
             "(demos without robot state, e.g. imported video).",
         ]
+    if unseen:
+        lines += ["", *_invariance(profile, results, baselines if stage_sets else {}, unseen)]
 
     if rl_results:
         eval_episodes = profile.rl.eval_episodes

@@ -17,20 +17,24 @@ from typing import Any
 import numpy as np
 
 from clfd import InvalidInputError, data, rundir, suite
-from clfd.embed import load_checkpoint
+from clfd.embed import Encoder, load_checkpoint
 from clfd.evaluate import (
     StageSet,
-    split_alignment_error,
+    alignment_error_groups,
+    alignment_errors,
     stage_baselines,
     stage_classification,
 )
 from clfd.reproduce.profiles import Profile, training_run
 from clfd.reproduce.report import Reproduction, figures, read_jsonl, run_name, write_report
 from clfd.rl import plot_rewards, train_agent
+from clfd.sampling import FrameIndex
 from clfd.train import train
 
 # Bump when an evaluation row changes shape: cached rows of another format are recomputed.
-EVAL_FORMAT = 3  # 3: stage cells carry by_demo and by_phase counts (#27)
+# 3: stage cells carry by_demo and by_phase counts (#27); 4: by_camera, and the test
+# alignment error by kind of camera pair (#28).
+EVAL_FORMAT = 4
 
 
 Say = Callable[[str], None]
@@ -195,7 +199,12 @@ def evaluate_encoders(r: Reproduction, *, say: Say) -> None:
         history = read_jsonl(out / "runs" / name / "metrics.jsonl")
         trained = [r for r in history if r["epoch"] > 0]
         best_row = min(trained, key=lambda r: r["val_alignment_error"])
-        test = split_alignment_error(model, config, store, seen)
+        # Every camera of the test demos, once: the seen ones give the Table 1 figure, the
+        # unseen ones the seen<->unseen error (#28).
+        test_demos = FrameIndex(store, "test").demos
+        views = Encoder(model, config).embed_demos(store, test_demos, store.cameras)
+        picked = [store.cameras.index(c) for c in seen]
+        test = alignment_errors([[v[c] for c in picked] for v in views])
         row = {
             "format": EVAL_FORMAT,
             "method": method,
@@ -207,6 +216,7 @@ def evaluate_encoders(r: Reproduction, *, say: Say) -> None:
             "best_val_alignment_error_raw": best_row.get("val_alignment_error_raw"),
             "test_alignment_error": test["normalised"],
             "test_alignment_error_raw": test["raw"],
+            "test_alignment_error_groups": alignment_error_groups(views, store.cameras, seen),
             "untrained_val_alignment_error": history[0]["val_alignment_error"],
             "train_wall_s": history[-1]["wall_s"],
             "images_per_s": float(np.mean([r["images_per_s"] for r in trained] or [0])),
