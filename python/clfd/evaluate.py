@@ -45,8 +45,10 @@ __all__ = [
     "alignment_errors",
     "StageSet",
     "classify",
+    "camera_proportion",
     "classify_stages",
     "compare",
+    "demo_proportion",
     "demo_bootstrap",
     "mean_interval",
     "plot_alignment_curves",
@@ -200,15 +202,25 @@ class StageSet:
     test: np.ndarray
 
     @staticmethod
-    def draw(store: DemoStore, *, images: int, test_images: int, seed: int = 0) -> StageSet:
+    def draw(
+        store: DemoStore,
+        *,
+        images: int,
+        test_images: int,
+        seed: int = 0,
+        cameras: Sequence[str] | None = None,
+    ) -> StageSet:
         """``images`` rows in all (``test_images`` of them test rows), split evenly over 2
-        stages x the store's cameras.
+        stages x ``cameras`` (default: the store's).
 
         Raises:
             InvalidInputError: a demo without robot state (imported video has no stage labels), or
                 fewer frames of a stage than asked for.
         """
-        cameras = tuple(store.cameras)
+        cameras = tuple(cameras or store.cameras)
+        unknown = sorted(set(cameras) - set(store.cameras))
+        if unknown:
+            raise InvalidInputError(f"cameras {unknown} are not in the data set {store.cameras}")
         groups = 2 * len(cameras)
         if test_images < groups or images - test_images < groups:
             raise InvalidInputError(
@@ -462,6 +474,45 @@ def demo_bootstrap(
     correct, n = counts[draws, 0].sum(1), counts[draws, 1].sum(1)
     rates = 100 * correct / np.maximum(n, 1)
     return (float(np.percentile(rates, 2.5)), float(np.percentile(rates, 97.5)))
+
+
+def demo_proportion(cells: list[dict[str, Any]]) -> dict[str, Any]:
+    """An accuracy over seeds whose test images come from the same few test demos: the mean
+    over seeds, with the bootstrap interval over test demos (:func:`demo_bootstrap`) widened
+    to the t-interval over seeds; the Wilson interval, which takes every image as an
+    independent draw, would be far too narrow."""
+    rates = [100 * c["correct"] / c["n"] for c in cells]
+    summary = mean_interval(rates, bounds=(0.0, 100.0))
+    lo, hi = demo_bootstrap([c["by_demo"] for c in cells])
+    if summary["ci95"] is not None:
+        lo, hi = min(lo, summary["ci95"][0]), max(hi, summary["ci95"][1])
+    summary["ci95"] = [lo, hi]
+    summary["images"] = sum(c["n"] for c in cells)
+    summary["demos"] = len({d for c in cells for d in c["by_demo"]})
+    summary["by_phase"] = {
+        phase: [sum(c["by_phase"].get(phase, (0, 0))[k] for c in cells) for k in (0, 1)]
+        for phase in dict.fromkeys(p for c in cells for p in c["by_phase"])
+    }
+    return summary
+
+
+def camera_proportion(cells: list[dict[str, Any]], camera: str) -> dict[str, Any] | None:
+    """:func:`demo_proportion` of the test images of one ``camera`` in stage cells, or None
+    where a cell has none."""
+    per_camera = [c.get("by_camera", {}).get(camera) for c in cells]
+    if not all(per_camera):
+        return None
+    return demo_proportion(
+        [
+            {
+                "correct": sum(v[0] for v in by_demo.values()),
+                "n": sum(v[1] for v in by_demo.values()),
+                "by_demo": by_demo,
+                "by_phase": {},
+            }
+            for by_demo in per_camera
+        ]
+    )
 
 
 # ----------------------------------------------------------------------------------------------

@@ -20,8 +20,9 @@ from clfd.embed import Encoder
 from clfd.evaluate import (
     STAGE_GROUPS,
     StageSet,
+    camera_proportion,
     compare,
-    demo_bootstrap,
+    demo_proportion,
     mean_interval,
     plot_alignment_curves,
     plot_embedding_projection,
@@ -215,29 +216,9 @@ def _alignment_summaries(
     return {k: mean_interval([r[k] for r in rows], bounds=(0.0, 100.0)) for k in keys}
 
 
-def _demo_proportion(cells: list[dict[str, Any]]) -> dict[str, Any]:
-    """An accuracy over seeds whose test images come from the same few test demos: the mean
-    over seeds, with the bootstrap interval over test demos (:func:`demo_bootstrap`) widened
-    to the t-interval over seeds; the Wilson interval, which takes every image as an
-    independent draw, would be far too narrow."""
-    rates = [100 * c["correct"] / c["n"] for c in cells]
-    summary = mean_interval(rates, bounds=(0.0, 100.0))
-    lo, hi = demo_bootstrap([c["by_demo"] for c in cells])
-    if summary["ci95"] is not None:
-        lo, hi = min(lo, summary["ci95"][0]), max(hi, summary["ci95"][1])
-    summary["ci95"] = [lo, hi]
-    summary["images"] = sum(c["n"] for c in cells)
-    summary["demos"] = len({d for c in cells for d in c["by_demo"]})
-    summary["by_phase"] = {
-        phase: [sum(c["by_phase"].get(phase, (0, 0))[k] for c in cells) for k in (0, 1)]
-        for phase in dict.fromkeys(p for c in cells for p in c["by_phase"])
-    }
-    return summary
-
-
 def _summaries(rows: list[dict[str, Any]]) -> dict[str, dict[str, dict[str, Any]]]:
-    """``out[classifier][group]``: :func:`_demo_proportion` over the seeds' stage results."""
-    return {k: {g: _demo_proportion([r[k][g] for r in rows]) for g in rows[0][k]} for k in rows[0]}
+    """``out[classifier][group]``: :func:`demo_proportion` over the seeds' stage results."""
+    return {k: {g: demo_proportion([r[k][g] for r in rows]) for g in rows[0][k]} for k in rows[0]}
 
 
 def _stage_summary(
@@ -390,25 +371,6 @@ def _phase_table(
     return lines + [""]
 
 
-def _camera_proportion(cells: list[dict[str, Any]], camera: str) -> dict[str, Any] | None:
-    """:func:`_demo_proportion` of the test images of one ``camera`` in stage cells, or None
-    where a cell has none."""
-    per_camera = [c.get("by_camera", {}).get(camera) for c in cells]
-    if not all(per_camera):
-        return None
-    return _demo_proportion(
-        [
-            {
-                "correct": sum(v[0] for v in by_demo.values()),
-                "n": sum(v[1] for v in by_demo.values()),
-                "by_demo": by_demo,
-                "by_phase": {},
-            }
-            for by_demo in per_camera
-        ]
-    )
-
-
 def _invariance(
     profile: Profile,
     results: dict[str, dict[str, Any]],
@@ -476,7 +438,7 @@ def _invariance(
         ]
         for label, stage_rows in labelled:
             cells = [r["mlp"].get("seen->unseen") for r in stage_rows]
-            summaries = [_camera_proportion(cells, c) if all(cells) else None for c in unseen]
+            summaries = [camera_proportion(cells, c) if all(cells) else None for c in unseen]
             lines.append(
                 f"| {label} | " + " | ".join(_cell(x) if x else "-" for x in summaries) + " |"
             )
