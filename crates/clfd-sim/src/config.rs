@@ -468,7 +468,7 @@ impl SceneConfig {
                     .into(),
             ));
         }
-        for name in &r.keep_away_from {
+        for name in r.keep_away_from.iter().filter(|_| r.count > 0) {
             match self.cameras.iter().find(|c| &c.name == name) {
                 Some(c) if c.mount == CameraMount::World => {}
                 Some(_) => {
@@ -482,6 +482,29 @@ impl SceneConfig {
                         "random_cameras.keep_away_from: no camera {name:?}"
                     )))
                 }
+            }
+        }
+        if r.count > 0 {
+            // Random cameras see from 0.02 to 5 m, and sit above the table.
+            let lowest =
+                r.target[2] - r.target_jitter + r.radius[0] * r.elevation_deg[0].to_radians().sin();
+            if r.radius[1] + 2.0 * r.target_jitter >= 5.0 || lowest <= 0.02 {
+                return Err(SimError::Config(format!(
+                    "random_cameras: the eye must stay above the table and within 5 m of the \
+                     workspace (lowest eye {lowest:.3} m; radius {:?}, target_jitter {})",
+                    r.radius, r.target_jitter
+                )));
+            }
+            let acceptance = r.acceptance(&r.held_out(&self.cameras));
+            if acceptance < crate::render::MIN_ACCEPTANCE {
+                return Err(SimError::Config(format!(
+                    "random_cameras: only {:.1} % of viewpoints in the azimuth and elevation \
+                     ranges look at least {} degrees away from {:?}: widen the ranges or lower \
+                     min_angle_deg",
+                    100.0 * acceptance,
+                    r.min_angle_deg,
+                    r.keep_away_from
+                )));
             }
         }
         let all = self.all_cameras();

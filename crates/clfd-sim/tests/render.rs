@@ -386,6 +386,24 @@ fn bad_random_camera_settings_are_clear_errors() {
     ] {
         assert!(bad.contains("random_cameras: needs"), "{bad}");
     }
+    // A shell the held-out view nearly covers: redrawing could not keep away from it.
+    let covered = with(|r| {
+        r.azimuth_deg = [-100.0, -80.0];
+        r.elevation_deg = [10.0, 30.0];
+    });
+    assert!(
+        covered.contains("degrees away from [\"right\"]"),
+        "{covered}"
+    );
+    let below = with(|r| r.elevation_deg = [0.0, 10.0]);
+    assert!(below.contains("above the table"), "{below}");
+    // Without random cameras their settings do not matter: a scene without a right camera.
+    let mut no_right = SceneConfig::default();
+    no_right.cameras.retain(|c| c.name != "right");
+    assert!(
+        World::new(no_right).is_ok(),
+        "keep_away_from checked with no random camera"
+    );
     let mut clash = SceneConfig::default();
     clash.random_cameras.count = 1;
     clash.cameras[1].name = "random0".into();

@@ -77,6 +77,15 @@ def _data(args: argparse.Namespace, out: pathlib.Path) -> data.DemoStore:
     missing = sorted(set(SEEN + UNSEEN) - set(store.cameras))
     if missing:
         raise SystemExit(f"{path} lacks the cameras {missing}: generate it with clfd gen-demos")
+    drawn = (data.manifest(store).get("scene") or {}).get("random_cameras", {})
+    if random_cameras(store) and (
+        "right" not in drawn.get("keep_away_from", []) or drawn.get("min_angle_deg", 0) < 20
+    ):
+        raise SystemExit(
+            f"{path}: its random cameras may look like the held-out right camera "
+            f"(keep_away_from {drawn.get('keep_away_from')}, min_angle_deg "
+            f"{drawn.get('min_angle_deg')}): the study needs right kept 20 degrees away"
+        )
     return store
 
 
@@ -121,15 +130,22 @@ def _evaluate(
     """Test alignment error by kind of camera pair and the stage classification of one run,
     cached beside the others (recomputed when its checkpoint is newer)."""
     best = run_dir / "best.pt"
+    settings = {
+        "data": str(store.path),
+        "stage_images": args.stage_images,
+        "stage_test_images": args.stage_test_images,
+        "stage_epochs": args.stage_epochs,
+    }
     if cache.exists() and cache.stat().st_mtime >= best.stat().st_mtime:
         row = rundir.read_cache(cache, EVAL_FORMAT)
-        if row is not None:
+        if row is not None and row.get("settings") == settings:
             return row
     model, config = load_checkpoint(best)
     cameras = [*SEEN, *UNSEEN]
     views = Encoder(model, config).embed_demos(store, FrameIndex(store, "test").demos, cameras)
     row = {
         "format": EVAL_FORMAT,
+        "settings": settings,
         "alignment": alignment_error_groups(views, cameras, SEEN),
         "stage": stage_classification(
             model, config, store, stages, seen=SEEN, epochs=args.stage_epochs, seed=seed
@@ -166,8 +182,8 @@ def _cell(s: dict[str, Any] | None) -> str:
 
 
 def _verdict(a: dict[str, Any], b: dict[str, Any], lower_is_better: bool = False) -> str:
-    if a["ci95"] is None or b["ci95"] is None:
-        return "no verdict (1 seed)"
+    if a["ci95"] is None or b["ci95"] is None or min(a["n"], b["n"]) < 2:
+        return "no verdict (1 seed)"  # a bootstrap over demos alone ignores training seeds
     demos = min(a.get("demos", MIN_TEST_DEMOS), b.get("demos", MIN_TEST_DEMOS))
     if demos < MIN_TEST_DEMOS:  # a bootstrap over one or two demos has no spread to speak of
         return f"no verdict ({demos} test demos)"
@@ -222,7 +238,12 @@ def report(
         "",
         "## Verdicts",
         "",
-        "Only where the 95 % intervals separate; *tie within noise* otherwise.",
+        "Only where the 95 % intervals separate (a conservative test: the arms share each "
+        "seed's test demos and stage set, which unpaired intervals ignore); *tie within noise* "
+        "otherwise. CMC keeps a memory bank per training camera: with the random cameras each "
+        "entry is refreshed less often (3 + the random cameras instead of 3), a handicap of "
+        "its own in "
+        "*random* and *both*.",
         "",
         "Each ingredient against the paper's setting, same method (seen->unseen accuracy on "
         "right and wrist, and the seen<->unseen alignment error):",
@@ -266,7 +287,8 @@ def report(
     lines += [
         "",
         f"Targets (#28) for the best setting by right-camera accuracy, *{best_setting}* with "
-        f"{best_method.upper()}: right >= {TARGETS['right']:.0f} %: {_meets(best, 'right')}; "
+        f"{best_method.upper()} (chosen on these test figures, so the check is optimistic): "
+        f"right >= {TARGETS['right']:.0f} %: {_meets(best, 'right')}; "
         f"wrist >= {TARGETS['wrist']:.0f} %: {_meets(best, 'wrist')}; within >= "
         f"{TARGETS['within']:.0f} %: {_meets(best, 'within')}; alignment ratio <= "
         f"{TARGETS['ratio']}: {_meets(best, 'ratio')}.",

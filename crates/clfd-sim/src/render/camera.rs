@@ -61,17 +61,28 @@ pub(super) struct View {
     fov_y: f32,
 }
 
-/// `count` viewpoints drawn from `seed` (see [`crate::RandomCameras`]); `avoid` are the
-/// viewing directions (unit) they must keep `min_angle_deg` from.
-fn random_views(r: &crate::RandomCameras, avoid: &[Vec3], seed: u64) -> Vec<View> {
-    let mut rng = SplitMix64(seed ^ 0x7261_6e64_5f63_616d);
-    let min_cos = r.min_angle_deg.to_radians().cos();
-    let mut draw = || {
-        let azimuth = rng.uniform(r.azimuth_deg).to_radians();
-        let elevation = rng.uniform(r.elevation_deg).to_radians();
-        let radius = rng.uniform(r.radius);
-        let j = r.target_jitter;
-        let target = Vec3::from_array(r.target)
+/// Draws below this share of viewpoints far enough from the held-out cameras are refused by
+/// the config's validation, so that redrawing always finds one.
+pub(crate) const MIN_ACCEPTANCE: f32 = 0.05;
+const MAX_REDRAWS: usize = 1000;
+
+impl crate::RandomCameras {
+    /// The viewing directions (unit, world) of the `keep_away_from` cameras among `cameras`.
+    pub(crate) fn held_out(&self, cameras: &[crate::CameraConfig]) -> Vec<Vec3> {
+        self.keep_away_from
+            .iter()
+            .filter_map(|name| cameras.iter().find(|c| &c.name == name))
+            .map(|c| (Vec3::from_array(c.target) - Vec3::from_array(c.eye)).normalize())
+            .collect()
+    }
+
+    /// One viewpoint, and the largest cosine between its viewing direction and `avoid`'s.
+    fn draw(&self, rng: &mut SplitMix64, avoid: &[Vec3]) -> (View, f32) {
+        let azimuth = rng.uniform(self.azimuth_deg).to_radians();
+        let elevation = rng.uniform(self.elevation_deg).to_radians();
+        let radius = rng.uniform(self.radius);
+        let j = self.target_jitter;
+        let target = Vec3::from_array(self.target)
             + Vec3::new(
                 rng.uniform([-j, j]),
                 rng.uniform([-j, j]),
@@ -84,11 +95,10 @@ fn random_views(r: &crate::RandomCameras, avoid: &[Vec3], seed: u64) -> Vec<View
                     elevation.cos() * azimuth.sin(),
                     elevation.sin(),
                 );
-        let roll = rng.uniform([-r.roll_deg, r.roll_deg]).to_radians();
+        let roll = rng.uniform([-self.roll_deg, self.roll_deg]).to_radians();
         let forward = (target - eye).normalize();
         let up = rapier3d::math::Rotation::from_axis_angle(forward, roll) * Vec3::Z;
-        let fov_y = rng.uniform(r.fov_y_deg);
-        // The largest cosine to a held-out direction: below min_cos, the draw is far enough.
+        let fov_y = rng.uniform(self.fov_y_deg);
         let nearest = avoid.iter().map(|a| a.dot(forward)).fold(-1.0, f32::max);
         (
             View {
@@ -99,24 +109,41 @@ fn random_views(r: &crate::RandomCameras, avoid: &[Vec3], seed: u64) -> Vec<View
             },
             nearest,
         )
-    };
-    (0..r.count)
-        .map(|_| {
-            // Redraw while too close; after many tries keep the farthest draw (only a shell
-            // that a held-out direction nearly covers gets there).
-            let mut best = draw();
-            for _ in 0..1000 {
-                if best.1 <= min_cos {
-                    break;
+    }
+
+    /// The share of 2000 draws (a fixed seed) that keep `min_angle_deg` from every `avoid`.
+    pub(crate) fn acceptance(&self, avoid: &[Vec3]) -> f32 {
+        let min_cos = self.min_angle_deg.to_radians().cos();
+        let mut rng = SplitMix64(0x6163_6365_7074);
+        let kept = (0..2000)
+            .filter(|_| self.draw(&mut rng, avoid).1 <= min_cos)
+            .count();
+        kept as f32 / 2000.0
+    }
+
+    /// `count` viewpoints drawn from `seed`, each redrawn while it looks within
+    /// `min_angle_deg` of an `avoid` direction (validation keeps the share of such draws
+    /// under 1 - [`MIN_ACCEPTANCE`], so that 1000 redraws all failing has odds below 1e-22;
+    /// then the farthest draw is kept).
+    fn views(&self, avoid: &[Vec3], seed: u64) -> Vec<View> {
+        let mut rng = SplitMix64(seed ^ 0x7261_6e64_5f63_616d);
+        let min_cos = self.min_angle_deg.to_radians().cos();
+        (0..self.count)
+            .map(|_| {
+                let mut best = self.draw(&mut rng, avoid);
+                for _ in 0..MAX_REDRAWS {
+                    if best.1 <= min_cos {
+                        break;
+                    }
+                    let next = self.draw(&mut rng, avoid);
+                    if next.1 < best.1 {
+                        best = next;
+                    }
                 }
-                let next = draw();
-                if next.1 < best.1 {
-                    best = next;
-                }
-            }
-            best.0
-        })
-        .collect()
+                best.0
+            })
+            .collect()
+    }
 }
 
 impl Renderer {
@@ -130,7 +157,7 @@ impl Renderer {
             table_colour: table,
             background: r.background,
             camera_offsets: vec![(Vec3::ZERO, Vec3::ZERO); self.cameras.len()],
-            random_views: random_views(&self.random_cameras, &self.held_out, world.seed()),
+            random_views: self.random_cameras.views(&self.held_out, world.seed()),
         };
         let Some(dr) = &r.randomization else {
             return look;

@@ -5,8 +5,6 @@ use std::collections::HashMap;
 use bytemuck::{Pod, Zeroable};
 
 use super::mesh::{tessellate, SEGMENTS};
-use rapier3d::glamx::Vec3;
-
 use crate::config::{CameraConfig, RenderConfig};
 use crate::scene::{Lod, Scene};
 use crate::{SimError, World};
@@ -130,7 +128,7 @@ pub struct Renderer {
     pub(super) cameras: Vec<CameraConfig>,
     pub(super) random_cameras: crate::RandomCameras,
     /// The viewing directions the random cameras keep away from (unit, world).
-    pub(super) held_out: Vec<Vec3>,
+    pub(super) held_out: Vec<rapier3d::glamx::Vec3>,
     pub(super) max_cameras: usize,
     pub(super) targets: HashMap<(u32, u32, u32), Target>,
     pub(super) adapter: String,
@@ -348,13 +346,7 @@ impl Renderer {
             scene,
             cameras,
             random_cameras: config.random_cameras.clone(),
-            held_out: config
-                .random_cameras
-                .keep_away_from
-                .iter()
-                .filter_map(|name| config.cameras.iter().find(|c| &c.name == name))
-                .map(|c| (Vec3::from_array(c.target) - Vec3::from_array(c.eye)).normalize())
-                .collect(),
+            held_out: config.random_cameras.held_out(&config.cameras),
             targets: HashMap::new(),
             adapter: adapter_name,
             settings: config.render.clone(),

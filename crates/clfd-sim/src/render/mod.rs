@@ -12,6 +12,7 @@ mod gpu;
 mod image;
 mod mesh;
 
+pub(crate) use camera::MIN_ACCEPTANCE;
 pub use frame::{PendingFrame, MAX_RESOLUTION};
 pub use gpu::{ensure_runtime_dir, Renderer};
 pub use image::{contact_sheet, Image};
