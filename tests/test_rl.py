@@ -11,7 +11,8 @@ import tempfile
 import gymnasium as gym
 import numpy as np
 import pytest
-from clfd import InvalidInputError, _native, data
+import torch
+from clfd import DataError, InvalidInputError, _native, data, embed
 from clfd.config import TrainConfig
 from clfd.env import (
     ENV_ID,
@@ -19,13 +20,15 @@ from clfd.env import (
     STAGES,
     TRAINING_SEEDS,
     PandaPickPlaceEnv,
+    VectorPandaEnv,
     demo_transitions,
     episode_steps,
+    follow_demos,
     goal_frames,
     make_vector_env,
     stage_success,
 )
-from clfd.rl import RLConfig, train_agent
+from clfd.rl import RLConfig, _build_model, _check_resumable, evaluate_policy, make_env, train_agent
 from clfd.train import train
 
 
@@ -259,8 +262,15 @@ def test_bad_actions_and_mismatched_encoders_raise(small_demos, encoder):
 def test_vector_env_returns_what_gymnasiums_sync_vector_env_returns(small_demos, encoder):
     """Gymnasium has no vector-env checker: ours is held to its own SyncVectorEnv (same-step
     autoreset) over the same environments, step by step through two episode ends, and to the
-    VectorEnv API (batched spaces, info masks, final_obs, gym.make_vec)."""
-    kwargs = {"encoder": encoder, "robot_urdf": None, "max_steps": 3, "scenes": "demos"}
+    VectorEnv API (batched spaces, info masks, final_obs, gym.make_vec). In fp32: bf16 rounds
+    a batch otherwise than one image (its own test)."""
+    kwargs = {
+        "encoder": encoder,
+        "robot_urdf": None,
+        "max_steps": 3,
+        "scenes": "demos",
+        "precision": "fp32",
+    }
     vec = make_vector_env(small_demos, 3, **kwargs)
     assert isinstance(vec, gym.vector.VectorEnv)
     sync = gym.vector.SyncVectorEnv(
@@ -300,6 +310,32 @@ def test_vector_env_returns_what_gymnasiums_sync_vector_env_returns(small_demos,
         ENV_ID, 2, vectorization_mode="vector_entry_point", demos=small_demos, **kwargs
     )
     assert isinstance(made, type(vec)) and made.num_envs == 2
+
+
+def test_held_out_scenes_evaluated_in_a_batch_give_what_one_after_another_gives(
+    small_demos, encoder
+):
+    """evaluate_policy on a vector env runs num_envs held-out scenes at a time (the last
+    batch short) with one encoder call per step: the same scenes, successes and rewards as
+    one env scene after scene (fp32: bf16 rounds a batch otherwise than one image)."""
+    config = RLConfig(
+        data=small_demos,
+        encoder=encoder,
+        robot_urdf="",
+        scenes="demos",
+        max_steps=6,
+        precision="fp32",
+        progress=False,
+    )
+    single = make_env(config, evaluation=True)
+    model = _build_model(config, single, single.max_steps, buffer_size=100)
+    one_by_one = evaluate_policy(model, single, 5, seed=10_000)
+    batched = VectorPandaEnv([make_env(config, evaluation=True) for _ in range(3)])
+    together = evaluate_policy(model, batched, 5, seed=10_000)
+    assert together["success_rate"] == one_by_one["success_rate"]
+    assert together["mean_reward"] == pytest.approx(one_by_one["mean_reward"], rel=1e-4)
+    assert [env._steps for env in batched.envs] == [6, 6, 6]  # 3 + 2 scenes, none reset after
+    assert batched.envs[2].scene.demo == single.goal_demos[2 % len(single.goal_demos)]
 
 
 def test_episodes_last_one_and_a_half_demonstrated_stages_and_gym_make_says_so(small_demos):
@@ -345,6 +381,35 @@ def test_demo_transitions_through_the_envs_own_actions_do_the_stage(small_demos,
             assert reward == pytest.approx(
                 float(env.compute_reward(next_obs["achieved_goal"], next_obs["desired_goal"], info))
             )
+
+
+def test_demos_followed_together_give_the_transitions_of_one_after_another(small_demos, encoder):
+    """follow_demos replays several envs' scenes in lockstep, one encoder call per step: the
+    same actions, experts, rewards and successes as demo_transitions one scene at a time
+    (fp32), with each env's noise its own."""
+    kwargs = {"encoder": encoder, "stage": "pick", "precision": "fp32", "max_steps": 30}
+    envs = [_env(small_demos, **kwargs) for _ in range(2)]
+    demos = [envs[0].goal_demos[k % len(envs[0].goal_demos)] for k in (0, 1)]
+    alone = [demo_transitions(envs[0], {"demo": d}, hold=3) for d in demos]
+    vec = VectorPandaEnv(envs)
+    first = [env.reset(options={"demo": d})[0] for env, d in zip(envs, demos, strict=True)]
+    together = follow_demos(vec, first, [0.0, 0.0], hold=3)
+    for one, other in zip(alone, together, strict=True):
+        assert len(one) == len(other) == 30
+        for a, b in zip(one, other, strict=True):
+            np.testing.assert_allclose(a[1], b[1], atol=1e-4)  # action
+            np.testing.assert_allclose(a[5], b[5], atol=1e-4)  # expert
+            assert a[2] == pytest.approx(b[2], rel=1e-4, abs=1e-4)
+            assert a[4]["is_success"] == b[4]["is_success"]
+    noisy = follow_demos(
+        vec,
+        [env.reset(options={"demo": d})[0] for env, d in zip(envs, demos, strict=True)],
+        [0.0, 0.5],
+        np.random.default_rng(0),
+        hold=3,
+    )
+    assert all(np.array_equal(t[1], t[5]) for t in noisy[0])
+    assert not any(np.array_equal(t[1], t[5]) for t in noisy[1])
 
 
 def test_end_effector_replay_carries_the_box_and_tolerates_noise_on_the_real_panda(tiny_demos):
@@ -478,8 +543,8 @@ def test_ddpg_her_learns_to_reach_the_box_beyond_random(small_demos, tmp_path):
         def __init__(self, space):
             self.space = space
 
-        def predict(self, obs, deterministic=True):
-            return self.space.sample(), None
+        def predict(self, obs, deterministic=True):  # a batch of observations, as SB3's
+            return np.stack([self.space.sample() for _ in obs["observation"]]), None
 
     env = make_env(config, evaluation=True)
     env.action_space.seed(0)
@@ -544,6 +609,7 @@ def test_rl_with_several_envs_learns_from_all_of_them(small_demos, tmp_path):
     )
     result = train_agent(config)
     assert result["envs"] == 2 and result["episodes"] == 4
+    assert result["encoder_precision"] is None  # the oracle has no encoder
     with open(config.run_dir() / "episodes.csv") as f:
         rows = list(csv.DictReader(f))
     assert [int(r["steps"]) for r in rows] == [12] * 4
@@ -573,7 +639,7 @@ def test_rl_without_tensorboard_leaves_no_sb3_folder_in_tmp(small_demos, tmp_pat
 
 
 def test_frozen_encoder_graph_gives_the_eager_embeddings(small_demos, encoder):
-    env = _env(small_demos, encoder=encoder)
+    env = _env(small_demos, encoder=encoder, precision="fp32")
     frames = data.DemoStore(small_demos).read_batch([0, 0, 1], [0, 5, 9], ["front"] * 3)
     env.encoder.optimize = True
     frozen = env.encoder(frames)
@@ -581,6 +647,45 @@ def test_frozen_encoder_graph_gives_the_eager_embeddings(small_demos, encoder):
     eager = env.encoder(frames)
     np.testing.assert_allclose(frozen, eager, rtol=1e-4, atol=1e-4)
     assert frozen.shape == (3, 32) and frozen.dtype == np.float32
+
+
+def test_bf16_encoder_runs_channels_last_and_stays_near_the_fp32_embeddings(small_demos, encoder):
+    """The env's precision: bf16 (what auto picks on CPUs with AMX or AVX512-BF16) moves the
+    network to channels_last, where oneDNN's bf16 kernels are fast, and keeps the embeddings
+    within a few percent of fp32's; auto is fp32 where the CPU has no bf16."""
+    frames = data.DemoStore(small_demos).read_batch(
+        [0, 0, 1, 1], [0, 5, 9, 3], ["front", "top", "front", "overhead"]
+    )
+    fp32 = _env(small_demos, encoder=encoder, precision="fp32").encoder
+    bf16 = _env(small_demos, encoder=encoder, precision="bf16").encoder
+    assert not fp32.bf16 and bf16.bf16
+    weights = next(p for p in bf16.model.parameters() if p.dim() == 4)
+    assert weights.is_contiguous(memory_format=torch.channels_last)
+    want, got = fp32(frames), bf16(frames)
+    assert got.dtype == np.float32 and got.shape == want.shape
+    relative = np.linalg.norm(got - want, axis=1) / np.linalg.norm(want, axis=1)
+    assert relative.max() < 0.05, relative
+    moved = np.linalg.norm(want[1:] - want[:-1], axis=1)  # what another frame changes
+    assert relative.max() * np.linalg.norm(want, axis=1).max() < moved.min(), (relative, moved)
+    auto = _env(small_demos, encoder=encoder, precision="auto").encoder
+    assert auto.bf16 == embed.cpu_has_fast_bf16()
+
+
+def test_runs_saved_before_the_precision_setting_are_reused_under_any_precision(
+    small_demos, tmp_path
+):
+    """Before the env's precision was a choice its encoder ran fp32; such a run's config.json
+    lacks the key. Precision is how the encoder computes (auto resolves per machine), so the
+    run resumes or is reused under any precision, while another stage is still refused."""
+    config = RLConfig(data=small_demos, goal="box", robot_urdf="", out=str(tmp_path / "run"))
+    saved = dataclasses.asdict(config)
+    del saved["precision"]
+    (tmp_path / "run").mkdir()
+    (tmp_path / "run" / "config.json").write_text(json.dumps(saved))
+    for precision in ("auto", "fp32", "bf16"):
+        _check_resumable(tmp_path / "run", dataclasses.replace(config, precision=precision))
+    with pytest.raises(DataError, match="stage"):
+        _check_resumable(tmp_path / "run", dataclasses.replace(config, stage="place"))
 
 
 def _kill_after_the_first_checkpoint(config: RLConfig, monkeypatch) -> None:

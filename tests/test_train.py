@@ -279,7 +279,7 @@ def _learn(small_demos, tmp_path, method: str, precision: str, epochs: int = 5, 
         precision=precision,
     )  # fmt: skip
     config.cameras = ["front", "top", "overhead"]
-    if precision == "auto" and not resolve_bf16(config, torch.device("cpu")):
+    if precision == "auto" and not resolve_bf16(config.precision, torch.device("cpu")):
         pytest.skip("precision auto is fp32 on this CPU: the fp32 case covers it")
     result = train(config)
     rows = [json.loads(line) for line in (tmp_path / "run/metrics.jsonl").read_text().splitlines()]

@@ -20,7 +20,10 @@ from clfd.methods import METHODS
 if TYPE_CHECKING:
     from clfd.data import DemoStore
 
-__all__ = ["TrainConfig", "flat_settings", "load_config"]
+__all__ = ["PRECISIONS", "TrainConfig", "flat_settings", "load_config"]
+
+# auto: bf16 where the hardware has it (clfd.embed.resolve_bf16)
+PRECISIONS = ("auto", "fp32", "bf16")
 
 
 def flat_settings() -> dict[str, tuple[str, str]]:
@@ -93,7 +96,7 @@ class TrainConfig:
     """train on every n-th step per epoch (the offset drawn per epoch)"""
     eval_every: int = 1
     """epochs between validation, checkpoints and log rows"""
-    precision: str = choice("auto", ("auto", "fp32", "bf16"))
+    precision: str = choice("auto", PRECISIONS)
     """auto: bf16 on GPUs and on CPUs with AMX or AVX512-BF16"""
     device: str = choice("auto", ("auto", "cpu", "cuda"))
     """auto: a CUDA GPU when torch sees one"""

@@ -33,11 +33,13 @@ log = logging.getLogger(__name__)
 
 __all__ = [
     "Encoder",
+    "cpu_has_fast_bf16",
     "device_named",
     "embed_split",
     "load_checkpoint",
     "preprocess",
     "read_checkpoint",
+    "resolve_bf16",
 ]
 
 
@@ -106,6 +108,26 @@ def device_named(name: str) -> torch.device:
     return torch.device("cpu")
 
 
+def cpu_has_fast_bf16() -> bool:
+    """Whether this CPU has bf16 arithmetic in hardware (AMX or AVX512-BF16)."""
+    try:
+        flags = pathlib.Path("/proc/cpuinfo").read_text()
+    except OSError:
+        return False
+    return "amx_bf16" in flags or "avx512_bf16" in flags
+
+
+def resolve_bf16(precision: str, device: torch.device) -> bool:
+    """Whether ``precision`` (auto, fp32 or bf16) runs under bf16 autocast on ``device``.
+    bf16 pays only with hardware support: on a CPU without AMX or AVX512-BF16 (our Zen 1
+    machines) it makes ResNet18 ~8x slower, so ``auto`` leaves it off there."""
+    if precision == "auto":
+        if device.type == "cuda":
+            return torch.cuda.is_bf16_supported()
+        return cpu_has_fast_bf16()
+    return precision == "bf16"
+
+
 # Whether this torch can trace and freeze a graph (torch 2.16 removed torch.jit.trace).
 TORCHSCRIPT = hasattr(torch.jit, "trace") and hasattr(torch.jit, "freeze")
 
@@ -123,8 +145,12 @@ class Encoder:
     The environment uses it: it is what one image at a time needs (the TCN encoder at 64 px on
     one thread of the Sapphire Rapids Xeon: 9-10 ms eager, 5.5-6.3 ms frozen). Not
     ``optimize_for_inference`` on top: its oneDNN layouts made one 64 px image slower than
-    eager (14 ms). bf16 is not used there: for one image it was slower than fp32 (13-18 ms)
-    and it rounds the embeddings by 0.01, a seventh of what five control steps move them.
+    eager (14 ms). ``bf16`` (which skips the frozen graph) runs the network in channels_last
+    (:meth:`load` moves it; training does): on a Zen 4 with AVX512-BF16 the TCN encoder at
+    64 px on one thread takes 25 ms for 8 images against fp32's 45, and about the same for one
+    (11 ms); on the Sapphire Rapids one image in bf16 without channels_last took 13-18 ms.
+    bf16 moves embeddings by 0.4-1.7 % of their norm (up to 0.04 in one coordinate), a
+    seventh or less of what five control steps move them.
     torch 2.16 removed ``torch.jit.trace``: there (:data:`TORCHSCRIPT` false) ``optimize`` runs
     eager mode.
 
@@ -151,9 +177,16 @@ class Encoder:
         self._graphs: dict[tuple[int, ...], Any] = {}
 
     @classmethod
-    def load(cls, path: str | os.PathLike[str], device: str | torch.device = "cpu") -> Encoder:
+    def load(
+        cls,
+        path: str | os.PathLike[str],
+        device: str | torch.device = "cpu",
+        *,
+        precision: str = "fp32",
+    ) -> Encoder:
         """The encoder of a ``clfd train`` checkpoint (``best.pt`` or ``last.pt``) on
-        ``device`` (``auto``: a GPU when there is one).
+        ``device`` (``auto``: a GPU when there is one), in ``precision`` (fp32, bf16, or auto:
+        :func:`resolve_bf16`; bf16 also moves the network to channels_last).
 
         Raises:
             FileNotFoundError: no such file.
@@ -161,7 +194,11 @@ class Encoder:
         """
         if device == "auto":
             device = device_named("auto")
-        return cls(*load_checkpoint(path, device))
+        model, config = load_checkpoint(path, device)
+        bf16 = resolve_bf16(precision, next(model.parameters()).device)
+        if bf16:
+            model.to(memory_format=torch.channels_last)  # type: ignore[call-overload]
+        return cls(model, config, bf16=bf16)
 
     @property
     def device(self) -> torch.device:
@@ -182,11 +219,13 @@ class Encoder:
                 f"frames must be uint8 N x H x W x 3 images, got {frames.dtype} {frames.shape}"
             )
         x = self._preprocess_for(frames.shape[2])(frames).to(self.device)
+        if self.bf16:  # oneDNN's bf16 kernels want channels_last (2x on a batch of 8)
+            x = x.contiguous(memory_format=torch.channels_last)
         was_training = self.model.training
         if was_training:
             self.model.eval()
         try:
-            if self.optimize and TORCHSCRIPT:
+            if self.optimize and TORCHSCRIPT and not self.bf16:
                 with torch.no_grad():
                     return self._graph(x)(x).float().cpu().numpy()
             with (

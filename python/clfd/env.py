@@ -72,6 +72,7 @@ import numpy as np
 from gymnasium import spaces
 
 from clfd import DataError, InvalidInputError, _native, data
+from clfd.config import PRECISIONS
 from clfd.data import DemoStore, check_generator
 from clfd.embed import Encoder
 from clfd.flags import check_choices, choice
@@ -92,8 +93,10 @@ __all__ = [
     "PandaPickPlaceEnv",
     "Scene",
     "VectorPandaEnv",
+    "Transition",
     "demo_transitions",
     "episode_steps",
+    "follow_demos",
     "goal_frames",
     "make_vector_env",
     "stage_success",
@@ -155,6 +158,9 @@ class EnvConfig:
     """embedding distance on raw or L2-normalised embeddings (the geometry the losses train in)"""
     camera: str = "front"
     """the camera the encoder sees"""
+    precision: str = choice("auto", PRECISIONS)
+    """the encoder's arithmetic: auto is bf16 on CPUs with AMX or AVX512-BF16 and on GPUs
+    (8 vector envs' images encode 1.8x faster on a Zen 4), else fp32"""
     reward: str = choice("dense", REWARDS)
     """dense: -||achieved - desired||; sparse: -1 until within the threshold"""
     threshold: float | None = field(default=None, metadata={"cli": False})
@@ -282,11 +288,14 @@ class EmbeddingGoal(Goal):
 GOAL_KINDS: dict[str, type[Goal]] = {"embedding": EmbeddingGoal, "box": BoxGoal, "reach": ReachGoal}
 
 
-def _load_encoder(checkpoint: str | os.PathLike[str], embedding_dim: int, device: str) -> Encoder:
+def _load_encoder(
+    checkpoint: str | os.PathLike[str], embedding_dim: int, device: str, precision: str
+) -> Encoder:
     """The encoder of ``checkpoint``, checked to give ``embedding_dim``-d embeddings. The
-    environment encodes at 1 torch thread (``clfd rl`` sets it) through a frozen graph per
-    input shape: see :class:`clfd.embed.Encoder` for what was measured."""
-    encoder = Encoder.load(checkpoint, device)
+    environment encodes at 1 torch thread (``clfd rl`` sets it), in bf16 where ``precision``
+    resolves to it, else through a frozen graph per input shape: see
+    :class:`clfd.embed.Encoder` for what was measured."""
+    encoder = Encoder.load(checkpoint, device, precision=precision)
     encoder.optimize = True
     if encoder.embedding_dim != embedding_dim:
         raise InvalidInputError(
@@ -476,7 +485,7 @@ class PandaPickPlaceEnv(gym.Env):
         )
         _, _, self.velocity_limits = self.sim.joint_limits()
         self.encoder = (
-            _load_encoder(encoder, config.embedding_dim, device)  # type: ignore[arg-type]
+            _load_encoder(encoder, config.embedding_dim, device, config.precision)  # type: ignore[arg-type]
             if config.needs_encoder()
             else None
         )
@@ -766,6 +775,12 @@ class PandaPickPlaceEnv(gym.Env):
         return obs, reward, self._steps >= self.max_steps, info
 
 
+Transition = tuple[
+    dict[str, np.ndarray], np.ndarray, float, dict[str, np.ndarray], dict[str, Any], np.ndarray
+]
+"""``(obs, action, reward, next_obs, info, expert_action)``"""
+
+
 def demo_transitions(
     env: PandaPickPlaceEnv,
     options: dict[str, Any] | None = None,
@@ -773,16 +788,12 @@ def demo_transitions(
     tolerance: float = 0.01,
     noise: float = 0.0,
     rng: np.random.Generator | None = None,
-) -> list[
-    tuple[
-        dict[str, np.ndarray], np.ndarray, float, dict[str, np.ndarray], dict[str, Any], np.ndarray
-    ]
-]:
+) -> list[Transition]:
     """The stage of the scene ``env.reset(options=options)`` picks (a goal demo, or a
     scripted scene: see :class:`Scene`) replayed through ``env``'s own actions: ``(obs,
     action, reward, next_obs, info, expert_action)`` per step, real transitions of this
     environment (its rendering, encoder and rewards), to seed a replay buffer (Nair et al.
-    2018).
+    2018). :func:`follow_demos` replays several envs' scenes together.
 
     With ``noise`` the executed ``action`` is the expert's plus Gaussian noise of that standard
     deviation (clipped to [-1, 1]) while ``expert_action`` stays the tracker's correction: the
@@ -799,19 +810,67 @@ def demo_transitions(
     target stays put until ``env.max_steps``: success is judged at the episode's end, so the
     demos show keeping it.
     """
-    obs, info = env.reset(options=options)
-    assert env.scene is not None
-    states, start = env.scene.states, env.scene.start
-    last = len(states["tcp_position"]) - 1  # beyond the goal too: the demo goes on lifting
-    dt = 1.0 / env.sim.control_hz()
-    out = []
-    row, held = start + 1, 0  # held: steps since the stage first succeeded
-    for _ in range(env.max_steps):
+    obs, _ = env.reset(options=options)
+    vec = VectorPandaEnv([env])
+    try:
+        return follow_demos(vec, [obs], [noise], rng, hold=hold, tolerance=tolerance)[0]
+    finally:
+        vec.close()
+
+
+def follow_demos(
+    vec: VectorPandaEnv,
+    observations: list[dict[str, np.ndarray]],
+    noises: list[float],
+    rng: np.random.Generator | None = None,
+    hold: int = 10,
+    tolerance: float = 0.01,
+) -> list[list[Transition]]:
+    """:func:`demo_transitions` of the first ``len(observations)`` envs of ``vec`` together,
+    each from its current scene, just reset (``observations``: their reset observations), in
+    lockstep with one encoder call per step; ``noises[i]`` is env ``i``'s action noise."""
+    followers = [_DemoFollower(env, hold, tolerance) for env in vec.envs[: len(observations)]]
+    episodes: list[list[Transition]] = [[] for _ in followers]
+    observations = list(observations)
+    for _ in range(vec.envs[0].max_steps):
+        experts = [follower.expert_action() for follower in followers]
+        actions = []
+        for expert, noise in zip(experts, noises, strict=True):
+            if noise:
+                jitter = (rng or np.random.default_rng()).normal(0.0, noise, expert.shape)
+                expert = np.clip(expert + jitter, -1.0, 1.0).astype(np.float32)
+            actions.append(expert)
+        outcomes = vec.step_without_reset(np.stack(actions))
+        for i, (next_obs, reward, _, info) in enumerate(outcomes):
+            episodes[i].append(
+                (observations[i], actions[i], float(reward), next_obs, info, experts[i])
+            )
+            followers[i].update(info)
+            observations[i] = next_obs
+        if all(truncated for _, _, truncated, _ in outcomes):
+            break
+    return episodes
+
+
+class _DemoFollower:
+    """The expert of :func:`demo_transitions` for one env: its action from the env's state
+    and the scene's demo, and the demo row it tracks."""
+
+    def __init__(self, env: PandaPickPlaceEnv, hold: int, tolerance: float) -> None:
+        assert env.scene is not None
+        self.env, self.hold, self.tolerance = env, hold, tolerance
+        self.states = env.scene.states
+        self.last = len(self.states["tcp_position"]) - 1  # beyond the goal: the demo lifts on
+        self.dt = 1.0 / env.sim.control_hz()
+        self.row, self.held = env.scene.start + 1, 0  # held: steps since the stage succeeded
+
+    def expert_action(self) -> np.ndarray:
+        env, states, row = self.env, self.states, self.row
         s = env._state
         action = np.empty(env.action_dim, np.float32)
         if env.actions == "joint":
             q = states["joint_positions"]
-            speed = (q[row] - q[row - 1] + 0.5 * (q[row - 1] - s["joint_positions"])) / dt
+            speed = (q[row] - q[row - 1] + 0.5 * (q[row - 1] - s["joint_positions"])) / self.dt
             action[:7] = speed / (env.max_speed * env.velocity_limits)
         else:
             # The demo's own motion, plus half the error (a full correction oscillates).
@@ -824,21 +883,15 @@ def demo_transitions(
                 turn = _quarter(_yaw(s["box_rotation"]) - _yaw(s["tcp_rotation"]))
                 action[3] = turn / env.yaw_step if env.stage == "pick" else 0.0
         action[-1] = states["action"][row][7]
-        expert = np.clip(action, -1.0, 1.0)
-        action = expert
-        if noise:
-            jitter = (rng or np.random.default_rng()).normal(0.0, noise, expert.shape)
-            action = np.clip(expert + jitter, -1.0, 1.0).astype(np.float32)
-        next_obs, reward, _, truncated, info = env.step(action)
-        out.append((obs, action, float(reward), next_obs, info, expert))
-        obs = next_obs
-        distance = np.linalg.norm(env._state["tcp_position"] - states["tcp_position"][row])
-        held += bool(held or info["is_success"])
-        if distance < tolerance and held <= hold:
-            row = min(row + 1, last)
-        if truncated:
-            break
-    return out
+        return np.clip(action, -1.0, 1.0)
+
+    def update(self, info: dict[str, Any]) -> None:
+        """After a step: the next row once the grasp point is close to this one."""
+        target = self.states["tcp_position"][self.row]
+        distance = np.linalg.norm(self.env._state["tcp_position"] - target)
+        self.held += bool(self.held or info["is_success"])
+        if distance < self.tolerance and self.held <= self.hold:
+            self.row = min(self.row + 1, self.last)
 
 
 def make_vector_env(demos: str | os.PathLike[str], num_envs: int, **kwargs: Any) -> VectorPandaEnv:
@@ -891,7 +944,7 @@ class VectorPandaEnv(gym.vector.VectorEnv):
             obs, info = env.reset(seed=env_seed, options=options)
             observations.append(obs)
             infos = self._add_info(infos, info, i)
-        return self._stack(observations), infos
+        return self.stack(observations), infos
 
     def step(
         self, actions: np.ndarray
@@ -900,19 +953,11 @@ class VectorPandaEnv(gym.vector.VectorEnv):
         expected = (self.num_envs, *self.single_action_space.shape)
         if actions.shape != expected:
             raise InvalidInputError(f"actions must have shape {expected}, got {actions.shape}")
-        # Physics and rendering of the envs on all cores (the simulator lets go of the GIL),
-        # then one batched encoder call.
-        list(self._pool.map(lambda env, a: env._advance(a), self.envs, actions))
-        encoder = self.envs[0].encoder
-        if encoder is not None:
-            embeddings = encoder(np.concatenate(list(self._pool.map(_frame_of, self.envs))))
-            features = [env._features(e) for env, e in zip(self.envs, embeddings, strict=True)]
-        else:
-            features = [env._features() for env in self.envs]
         infos: dict[str, Any] = {}
         observations, rewards, truncations = [], [], []
-        for i, (env, (feature, achieved)) in enumerate(zip(self.envs, features, strict=True)):
-            obs, reward, truncated, info = env._outcome(feature, achieved)
+        for i, (env, (obs, reward, truncated, info)) in enumerate(
+            zip(self.envs, self.step_without_reset(actions), strict=True)
+        ):
             if truncated:
                 infos = self._add_info(infos, {"final_obs": obs, "final_info": info}, i)
                 obs, info = env.reset()
@@ -922,14 +967,33 @@ class VectorPandaEnv(gym.vector.VectorEnv):
             truncations.append(truncated)
         truncated = np.array(truncations, np.bool_)
         return (
-            self._stack(observations),
+            self.stack(observations),
             np.array(rewards, np.float64),
             np.zeros_like(truncated),
             truncated,
             infos,
         )
 
-    def _stack(self, observations: list[dict[str, np.ndarray]]) -> dict[str, np.ndarray]:
+    def step_without_reset(
+        self, actions: np.ndarray
+    ) -> list[tuple[dict[str, np.ndarray], float, bool, dict[str, Any]]]:
+        """The first ``len(actions)`` envs stepped in lockstep, none reset at its episode's
+        end: ``(obs, reward, truncated, info)`` of each (what evaluation runs, a batch of
+        held-out scenes at a time)."""
+        envs = self.envs[: len(actions)]
+        # Physics and rendering of the envs on all cores (the simulator lets go of the GIL),
+        # then one batched encoder call.
+        list(self._pool.map(lambda env, a: env._advance(a), envs, actions))
+        encoder = envs[0].encoder
+        if encoder is not None:
+            embeddings = encoder(np.concatenate(list(self._pool.map(_frame_of, envs))))
+            features = [env._features(e) for env, e in zip(envs, embeddings, strict=True)]
+        else:
+            features = [env._features() for env in envs]
+        return [env._outcome(*f) for env, f in zip(envs, features, strict=True)]
+
+    def stack(self, observations: list[dict[str, np.ndarray]]) -> dict[str, np.ndarray]:
+        """Observations of single envs as one batched observation."""
         return {k: np.stack([o[k] for o in observations]) for k in self.single_observation_space}
 
 

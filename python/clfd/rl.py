@@ -54,13 +54,14 @@ from tqdm import tqdm
 
 from clfd import DataError, InvalidInputError, flags, rundir
 from clfd.board import sb3_logger
+from clfd.embed import Encoder
 from clfd.env import (
     EVAL_SEEDS,
     TRAINING_SEEDS,
     EnvConfig,
     PandaPickPlaceEnv,
     VectorPandaEnv,
-    demo_transitions,
+    follow_demos,
 )
 
 __all__ = [
@@ -144,6 +145,9 @@ class RLConfig:
     """relabelled goals per transition (HER's "future" strategy)"""
     eval_episodes: int = 100
     """held-out episodes the final policy is evaluated on"""
+    lockstep_envs: int = 8
+    """environments the held-out and demo episodes run in together (their images encoded in
+    one batch; figures as one by one's up to float rounding)"""
     curve_every: int = 0
     """episodes between evaluations for the held-out learning curve (0: none)"""
     curve_scenes: int = 20
@@ -186,16 +190,34 @@ class RLConfig:
                 "demo_episodes > 0 (it clones the demo transitions)"
             )
         if (
-            min(self.checkpoint_every, self.batch_size, self.train_every, self.hidden, self.envs)
+            min(
+                self.checkpoint_every,
+                self.batch_size,
+                self.train_every,
+                self.hidden,
+                self.envs,
+                self.lockstep_envs,
+            )
             < 1
         ):
             raise InvalidInputError(
-                "checkpoint_every, batch_size, train_every, hidden and envs must be at least 1"
+                "checkpoint_every, batch_size, train_every, hidden, envs and lockstep_envs must "
+                "be at least 1"
             )
 
 
 # Settings a rerun may change without making it another run (a run directory may be moved).
-RESUMABLE_CHANGES = {"progress", "checkpoint_every", "episodes", "tensorboard", "out"}
+# The encoder's precision is how it computes, not what: ``auto`` resolves per machine anyway
+# (result.json records what the run's end used), and runs of before it was a choice ran fp32.
+RESUMABLE_CHANGES = {
+    "progress",
+    "checkpoint_every",
+    "episodes",
+    "tensorboard",
+    "out",
+    "lockstep_envs",
+    "precision",
+}
 
 
 def _check_resumable(run_dir: pathlib.Path, config: RLConfig) -> None:
@@ -356,37 +378,44 @@ class DemoCloningDDPG(DDPG):
 
 
 def _add_demo_episodes(
-    model, env, episodes: int, noise: float = 0.0, seed: int = 0
+    model, vec: VectorPandaEnv, episodes: int, noise: float = 0.0, seed: int = 0
 ) -> tuple[dict[str, np.ndarray], np.ndarray]:
     """Puts ``episodes`` demo episodes in the model's replay buffer, each replayed through
-    ``env``'s own actions (:func:`clfd.env.demo_transitions`) and ending as a time-out so that
-    its last value is bootstrapped; returns their observations and the expert's actions
-    (stacked), for the cloning loss. With demo scenes they cycle over ``env``'s goal demos,
-    with scripted scenes each is a fresh scene. The first pass over the goal demos (scripted:
-    the first half) is clean; later ones get ``noise`` (DART, see
-    :func:`clfd.env.demo_transitions`). A buffer of ``n`` parallel environments takes them
-    ``n`` at a time (every demo episode lasts ``env.max_steps``), so ``episodes`` is rounded
-    up to a multiple of ``n``."""
+    the env's own actions (:func:`clfd.env.demo_transitions`), ``vec.num_envs`` at a time
+    (:func:`clfd.env.follow_demos`), and ending as a time-out so that its last value is
+    bootstrapped; returns their observations and the expert's actions (stacked), for the
+    cloning loss. With demo scenes they cycle over the envs' goal demos, with scripted scenes
+    each is a fresh scene. The first pass over the goal demos (scripted: the first half) is
+    clean; later ones get ``noise`` (DART, see :func:`clfd.env.demo_transitions`). A buffer
+    of ``n`` parallel environments takes them ``n`` at a time (every demo episode lasts
+    ``max_steps``), so ``episodes`` is rounded up to a multiple of ``n``."""
+    env = vec.envs[0]
     parallel = model.replay_buffer.n_envs
     episodes = -(-episodes // parallel) * parallel
     rng = np.random.default_rng(seed)
     scripted = env.scenes == "scripted"
     clean = (episodes + 1) // 2 if scripted else len(env.goal_demos)
-    recorded = []
+    recorded: list = []
     k = 0
     while len(recorded) < episodes:
-        if scripted:
-            options = {"seed": TRAINING_SEEDS + int(rng.integers(EVAL_SEEDS - TRAINING_SEEDS))}
-        else:
-            options = {"demo": env.goal_demos[k % len(env.goal_demos)]}
-        noisy = noise if len(recorded) >= clean else 0.0
-        k += 1
-        try:
-            recorded.append(demo_transitions(env, options, noise=noisy, rng=rng))
-        except InvalidInputError:
-            if scripted:  # the script fails this seed's stage: no demo to learn from
-                continue
-            raise
+        observations, noises = [], []
+        for single in vec.envs[: min(vec.num_envs, episodes - len(recorded))]:
+            while True:
+                if scripted:
+                    seed_of = TRAINING_SEEDS + int(rng.integers(EVAL_SEEDS - TRAINING_SEEDS))
+                    options = {"seed": seed_of}
+                else:
+                    options = {"demo": env.goal_demos[k % len(env.goal_demos)]}
+                k += 1
+                try:
+                    observations.append(single.reset(options=options)[0])
+                    break
+                except InvalidInputError:
+                    if scripted:  # the script fails this seed's stage: no demo to learn from
+                        continue
+                    raise
+            noises.append(noise if len(recorded) + len(noises) >= clean else 0.0)
+        recorded += follow_demos(vec, observations, noises, rng)
     for group in range(0, episodes, parallel):
         batch = recorded[group : group + parallel]
         for t in range(env.max_steps):
@@ -641,26 +670,43 @@ def load_agent(run_dir: str | os.PathLike[str]):
     return model
 
 
-def evaluate_policy(model, env, episodes: int, seed: int) -> dict[str, float]:
+def evaluate_policy(
+    model, env: PandaPickPlaceEnv | VectorPandaEnv, episodes: int, seed: int
+) -> dict[str, float]:
     """Success rate and mean accumulated reward of the deterministic policy on ``env``'s first
     ``episodes`` held-out scenes (its ``seeds``, or its goal demos, in order: the same scenes
     every call); success is the task's own test (box lifted and held / on the plane) at the
-    episode's end."""
+    episode's end. ``model`` is anything with SB3's ``predict(obs, deterministic=True)`` on
+    a batch of observations. A vector env runs ``num_envs`` scenes at a time (every episode lasts
+    ``max_steps``), its images encoded in one batch: the same scenes and policy as one env
+    scene after scene (a test checks it), 2.3x faster for 8 envs in fp32 and 2.8x in bf16
+    (place stage, CLfD encoder, one torch thread, Zen 4). Its figures differ from one env's
+    only by float rounding, which a long episode amplifies (fp32: mean reward 0.3 % apart over
+    8 episodes of 176 steps)."""
+    vec = env if isinstance(env, VectorPandaEnv) else VectorPandaEnv([env])
+    first = vec.envs[0]
     successes, rewards = [], []
-    for k in range(episodes):
-        if env.seeds is not None:
-            options = {"seed": env.seeds[k % len(env.seeds)]}
-        else:
-            options = {"demo": env.goal_demos[k % len(env.goal_demos)]}
-        obs, _ = env.reset(seed=seed + k, options=options)
-        total, done, info = 0.0, False, {}
-        while not done:
-            action, _ = model.predict(obs, deterministic=True)
-            obs, reward, terminated, truncated, info = env.step(action)
-            total += reward
-            done = terminated or truncated
-        successes.append(float(info["is_success"]))
-        rewards.append(total)
+    for start in range(0, episodes, vec.num_envs):
+        scenes = range(start, min(start + vec.num_envs, episodes))
+        observations = []
+        for single, k in zip(vec.envs, scenes, strict=False):  # the last batch may be short
+            if first.seeds is not None:
+                options = {"seed": first.seeds[k % len(first.seeds)]}
+            else:
+                options = {"demo": first.goal_demos[k % len(first.goal_demos)]}
+            observations.append(single.reset(seed=seed + k, options=options)[0])
+        totals = np.zeros(len(scenes))
+        while True:
+            actions, _ = model.predict(vec.stack(observations), deterministic=True)
+            outcomes = vec.step_without_reset(np.reshape(actions, (len(observations), -1)))
+            observations = [obs for obs, _, _, _ in outcomes]
+            totals += [reward for _, reward, _, _ in outcomes]
+            if all(truncated for _, _, truncated, _ in outcomes):
+                break
+        successes += [float(info["is_success"]) for _, _, _, info in outcomes]
+        rewards += list(totals)
+    if vec is not env:
+        vec.close()
     return {"success_rate": float(np.mean(successes)), "mean_reward": float(np.mean(rewards))}
 
 
@@ -777,12 +823,19 @@ def _train_agent(config: RLConfig) -> dict[str, Any]:
     single = make_env(config)  # demo episodes run in it; with --envs it is the first of them
     env = single if config.envs == 1 else _sb3_vector_env(config, first=single)
     # Evaluation (demo scenes: the val demos) must be possible: find out now, not after training.
-    eval_env = make_env(config, evaluation=True)
+    scenes = max(config.eval_episodes, config.curve_scenes if config.curve_every else 1)
+    eval_env = VectorPandaEnv(
+        [make_env(config, evaluation=True) for _ in range(min(config.lockstep_envs, scenes))]
+    )
     with rundir.exclusive(run_dir, "clfd rl"):
         _check_resumable(run_dir, config)  # again: another writer may have been before us
         if (run_dir / "result.json").exists():
             return _read_result(run_dir / "result.json")
         return _train_holding_the_run(config, run_dir, single, env, eval_env)
+
+
+def _precision_of(encoder: Encoder | None) -> str | None:
+    return None if encoder is None else "bf16" if encoder.bf16 else "fp32"
 
 
 def _read_result(path: pathlib.Path) -> dict[str, Any]:
@@ -819,9 +872,13 @@ def _train_holding_the_run(config: RLConfig, run_dir: pathlib.Path, single, env,
         rows = (config.episodes + config.demo_episodes + config.envs) * single.max_steps
         model = _build_model(config, env, single.max_steps, min(10**6, rows))
         if config.demo_episodes:
+            # The training env and more of its kind, the demo episodes run together.
+            together = min(config.lockstep_envs, config.demo_episodes)
+            demo_envs = VectorPandaEnv([single] + [make_env(config) for _ in range(together - 1)])
             obs, actions = _add_demo_episodes(
-                model, single, config.demo_episodes, config.demo_noise, config.seed
+                model, demo_envs, config.demo_episodes, config.demo_noise, config.seed
             )
+            demo_envs.close()
             if config.algorithm == "ddpg":
                 model.set_demos(obs, actions, config.demo_cloning)
             tmp = run_dir / "demos.partial.npz"
@@ -853,6 +910,7 @@ def _train_holding_the_run(config: RLConfig, run_dir: pathlib.Path, single, env,
     train_seconds = time.perf_counter() - started
 
     evaluation = evaluate_policy(model, eval_env, config.eval_episodes, seed=10_000)
+    eval_env.close()
     rewards = [r["reward"] for r in log.rows]
     result = {
         "stage": config.stage,
@@ -861,6 +919,7 @@ def _train_holding_the_run(config: RLConfig, run_dir: pathlib.Path, single, env,
         "algorithm": config.algorithm,
         "observation": config.observation,
         "encoder": config.encoder,
+        "encoder_precision": _precision_of(eval_env.envs[0].encoder),
         "actions": config.actions,
         "demo_episodes": config.demo_episodes,
         "demo_cloning": config.demo_cloning,

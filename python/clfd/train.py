@@ -48,7 +48,7 @@ from clfd import flags, rundir
 from clfd.board import TrainBoard, val_projection
 from clfd.config import TrainConfig, load_config
 from clfd.data import DemoStore, check_generator
-from clfd.embed import Encoder, device_named, read_checkpoint
+from clfd.embed import Encoder, device_named, read_checkpoint, resolve_bf16
 from clfd.encoders import build_encoder
 from clfd.evaluate import alignment_error
 from clfd.methods import METHODS
@@ -72,26 +72,8 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
 # Devices, precision, processes
 
 
-def _cpu_has_fast_bf16() -> bool:
-    try:
-        flags = pathlib.Path("/proc/cpuinfo").read_text()
-    except OSError:
-        return False
-    return "amx_bf16" in flags or "avx512_bf16" in flags
-
-
 def resolve_device(config: TrainConfig) -> torch.device:
     return device_named(config.device)
-
-
-def resolve_bf16(config: TrainConfig, device: torch.device) -> bool:
-    """bf16 autocast pays only with hardware support: on a CPU without AMX or AVX512-BF16
-    (our Zen 1 machines) it makes ResNet18 ~8x slower, so ``auto`` leaves it off there."""
-    if config.precision == "auto":
-        if device.type == "cuda":
-            return torch.cuda.is_bf16_supported()
-        return _cpu_has_fast_bf16()
-    return config.precision == "bf16"
 
 
 def prepare_for_training(
@@ -218,7 +200,7 @@ def train(config: TrainConfig) -> TrainResult:
 def _train(config: TrainConfig) -> TrainResult:
     device = resolve_device(config)
     rank, world = _init_distributed(device)
-    bf16 = resolve_bf16(config, device)
+    bf16 = resolve_bf16(config.precision, device)
     run_dir = config.run_dir()
     store = DemoStore(config.data)
     check_generator(store)

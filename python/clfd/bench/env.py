@@ -1,9 +1,11 @@
 """Environment steps per second: with rendering and encoding (eager and frozen-graph encoder,
-1 and all torch threads), single and vectorised, against stepping the physics alone, all in
-this process, as ratios (the machine's load is printed with them); then the single env again
-while another process keeps one core busy, to show whether it collapses under load.
+1 and all torch threads), single and vectorised (the encoder in fp32, the path before
+precision was a choice, and in ``auto``: bf16 on CPUs with AMX or AVX512-BF16), against
+stepping the physics alone, all in this process, as ratios (the machine's load is printed
+with them); then the single env again while another process keeps one core busy, to show
+whether it collapses under load.
 
-    python -m clfd.bench.env [--data DIR] [--encoder CHECKPOINT] [--envs 4] [--seconds 5]
+    python -m clfd.bench.env [--data DIR] [--encoder CHECKPOINT] [--envs 8] [--seconds 5]
 
 Without ``--data`` a small data set is generated into ``data/bench-env``; without
 ``--encoder`` a ResNet18 is trained for one short epoch on it (the speed does not depend on
@@ -41,7 +43,7 @@ def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
     parser.add_argument("--data", default="data/bench-env")
     parser.add_argument("--encoder", default=None)
-    parser.add_argument("--envs", type=int, default=4)
+    parser.add_argument("--envs", type=int, default=8)
     parser.add_argument("--seconds", type=float, default=5.0)
     parser.add_argument("--camera", default="front")
     args = parser.parse_args()
@@ -93,7 +95,12 @@ def main() -> None:
     def single_env_rate(n: int, optimize: bool = True) -> float:
         torch.set_num_threads(n)
         single = PandaPickPlaceEnv(
-            path, encoder=encoder, camera=args.camera, max_steps=10**9, scenes="demos"
+            path,
+            encoder=encoder,
+            camera=args.camera,
+            max_steps=10**9,
+            scenes="demos",
+            precision="fp32",
         )
         single.encoder.optimize = optimize
         single.reset(seed=0)
@@ -108,22 +115,28 @@ def main() -> None:
                     single_env_rate(n, optimize),
                 )
             )
-    for n in sorted({1, threads}):
-        torch.set_num_threads(n)
-        vec = make_vector_env(
-            path, args.envs, encoder=encoder, camera=args.camera, max_steps=10**9, scenes="demos"
-        )
-        vec.reset(seed=0)
-        rows.append(
-            (
-                f"env, render + encode (frozen graph, {n} torch threads), {args.envs} vectorised",
-                _rate(
-                    lambda e=vec: e.step(actions_of(args.envs, 5)),
-                    args.seconds,
-                    per_call=args.envs,
-                ),
+    vector_rates: dict[tuple[str, int], float] = {}
+    for precision in ("fp32", "auto"):
+        for n in sorted({1, threads}):
+            torch.set_num_threads(n)
+            vec = make_vector_env(
+                path,
+                args.envs,
+                encoder=encoder,
+                camera=args.camera,
+                max_steps=10**9,
+                scenes="demos",
+                precision=precision,
             )
-        )
+            vec.reset(seed=0)
+            arithmetic = "bf16" if vec.envs[0].encoder.bf16 else "fp32"
+            rate = _rate(
+                lambda e=vec: e.step(actions_of(args.envs, 5)), args.seconds, per_call=args.envs
+            )
+            vector_rates[precision, n] = rate
+            what = f"{precision}: {arithmetic}, {n} torch threads"
+            rows.append((f"env, render + encode ({what}), {args.envs} vectorised", rate))
+            vec.close()
 
     # A busy neighbour: one process spinning on one core, as another job would, at normal
     # priority even when this bench runs at real-time priority (chrt), which it would then
@@ -158,6 +171,9 @@ def main() -> None:
     print("|---|---|---|")
     for what, rate in rows:
         print(f"| {what} | {rate:.1f} | {rate / physics:.2f}x |")
+    for n in sorted({1, threads}):
+        ratio = vector_rates["auto", n] / vector_rates["fp32", n]
+        print(f"\n{args.envs} vectorised envs, {n} torch threads: auto {ratio:.2f}x fp32")
 
 
 if __name__ == "__main__":

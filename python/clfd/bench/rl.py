@@ -193,6 +193,10 @@ def main(argv: list[str] | None = None) -> dict[str, Any]:
     parser.add_argument("--encoder", action="append", default=[], help="METHOD=CHECKPOINT")
     parser.add_argument("--encoder-epochs", type=int, default=10)
     parser.add_argument("--camera", default="front")
+    parser.add_argument(
+        "--precision", default="auto", choices=["auto", "fp32", "bf16"],
+        help="the env's encoder (auto: bf16 where the CPU has it); the #27 rerun ran fp32",
+    )  # fmt: skip
     parser.add_argument("--progress", action=argparse.BooleanOptionalAction, default=False)
     args = parser.parse_args(argv)
     args.agents = args.agents.split(",")
@@ -245,6 +249,7 @@ def main(argv: list[str] | None = None) -> dict[str, Any]:
                         out=str(out / stage / setting / f"{agent}{suffix}-s{seed}"),
                         algorithm=args.algorithm,
                         camera=args.camera,
+                        precision=args.precision,
                         actions=args.actions,
                         observation=args.observation,
                         goal_embedding=args.goal_embedding,

@@ -27,10 +27,11 @@ from torch.utils.flop_counter import FlopCounterMode
 from clfd import data, metrics
 from clfd.bench.metrics import LANES, cpu_clock_ghz
 from clfd.config import TrainConfig
+from clfd.embed import cpu_has_fast_bf16
 from clfd.encoders import build_encoder
 from clfd.methods import METHODS, PairMethod
 from clfd.sampling import FrameIndex, Preprocess
-from clfd.train import Trainable, _cpu_has_fast_bf16, prepare_for_training, train
+from clfd.train import Trainable, prepare_for_training, train
 
 
 def _dataset(path: pathlib.Path, demos: int, resolution: int) -> data.DemoStore:
@@ -67,7 +68,7 @@ def training_rate(
     assert isinstance(objective, PairMethod), "the speed table times the pair methods"
     model = Trainable(encoder, objective.head)
     cpu = torch.device("cpu")
-    bf16 = trainer_path and _cpu_has_fast_bf16()
+    bf16 = trainer_path and cpu_has_fast_bf16()
     if trainer_path:
         optimizer, channels_last = prepare_for_training(model, cpu, bf16, lr=3e-4)
     else:
@@ -108,7 +109,7 @@ def speed(args: argparse.Namespace, store: data.DemoStore) -> None:
     peak = cores * lanes * 2 * 2 * ghz
     print(
         f"\n## Training images/s ({model}, {torch.get_num_threads()} threads, fast bf16: "
-        f"{_cpu_has_fast_bf16()}; {args.steps} timed steps; FP32 peak estimate {peak:.0f} "
+        f"{cpu_has_fast_bf16()}; {args.steps} timed steps; FP32 peak estimate {peak:.0f} "
         f"GFLOP/s = {cores} cores x {lanes} lanes x 2 FMA x 2 units x {ghz:.2f} GHz)\n"
     )
     print(

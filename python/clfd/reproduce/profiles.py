@@ -17,16 +17,12 @@ import torch
 
 from clfd import DataError, rundir
 from clfd.config import TrainConfig
+from clfd.embed import resolve_bf16
 from clfd.encoders import ProjectionHead, build_encoder
 from clfd.evaluate import CLASSIFIER_EPOCHS
 from clfd.methods import METHODS
 from clfd.rl import RLConfig
-from clfd.train import (
-    Trainable,
-    prepare_for_training,
-    resolve_bf16,
-    resolve_device,
-)
+from clfd.train import Trainable, prepare_for_training, resolve_device
 
 
 @dataclass(frozen=True)
@@ -190,7 +186,7 @@ def estimate_training_seconds(profile: Profile, timed_steps: int = 2) -> dict[st
     before committing hours (the paper profile on a GPU, say). Evaluation and RL come on top."""
     config = profile.train
     device = resolve_device(config)
-    bf16 = resolve_bf16(config, device)
+    bf16 = resolve_bf16(config.precision, device)
     train_demos, val_demos, _ = profile.data.splits
     pairs_per_epoch = math.ceil(train_demos * STEPS_PER_DEMO / config.frame_stride)
     val_images = val_demos * STEPS_PER_DEMO * len(profile.seen_cameras)
