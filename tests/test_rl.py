@@ -310,6 +310,9 @@ def test_vector_env_returns_what_gymnasiums_sync_vector_env_returns(small_demos,
         ENV_ID, 2, vectorization_mode="vector_entry_point", demos=small_demos, **kwargs
     )
     assert isinstance(made, type(vec)) and made.num_envs == 2
+    # One copy of the encoder for all (only the first's is called: each used to load its own).
+    assert all(env.encoder is vec.envs[0].encoder for env in vec.envs)
+    assert made.envs[1].encoder is made.envs[0].encoder
 
 
 def test_held_out_scenes_evaluated_in_a_batch_give_what_one_after_another_gives(

@@ -289,17 +289,21 @@ GOAL_KINDS: dict[str, type[Goal]] = {"embedding": EmbeddingGoal, "box": BoxGoal,
 
 
 def _load_encoder(
-    checkpoint: str | os.PathLike[str], embedding_dim: int, device: str, precision: str
+    checkpoint: str | os.PathLike[str] | Encoder, embedding_dim: int, device: str, precision: str
 ) -> Encoder:
-    """The encoder of ``checkpoint``, checked to give ``embedding_dim``-d embeddings. The
-    environment encodes at 1 torch thread (``clfd rl`` sets it), in bf16 where ``precision``
-    resolves to it, else through a frozen graph per input shape: see
-    :class:`clfd.embed.Encoder` for what was measured."""
-    encoder = Encoder.load(checkpoint, device, precision=precision)
-    encoder.optimize = True
+    """The encoder of ``checkpoint`` (or ``checkpoint`` itself, already loaded: the envs of a
+    vector env share one), checked to give ``embedding_dim``-d embeddings. The environment
+    encodes at 1 torch thread (``clfd rl`` sets it), in bf16 where ``precision`` resolves to
+    it, else through a frozen graph per input shape: see :class:`clfd.embed.Encoder` for what
+    was measured."""
+    if isinstance(checkpoint, Encoder):
+        encoder = checkpoint
+    else:
+        encoder = Encoder.load(checkpoint, device, precision=precision)
+        encoder.optimize = True
     if encoder.embedding_dim != embedding_dim:
         raise InvalidInputError(
-            f"encoder {os.fspath(checkpoint)} gives {encoder.embedding_dim}-d "
+            f"encoder {checkpoint} gives {encoder.embedding_dim}-d "
             f"embeddings but the environment expects embedding_dim={embedding_dim}"
         )
     return encoder
@@ -413,7 +417,8 @@ def dataset_robot(
 
 class PandaPickPlaceEnv(gym.Env):
     """See the module docstring. ``encoder`` is a checkpoint of ``clfd train`` (needed for the
-    ``embedding`` goal); ``demos`` a data set of ``clfd gen-demos``, whose robot and scene
+    ``embedding`` goal), or the :class:`clfd.embed.Encoder` of another env of the same
+    config, to share it; ``demos`` a data set of ``clfd gen-demos``, whose robot and scene
     the environment simulates (``robot_urdf``: see :func:`dataset_robot`)."""
 
     metadata = {"render_modes": ["rgb_array"], "render_fps": 20}
@@ -422,7 +427,7 @@ class PandaPickPlaceEnv(gym.Env):
         self,
         demos: str | os.PathLike[str],
         *,
-        encoder: str | os.PathLike[str] | None = None,
+        encoder: str | os.PathLike[str] | Encoder | None = None,
         config: EnvConfig | None = None,
         seeds: Sequence[int] | None = None,
         robot_urdf: str | os.PathLike[str] | None = "auto",
@@ -895,11 +900,17 @@ class _DemoFollower:
 
 
 def make_vector_env(demos: str | os.PathLike[str], num_envs: int, **kwargs: Any) -> VectorPandaEnv:
-    """``num_envs`` environments stepped together; their images are encoded in one batch.
-    Also ``gym.make_vec(ENV_ID, num_envs, vectorization_mode="vector_entry_point", ...)``."""
+    """``num_envs`` environments stepped together, sharing one encoder; their images are
+    encoded in one batch. Also ``gym.make_vec(ENV_ID, num_envs,
+    vectorization_mode="vector_entry_point", ...)``."""
     if num_envs < 1:
         raise InvalidInputError(f"num_envs must be at least 1, got {num_envs}")
-    return VectorPandaEnv([PandaPickPlaceEnv(demos, **kwargs) for _ in range(num_envs)])
+    first = PandaPickPlaceEnv(demos, **kwargs)
+    if first.encoder is not None:
+        kwargs["encoder"] = first.encoder
+    return VectorPandaEnv(
+        [first] + [PandaPickPlaceEnv(demos, **kwargs) for _ in range(num_envs - 1)]
+    )
 
 
 class VectorPandaEnv(gym.vector.VectorEnv):

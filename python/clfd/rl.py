@@ -238,16 +238,18 @@ def _check_resumable(run_dir: pathlib.Path, config: RLConfig) -> None:
     rundir.refuse_other_settings(run_dir, "a run", saved, mine, may_change=may_change)
 
 
-def make_env(config: RLConfig, evaluation: bool = False):
+def make_env(config: RLConfig, evaluation: bool = False, encoder: Encoder | None = None):
     """The training environment, or (``evaluation``) the held-out one: for scripted scenes
     the seeds ``EVAL_SEEDS``, ``EVAL_SEEDS + 1``, ... in turn (never a training seed); for
-    demo scenes the validation demos (training takes the test demos)."""
+    demo scenes the validation demos (training takes the test demos). ``encoder``: an
+    already loaded :class:`clfd.embed.Encoder` of ``config.encoder`` to share (the envs of
+    one run use one copy), else it is loaded."""
     seeds = None
     if config.scenes == "scripted" and evaluation:
         seeds = [EVAL_SEEDS + k for k in range(max(config.eval_episodes, config.curve_scenes))]
     return PandaPickPlaceEnv(
         config.data,
-        encoder=config.encoder or None,
+        encoder=encoder or config.encoder or None,
         config=config.env_config(goal_split="val" if evaluation else "test"),
         seeds=seeds,
         robot_urdf=config.robot_urdf or None,
@@ -325,7 +327,8 @@ def _sb3_vector_env(config: RLConfig, first=None):
     ``info["terminal_observation"]``. ``first``: an environment of ``config`` already made,
     to be the first of them."""
     envs = [first] if first is not None else []
-    envs += [make_env(config) for _ in range(config.envs - len(envs))]
+    shared = first.encoder if first is not None else None
+    envs += [make_env(config, encoder=shared) for _ in range(config.envs - len(envs))]
     return Sb3VectorEnv(VectorPandaEnv(envs))
 
 
@@ -825,7 +828,10 @@ def _train_agent(config: RLConfig) -> dict[str, Any]:
     # Evaluation (demo scenes: the val demos) must be possible: find out now, not after training.
     scenes = max(config.eval_episodes, config.curve_scenes if config.curve_every else 1)
     eval_env = VectorPandaEnv(
-        [make_env(config, evaluation=True) for _ in range(min(config.lockstep_envs, scenes))]
+        [
+            make_env(config, evaluation=True, encoder=single.encoder)
+            for _ in range(min(config.lockstep_envs, scenes))
+        ]
     )
     with rundir.exclusive(run_dir, "clfd rl"):
         _check_resumable(run_dir, config)  # again: another writer may have been before us
@@ -874,7 +880,9 @@ def _train_holding_the_run(config: RLConfig, run_dir: pathlib.Path, single, env,
         if config.demo_episodes:
             # The training env and more of its kind, the demo episodes run together.
             together = min(config.lockstep_envs, config.demo_episodes)
-            demo_envs = VectorPandaEnv([single] + [make_env(config) for _ in range(together - 1)])
+            demo_envs = VectorPandaEnv(
+                [single] + [make_env(config, encoder=single.encoder) for _ in range(together - 1)]
+            )
             obs, actions = _add_demo_episodes(
                 model, demo_envs, config.demo_episodes, config.demo_noise, config.seed
             )
