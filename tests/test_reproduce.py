@@ -23,6 +23,7 @@ from clfd.methods import METHODS
 from clfd.reproduce import (
     PROFILES,
     STEPS_PER_DEMO,
+    DataConfig,
     ReproduceArgs,
     StageConfig,
     claims_table,
@@ -212,6 +213,41 @@ def test_seen_cameras_the_data_set_lacks_are_refused_naming_its_cameras(tiny_dem
     assert seen_cameras(chosen, store, pathlib.Path(tiny_demos)) == ["front", "top"]
     with pytest.raises(InvalidInputError, match="two or more"):
         seen_cameras(dataclasses.replace(quick, seen_cameras=("top",)), store, tiny_demos)
+
+
+def test_the_invariant_profile_trains_on_random_cameras_and_measures_on_the_fixed_ones(
+    tmp_path, tiny_demos
+):
+    """#28's winning ingredient as a profile: its data set has random cameras, its encoders
+    train on them beside the seen cameras, and validation, stage classification and the
+    seen<->unseen figures see only the fixed cameras, so right and wrist stay unseen."""
+    invariant = PROFILES["invariant"]
+    assert invariant.train_on_random_cameras and invariant.data.random_cameras == 8
+    profile = dataclasses.replace(
+        invariant,
+        data=DataConfig(demos=4, splits=(2, 1, 1), resolution=32, random_cameras=2),
+        train=dataclasses.replace(invariant.train, epochs=1, frame_stride=6),
+        methods=("clfd",),
+        seeds=(0, 1),
+        stage=StageConfig(images=100, test_images=20, epochs=30),
+        rl=dataclasses.replace(invariant.rl, episodes=0),
+    )
+    out = tmp_path / "invariant"
+    report = reproduce(profile, out, progress=False).read_text()
+    config = json.loads((out / "runs/clfd-tcn-s0/config.json").read_text())
+    assert config["cameras"] == ["front", "top", "overhead", "random0", "random1"]
+    assert config["eval_cameras"] == ["front", "top", "overhead"]
+    row = json.loads((out / "eval/clfd-tcn-s1.json").read_text())
+    assert set(row["test_alignment_error_groups"]) == {
+        "seen<->seen", "seen<->unseen", "seen<->wrist", "seen<->right"
+    }  # fmt: skip
+    by_camera = row["stage"]["mlp"]["seen->unseen"]["by_camera"]
+    assert sorted(by_camera) == ["right", "wrist"]
+    assert "and 2 random ones" in report and "unseen: wrist, right (no random camera" in report
+    assert _table_rows(report, "| features | wrist | right |"), report
+    # A data set without random cameras cannot give this profile what it trains on.
+    with pytest.raises(InvalidInputError, match="has none .*--random-cameras"):
+        reproduce(profile, tmp_path / "refused", data_dir=tiny_demos, progress=False)
 
 
 def test_training_time_estimate_follows_the_profile():

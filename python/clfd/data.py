@@ -34,8 +34,10 @@ __all__ = [
     "check_generator",
     "generate",
     "generate_defaults",
+    "fixed_cameras",
     "manifest",
     "panda_urdf",
+    "random_cameras",
     "resolve_robot",
     "verify",
 ]
@@ -141,6 +143,18 @@ def generate(
 def manifest(store: DemoStore) -> dict[str, Any]:
     """The data set's manifest (cameras, resolution, splits, format version, ...)."""
     return json.loads(store.manifest_json())
+
+
+def random_cameras(store: DemoStore) -> list[str]:
+    """The data set's random cameras (``random0`` ...: drawn per demo, see
+    ``generate(random_cameras=K)``), in the store's order."""
+    return [c for c in store.cameras if c.startswith("random")]
+
+
+def fixed_cameras(store: DemoStore) -> list[str]:
+    """The data set's cameras that stand where the scene config puts them (all but the
+    random ones), in the store's order: what evaluation measures on."""
+    return [c for c in store.cameras if not c.startswith("random")]
 
 
 ALLOW_STALE_DATA = "CLFD_ALLOW_STALE_DATA"

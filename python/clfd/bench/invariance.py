@@ -5,7 +5,7 @@ fitted on the seen cameras (front, top, overhead) and tested on each unseen one 
 the egocentric wrist), and the alignment error between a seen and an unseen camera of the same
 test demo beside the error between seen cameras.
 
-    python -m clfd.bench.invariance --out docs/results/invariance     # the study: ~2 h, 2 cores
+    python -m clfd.bench.invariance --out reports/invariance     # the study: ~2 h, 2 cores
     python -m clfd.bench.invariance --demos 12 --epochs 2 --seeds 1 --out /tmp/inv   # smoke
 
 The data set (``--demos`` at ``--res`` px, the five fixed cameras plus ``--random-cameras``
@@ -14,7 +14,8 @@ docs/data.md) is generated into ``<out>/data`` unless ``--data`` names one with 
 Every run trains into ``<out>/runs/<setting>-<method>-s<seed>`` (resumed if killed, reused
 when done) and validates on the seen fixed cameras only, so the unseen ones never choose a
 checkpoint; its evaluation is cached in ``<out>/eval``. Writes ``report.md``,
-``results.json`` and ``invariance.png`` to ``--out``.
+``results.json`` and ``invariance.png`` to ``--out`` (the committed ones are copies in
+docs/results/invariance/; docs/reproduce.md says how to run it as two processes on 2 cores).
 """
 
 from __future__ import annotations
@@ -41,6 +42,7 @@ from clfd.evaluate import (
     mean_interval,
     stage_classification,
 )
+from clfd.reproduce.report import read_jsonl
 from clfd.sampling import FrameIndex
 from clfd.train import train
 
@@ -78,7 +80,7 @@ def _data(args: argparse.Namespace, out: pathlib.Path) -> data.DemoStore:
     if missing:
         raise SystemExit(f"{path} lacks the cameras {missing}: generate it with clfd gen-demos")
     drawn = (data.manifest(store).get("scene") or {}).get("random_cameras", {})
-    if random_cameras(store) and (
+    if data.random_cameras(store) and (
         "right" not in drawn.get("keep_away_from", []) or drawn.get("min_angle_deg", 0) < 20
     ):
         raise SystemExit(
@@ -89,16 +91,12 @@ def _data(args: argparse.Namespace, out: pathlib.Path) -> data.DemoStore:
     return store
 
 
-def random_cameras(store: data.DemoStore) -> list[str]:
-    return [c for c in store.cameras if c.startswith("random")]
-
-
 def _train(
     args: argparse.Namespace, store: data.DemoStore, out: pathlib.Path, name: str, seed: int
 ) -> pathlib.Path:
     setting, method = name.split("-")[:2]
     augment, random = SETTINGS[setting]
-    cameras = list(SEEN) + (random_cameras(store) if random else [])
+    cameras = list(SEEN) + (data.random_cameras(store) if random else [])
     result = train(
         TrainConfig(
             data=str(store.path),
@@ -214,7 +212,8 @@ def report(
         f"{', '.join(UNSEEN)}. Settings: *paper* trains on the seen cameras; *augment* adds "
         "random resized crops and colour jitter drawn per image; *random* adds the "
         f"{meta['random_cameras']} random cameras of each demo; *both* both. "
-        f"{meta['cpu']}; {meta['wall_min']:.0f} min.",
+        f"{meta['cpu']}; the runs trained for {meta['train_min']:.0f} min in all (their "
+        f"validation included); this invocation took {meta['wall_min']:.0f} min.",
         "",
         "Stage accuracy (percent, MLP on frozen embeddings): *within*: trained and tested on "
         "the seen cameras (the paper's column); *right* and *wrist*: trained on the seen cameras, "
@@ -357,7 +356,7 @@ def main(argv: list[str] | None = None) -> dict[str, Any]:
     out.mkdir(parents=True, exist_ok=True)
     started = time.perf_counter()
     store = _data(args, out)
-    if any(SETTINGS[s][1] for s in args.settings) and not random_cameras(store):
+    if any(SETTINGS[s][1] for s in args.settings) and not data.random_cameras(store):
         parser.error(f"{store.path} has no random cameras (generate it with --random-cameras)")
     stage_sets = {
         seed: StageSet.draw(
@@ -370,12 +369,14 @@ def main(argv: list[str] | None = None) -> dict[str, Any]:
         for seed in range(args.seeds)
     }
     rows: dict[str, dict[str, list[dict[str, Any]]]] = {}
+    train_s = 0.0
     for setting in args.settings:
         for method in args.methods:
             for seed in range(args.seeds):
                 name = f"{setting}-{method}-s{seed}"
                 print(f"[invariance] {name}", flush=True)
                 run_dir = _train(args, store, out, name, seed)
+                train_s += read_jsonl(run_dir / "metrics.jsonl")[-1]["wall_s"]
                 row = _evaluate(
                     args, store, run_dir, stage_sets[seed], seed, out / "eval" / f"{name}.json"
                 )
@@ -384,9 +385,10 @@ def main(argv: list[str] | None = None) -> dict[str, Any]:
     meta = {
         "argv": sys.argv[1:] if argv is None else argv,
         "store": f"{len(store)} demos at {store.width} px, cameras {', '.join(store.cameras)}",
-        "random_cameras": len(random_cameras(store)),
+        "random_cameras": len(data.random_cameras(store)),
         "cpu": cpu_clock_ghz()[1],
         "wall_min": (time.perf_counter() - started) / 60,
+        "train_min": train_s / 60,
     }
     plot(summaries, args, out / "invariance.png")
     (out / "report.md").write_text(report(summaries, args, meta))

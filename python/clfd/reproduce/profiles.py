@@ -1,6 +1,6 @@
 """What ``clfd reproduce`` runs: a :class:`Profile` (data set, training, evaluation and agents'
-settings, and which runs) and :data:`PROFILES` (quick, standard, paper), and how a profile is
-sized to the machine it runs on: the timed estimate of its training
+settings, and which runs) and :data:`PROFILES` (quick, standard, invariant, paper), and how a
+profile is sized to the machine it runs on: the timed estimate of its training
 (:func:`estimate_training_seconds`) and the epochs its budget allows (:func:`fit_to_budget`)."""
 
 from __future__ import annotations
@@ -35,6 +35,8 @@ class DataConfig:
     """train / val / test demos"""
     resolution: int
     """frame side in pixels"""
+    random_cameras: int = 0
+    """cameras drawn per demo beside the fixed five (``clfd gen-demos --random-cameras``)"""
 
 
 @dataclass(frozen=True)
@@ -55,7 +57,8 @@ class Profile:
     set, the training settings every encoder run shares (``train``; each run is it with its
     method, encoder, seed, image size and cameras put in by ``dataclasses.replace``), the
     stage-classification evaluation and the agents' settings (``rl``, likewise per agent), and
-    which runs to make. ``quick``, ``standard`` and ``paper`` are in :data:`PROFILES`."""
+    which runs to make. ``quick``, ``standard``, ``invariant`` and ``paper`` are in
+    :data:`PROFILES`."""
 
     name: str
     data: DataConfig
@@ -65,6 +68,9 @@ class Profile:
     seeds: tuple[int, ...]
     image_sizes: dict[str, int]  # encoder input side per encoder (0 = the data's resolution)
     seen_cameras: tuple[str, ...] = ("front", "top", "overhead")
+    # Also train on the data set's random cameras (#28); validation, stage classification
+    # and every figure stay on the fixed cameras, so the unseen ones stay unseen.
+    train_on_random_cameras: bool = False
     stage: StageConfig = field(default_factory=StageConfig)
     rl: RLConfig = field(default_factory=RLConfig)
     rl_encoder: str = "tcn"  # the paper's RL figure uses the TCN encoder
@@ -132,6 +138,29 @@ PROFILES = {
             "10 held-out episodes",
         ),
     ),
+    "invariant": Profile(
+        name="invariant",
+        # The invariance study's data set and budget (python -m clfd.bench.invariance), with
+        # its winning ingredient: 8 random cameras per demo to train on (#28).
+        data=DataConfig(demos=36, splits=(24, 6, 6), resolution=64, random_cameras=8),
+        train=TrainConfig(epochs=10, batch_size=16, lr=3e-4, frame_stride=3, eval_every=1),
+        train_on_random_cameras=True,
+        image_sizes={"tcn": 0},
+        methods=("clfd", "tcn", "cmc"),
+        suite=False,
+        encoders=("tcn",),
+        seeds=(0, 1, 2),
+        stage=StageConfig(images=2000, test_images=500),
+        rl=RLConfig(episodes=20, eval_episodes=10, demo_episodes=8, demo_cloning=1.0),
+        notes=(
+            "invariant profile: the viewpoint-invariance study's winning setting as a whole "
+            "reproduction (docs/results/invariance): 36 demos at 64 px, 24/6/6, each with 8 "
+            "random cameras beside the fixed five (none within 20 degrees of the right "
+            "camera's viewing direction); encoders trained on front, top, overhead and the "
+            "random cameras, validated on front, top and overhead, so right and wrist stay "
+            "unseen; TCN encoder, 10 epochs, batch 16, 3 seeds",
+        ),
+    ),
     "paper": Profile(
         name="paper",
         data=DataConfig(demos=150, splits=(100, 25, 25), resolution=299),
@@ -158,6 +187,7 @@ def training_run(
     data_path: str | os.PathLike[str],
     out: str | os.PathLike[str],
     cameras: list[str],
+    eval_cameras: list[str],
     progress: bool,
 ) -> TrainConfig:
     """The config of one encoder run: the profile's shared training settings with the run's
@@ -170,6 +200,7 @@ def training_run(
         data=str(data_path),
         out=str(out),
         cameras=list(cameras),
+        eval_cameras=list(eval_cameras),
         image_size=profile.image_sizes.get(encoder, 0),
         progress=progress,
     )

@@ -445,6 +445,18 @@ def _invariance(
     return lines + [""]
 
 
+def _kept_away(manifest: dict[str, Any]) -> str:
+    """What the data set's random cameras keep clear of, as the manifest records it."""
+    drawn = (manifest.get("scene") or {}).get("random_cameras") or {}
+    away = drawn.get("keep_away_from") or []
+    if not away:
+        return " (the random cameras may stand anywhere, near the unseen cameras too)"
+    return (
+        f" (no random camera within {drawn.get('min_angle_deg', 0):g} degrees of the viewing "
+        f"direction of {', '.join(away)})"
+    )
+
+
 def write_report(reproduction: Reproduction) -> pathlib.Path:
     """Writes ``report.md`` into ``reproduction.out`` and returns its path."""
     profile, out, store = reproduction.profile, reproduction.out, reproduction.store
@@ -458,10 +470,20 @@ def write_report(reproduction: Reproduction) -> pathlib.Path:
     seeds = list(profile.seeds)
     lines = [f"# CLfD reproduction: `{profile.name}` profile", ""]
     lines += [f"> {note}" for note in profile.notes] + [""]
+    drawn = data.random_cameras(store)
+    trained_on = f"the seen cameras **{', '.join(seen)}**"
+    if profile.train_on_random_cameras:
+        trained_on += (
+            f" and the {len(drawn)} random cameras of each demo (validated, and stages "
+            "classified, on the fixed cameras only)"
+        )
     lines += [
         f"Data: `{reproduction.data_path}`, {len(store)} demos ({manifest.get('source', '?')}), "
-        f"{store.width}x{store.height} px, cameras {', '.join(store.cameras)}. Encoders are "
-        f"trained on the seen cameras **{', '.join(seen)}**; unseen: {', '.join(unseen) or '-'}. "
+        f"{store.width}x{store.height} px, cameras {', '.join(data.fixed_cameras(store))}"
+        + (f" and {len(drawn)} random ones" if drawn else "")
+        + f". Encoders are trained on {trained_on}; unseen: {', '.join(unseen) or '-'}"
+        + (_kept_away(manifest) if drawn else "")
+        + ". "
         "Encoders start from random initialisation (no ImageNet weights on this machine; the "
         f"paper pre-trains on ImageNet). Seeds: {seeds} (n = {len(seeds)}).",
         "",

@@ -75,13 +75,14 @@ def _reproduce(
         data_path=data_path,
         store=store,
         seen=seen,
-        unseen=[c for c in store.cameras if c not in seen],
+        unseen=[c for c in data.fixed_cameras(store) if c not in seen],
         runs=[(m, e, s) for e in profile.encoders for m in profile.methods for s in profile.seeds],
     )
     r.wall["data"] = time.perf_counter() - start
 
     start = time.perf_counter()
-    train_encoders(profile, out, data_path, r.runs, seen, say=say, progress=progress)
+    cameras = seen + (data.random_cameras(store) if profile.train_on_random_cameras else [])
+    train_encoders(profile, out, data_path, r.runs, cameras, seen, say=say, progress=progress)
     r.wall["training"] = time.perf_counter() - start
 
     start = time.perf_counter()
@@ -102,8 +103,14 @@ def _reproduce(
 
 
 def seen_cameras(profile: Profile, store: data.DemoStore, data_path: pathlib.Path) -> list[str]:
-    """The profile's seen cameras (``--seen``), refused unless the data set has them all."""
-    missing = [c for c in profile.seen_cameras if c not in store.cameras]
+    """The profile's seen cameras (``--seen``), refused unless the data set has them all (and
+    random cameras, where the profile trains on them)."""
+    if profile.train_on_random_cameras and not data.random_cameras(store):
+        raise InvalidInputError(
+            f"the {profile.name} profile trains on random cameras too, but {data_path} has "
+            f"none (cameras {', '.join(store.cameras)}): generate it with --random-cameras K"
+        )
+    missing = [c for c in profile.seen_cameras if c not in data.fixed_cameras(store)]
     if missing or len(profile.seen_cameras) < 2:
         raise InvalidInputError(
             f"{data_path} has cameras {', '.join(store.cameras)}; the seen cameras "
@@ -132,6 +139,7 @@ def make_data(
             demos=settings.demos,
             resolution=settings.resolution,
             splits=settings.splits,
+            random_cameras=settings.random_cameras,
             progress=progress,
         )
         if generated["given_up"]:
@@ -144,13 +152,14 @@ def train_encoders(
     out: pathlib.Path,
     data_path: pathlib.Path,
     runs: list[Run],
+    cameras: list[str],
     seen: list[str],
     *,
     say: Say,
     progress: bool,
 ) -> None:
-    """Stage 2: every run of ``runs`` trained (or resumed) on the ``seen`` cameras into
-    ``out/runs/<run>``."""
+    """Stage 2: every run of ``runs`` trained (or resumed) on ``cameras`` into
+    ``out/runs/<run>``, validated on the ``seen`` ones."""
     for k, (method, encoder, seed) in enumerate(runs):
         name = run_name(method, encoder, seed)
         say(f"[2/5] training {k + 1}/{len(runs)}: {name}")
@@ -162,7 +171,8 @@ def train_encoders(
                 seed,
                 data_path=data_path,
                 out=out / "runs" / name,
-                cameras=seen,
+                cameras=cameras,
+                eval_cameras=seen,
                 progress=progress,
             )
         )
@@ -177,12 +187,17 @@ def evaluate_encoders(r: Reproduction, *, say: Say) -> None:
     (:func:`clfd.suite.evaluate_runs`). Fills ``r``'s results, stage sets, baselines and
     suites."""
     profile, out, store, runs, seen = r.profile, r.out, r.store, r.runs, r.seen
+    cameras = data.fixed_cameras(store)  # random cameras are for training only
     has_stages = all(d["has_robot_state"] for d in store.demos())
     stage_sets: dict[int, StageSet] = {}
     if has_stages:  # one draw per seed: the seed follows every random choice of a run
         for seed in profile.seeds:
             stage_sets[seed] = StageSet.draw(
-                store, images=profile.stage.images, test_images=profile.stage.test_images, seed=seed
+                store,
+                images=profile.stage.images,
+                test_images=profile.stage.test_images,
+                seed=seed,
+                cameras=cameras,
             )
     results: dict[str, dict[str, Any]] = {}
     for method, encoder, seed in runs:
@@ -202,8 +217,8 @@ def evaluate_encoders(r: Reproduction, *, say: Say) -> None:
         # Every camera of the test demos, once: the seen ones give the Table 1 figure, the
         # unseen ones the seen<->unseen error (#28).
         test_demos = FrameIndex(store, "test").demos
-        views = Encoder(model, config).embed_demos(store, test_demos, store.cameras)
-        picked = [store.cameras.index(c) for c in seen]
+        views = Encoder(model, config).embed_demos(store, test_demos, cameras)
+        picked = [cameras.index(c) for c in seen]
         test = alignment_errors([[v[c] for c in picked] for v in views])
         row = {
             "format": EVAL_FORMAT,
@@ -216,7 +231,7 @@ def evaluate_encoders(r: Reproduction, *, say: Say) -> None:
             "best_val_alignment_error_raw": best_row.get("val_alignment_error_raw"),
             "test_alignment_error": test["normalised"],
             "test_alignment_error_raw": test["raw"],
-            "test_alignment_error_groups": alignment_error_groups(views, store.cameras, seen),
+            "test_alignment_error_groups": alignment_error_groups(views, cameras, seen),
             "untrained_val_alignment_error": history[0]["val_alignment_error"],
             "train_wall_s": history[-1]["wall_s"],
             "images_per_s": float(np.mean([r["images_per_s"] for r in trained] or [0])),
