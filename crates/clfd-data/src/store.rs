@@ -333,12 +333,19 @@ impl DemoStore {
             software: existing.software.clone(),
             time_origin_ns: existing.time_origin_ns,
             robot: existing.robot.as_ref().and(manifest.robot.clone()),
-            scene: existing.scene.as_ref().and(manifest.scene.clone()),
+            scene: existing
+                .scene
+                .as_ref()
+                .and(comparable_scene(&manifest.scene)),
             ..manifest.clone()
         };
-        if existing != same {
+        let compared = Manifest {
+            scene: comparable_scene(&existing.scene),
+            ..existing.clone()
+        };
+        if compared != same {
             let (old, new) = (
-                serde_json::to_value(&existing).unwrap_or_default(),
+                serde_json::to_value(&compared).unwrap_or_default(),
                 serde_json::to_value(&same).unwrap_or_default(),
             );
             let changed: Vec<String> = [
@@ -624,4 +631,21 @@ impl DemoStore {
             ))
         }
     }
+}
+
+/// A scene config as a resumed generation compares it: `random_cameras` with `count` 0 is no
+/// random camera, whether the manifest records it (data sets made since random cameras came)
+/// or not (data sets made before, which would otherwise never resume).
+fn comparable_scene(scene: &Option<serde_json::Value>) -> Option<serde_json::Value> {
+    let mut scene = scene.clone()?;
+    if let Some(map) = scene.as_object_mut() {
+        let count = map
+            .get("random_cameras")
+            .and_then(|r| r.get("count"))
+            .and_then(|c| c.as_u64());
+        if count == Some(0) {
+            map.remove("random_cameras");
+        }
+    }
+    Some(scene)
 }
