@@ -141,7 +141,7 @@ def test_gen_demos_and_reproduce_flags_have_help_defaults_and_choices_too():
     assert _help(gen)["--out"].endswith("(required, unless --check DIR)")
     assert flags.given(gen.parse_args([]), GenDemosArgs) == {}  # unset: the simulator's
     usage = " ".join(rep.format_help().split())
-    assert "--profile {quick,standard,paper}" in usage and "--no-progress" in usage
+    assert "--profile {quick,standard,invariant,paper}" in usage and "--no-progress" in usage
     args = rep.parse_args(["--profile", "standard", "--epochs", "3", "--methods", "clfd,tcc"])
     profile = reproduce.ReproduceArgs(**flags.given(args, reproduce.ReproduceArgs))
     chosen = profile.profile_to_run()

@@ -24,7 +24,7 @@ class ReproduceArgs:
 
     profile: str = field(default="quick", metadata={"choices": tuple(PROFILES)})
     """the profile: quick (a smoke test, ~13 min on 2 cores), standard (~3 h), invariant
-    (trains on random cameras too, ~1.5 h), paper (a GPU)"""
+    (also trains on random cameras, ~1 h estimated), paper (a GPU)"""
     out: str = ""
     """report directory (default: reports/PROFILE)"""
     data: str = ""
