@@ -7,6 +7,7 @@ import json
 import re
 
 import numpy as np
+import pytest
 from clfd.bench import invariance
 from PIL import Image
 
@@ -50,3 +51,21 @@ def test_the_study_trains_each_setting_on_its_cameras_and_reports_transfer(tmp_p
     invariance.main(argv)
     after = {p: p.stat().st_mtime for p in [*out.rglob("best.pt"), *out.glob("eval/*.json")]}
     assert before == after and len(before) == 16
+
+    # A study elsewhere reuses these evaluated runs instead of training them (--reuse), after
+    # checking budget and data set; the only difference is where the rows came from.
+    again = tmp_path / "again"
+    reuse = ["--out", str(again), "--data", str(out / "data"), "--reuse", str(out / "results.json")]
+    reused = invariance.main(argv[2:] + reuse)
+    assert not (again / "runs").exists() and not (again / "eval").exists()
+    assert reused["summaries"] == results["summaries"]
+    assert "8 of the runs were evaluated earlier and reused" in (again / "report.md").read_text()
+    with pytest.raises(SystemExit, match="other settings .*epochs 1 here 2"):
+        invariance.main(argv[2:] + reuse + ["--epochs", "2"])
+    # Rows tested on other stage rows than this data set draws: another data set.
+    prior = json.loads((out / "results.json").read_text())
+    by_demo = prior["runs"]["both"]["tcn"][1]["stage"]["seen+unseen"]["by_demo"]
+    by_demo[next(iter(by_demo))][1] += 1
+    (tmp_path / "other.json").write_text(json.dumps(prior))
+    with pytest.raises(SystemExit, match="both-tcn-s1 was tested on other stage rows"):
+        invariance.main([*argv[2:], *reuse[:-1], str(tmp_path / "other.json")])

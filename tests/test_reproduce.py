@@ -9,8 +9,9 @@ import re
 
 import numpy as np
 import pytest
-from clfd import InvalidInputError, data
+from clfd import InvalidInputError, data, suite
 from clfd.data import DemoStore
+from clfd.embed import load_checkpoint
 from clfd.evaluate import (
     StageSet,
     classify,
@@ -245,6 +246,12 @@ def test_the_invariant_profile_trains_on_random_cameras_and_measures_on_the_fixe
     assert sorted(by_camera) == ["right", "wrist"]
     assert "and 2 random ones" in report and "unseen: wrist, right (no random camera" in report
     assert _table_rows(report, "| features | wrist | right |"), report
+    # The temporal suite (`--suite`) likewise counts only the fixed cameras as unseen.
+    model, config = load_checkpoint(out / "runs/clfd-tcn-s0/best.pt")
+    store = DemoStore(str(out / "data"))
+    measured = suite.run_suite(model, config, store, seen=config.eval_cameras, seeds=(0,),
+                               classifier_epochs=5)  # fmt: skip
+    assert measured["unseen"] == ["wrist", "right"]
     # A data set without random cameras cannot give this profile what it trains on.
     with pytest.raises(InvalidInputError, match="has none .*--random-cameras"):
         reproduce(profile, tmp_path / "refused", data_dir=tiny_demos, progress=False)

@@ -54,7 +54,7 @@ from torch import nn
 import clfd
 from clfd import metrics, rundir
 from clfd.config import TrainConfig
-from clfd.data import DemoStore
+from clfd.data import DemoStore, fixed_cameras
 from clfd.embed import Encoder, load_checkpoint
 from clfd.evaluate import CLASSIFIER_EPOCHS, classify, mean_interval, unit_rows
 from clfd.sampling import FrameIndex
@@ -304,7 +304,7 @@ def run_suite(
     Raises:
         InvalidInputError: ``seen`` names a camera the store lacks, or no seeds.
     """
-    cameras = list(store.cameras)
+    cameras = fixed_cameras(store)  # random training cameras are neither seen nor unseen
     unknown = sorted(set(seen) - set(cameras))
     if unknown:
         raise clfd.InvalidInputError(f"seen cameras {unknown} are not in the data set {cameras}")

@@ -13,7 +13,14 @@ drawn per demo, none within 20 degrees of the right camera's viewing direction: 
 docs/data.md) is generated into ``<out>/data`` unless ``--data`` names one with those cameras.
 Every run trains into ``<out>/runs/<setting>-<method>-s<seed>`` (resumed if killed, reused
 when done) and validates on the seen fixed cameras only, so the unseen ones never choose a
-checkpoint; its evaluation is cached in ``<out>/eval``. Writes ``report.md``,
+checkpoint; its evaluation is cached in ``<out>/eval``. ``--reuse FILE`` takes the evaluated
+runs of an earlier study's ``results.json`` (same budget and data set, checked) instead of
+training them again, so a committed study can gain a setting without its runs at hand:
+
+    python -m clfd.bench.invariance --out reports/invariance \
+        --reuse docs/results/invariance/results.json       # trains only what FILE lacks
+
+Writes ``report.md``,
 ``results.json`` and ``invariance.png`` to ``--out`` (the committed ones are copies in
 docs/results/invariance/; docs/reproduce.md says how to run it as two processes on 2 cores).
 """
@@ -154,6 +161,43 @@ def _evaluate(
     return row
 
 
+# What must agree for an earlier study's runs to be reused (--reuse).
+BUDGET_ARGS = (
+    "demos", "res", "random_cameras", "encoder", "seeds", "epochs", "batch_size",
+    "frame_stride", "stage_images", "stage_test_images", "stage_epochs",
+)  # fmt: skip
+
+
+def _reusable_runs(
+    path: pathlib.Path, args: argparse.Namespace, stage_sets: dict[int, StageSet]
+) -> tuple[dict[str, dict[str, list[dict[str, Any]]]], float]:
+    """The evaluated runs of an earlier ``results.json`` and their training minutes, after
+    checking that it ran at this budget and on this data set: each reused row's test rows per
+    demo must be the ones this data set's stage set draws (demos regenerated differently, or
+    another data set, draw others)."""
+    prior = json.loads(path.read_text())
+    differ = [k for k in BUDGET_ARGS if prior["args"].get(k) != getattr(args, k)]
+    if differ:
+        raise SystemExit(
+            f"--reuse {path}: it ran with other settings ("
+            + ", ".join(f"{k} {prior['args'].get(k)} here {getattr(args, k)}" for k in differ)
+            + ")"
+        )
+    for seed, stages in stage_sets.items():
+        demos, counts = np.unique(stages.test[:, 0], return_counts=True)
+        drawn = {str(d): int(c) for d, c in zip(demos, counts, strict=True)}
+        for setting, methods in prior["runs"].items():
+            for method, rows in methods.items():
+                got = {d: n for d, (_, n) in rows[seed]["stage"]["seen+unseen"]["by_demo"].items()}
+                if got != drawn:
+                    raise SystemExit(
+                        f"--reuse {path}: {setting}-{method}-s{seed} was tested on other stage "
+                        f"rows ({got}) than this data set draws ({drawn}): another data set"
+                    )
+    runs = sum(len(rows) for methods in prior["runs"].values() for rows in methods.values())
+    return prior["runs"], prior["meta"]["train_min"] / max(runs, 1)
+
+
 def summarise(rows: list[dict[str, Any]]) -> dict[str, Any]:
     """One setting and method over its seeds: within-seen and per-unseen-camera stage
     accuracy (bootstrap over test demos widened to the t-interval over seeds), alignment
@@ -213,7 +257,13 @@ def report(
         "random resized crops and colour jitter drawn per image; *random* adds the "
         f"{meta['random_cameras']} random cameras of each demo; *both* both. "
         f"{meta['cpu']}; the runs trained for {meta['train_min']:.0f} min in all (their "
-        f"validation included); this invocation took {meta['wall_min']:.0f} min.",
+        f"validation included); this invocation took {meta['wall_min']:.0f} min"
+        + (
+            f" ({meta['reused']['runs']} of the runs were evaluated earlier and reused from "
+            f"`{meta['reused']['from']}`, on the same data set and budget)."
+            if meta.get("reused")
+            else "."
+        ),
         "",
         "Stage accuracy (percent, MLP on frozen embeddings): *within*: trained and tested on "
         "the seen cameras (the paper's column); *right* and *wrist*: trained on the seen cameras, "
@@ -233,51 +283,60 @@ def report(
             lines.append(
                 f"| {setting} | {method.upper()} | " + " | ".join(_cell(s[k]) for k in cells) + " |"
             )
-    lines += [
-        "",
-        "## Verdicts",
-        "",
-        "Only where the 95 % intervals separate (a conservative test: the arms share each "
-        "seed's test demos and stage set, which unpaired intervals ignore); *tie within noise* "
-        "otherwise. CMC keeps a memory bank per training camera: with the random cameras each "
-        "entry is refreshed less often (3 + the random cameras instead of 3), a handicap of "
-        "its own in "
-        "*random* and *both*.",
-        "",
-        "Each ingredient against the paper's setting, same method (seen->unseen accuracy on "
-        "right and wrist, and the seen<->unseen alignment error):",
-        "",
-        "| method | setting | right | wrist | AE seen<->unseen |",
-        "|---|---|---|---|---|",
-    ]
+    ingredient_rows = []
+    # Each setting against the paper's, and both against random: what augmentation adds.
+    pairs = [(s, "paper") for s in args.settings if s != "paper"] + [("both", "random")]
     for method in methods:
-        base = summaries["paper"][method] if "paper" in summaries else None
-        for setting in args.settings:
-            if setting == "paper" or base is None:
+        for setting, reference in pairs:
+            if setting not in summaries or reference not in summaries:
                 continue
-            s = summaries[setting][method]
-            lines.append(
-                f"| {method.upper()} | {setting} vs paper | "
+            s, base = summaries[setting][method], summaries[reference][method]
+            ingredient_rows.append(
+                f"| {method.upper()} | {setting} vs {reference} | "
                 + " | ".join(_verdict(s[c], base[c]) for c in UNSEEN)
                 + f" | {_verdict(s['seen<->unseen'], base['seen<->unseen'], True)} |"
             )
-    if "clfd" in methods:
+    loss_rows = []
+    for setting in args.settings if "clfd" in methods else ():
+        ours = summaries[setting]["clfd"]
+        for other in (m for m in methods if m != "clfd"):
+            theirs = summaries[setting][other]
+            loss_rows.append(
+                f"| {setting} | CLfD vs {other.upper()} | "
+                + " | ".join(_verdict(ours[c], theirs[c]) for c in UNSEEN)
+                + f" | {_verdict(ours['seen<->unseen'], theirs['seen<->unseen'], True)} |"
+            )
+    if ingredient_rows or loss_rows:  # a study of one setting and method has nothing to compare
+        lines += [
+            "",
+            "## Verdicts",
+            "",
+            "Only where the 95 % intervals separate (a conservative test: the arms share each "
+            "seed's test demos and stage set, which unpaired intervals ignore); *tie within "
+            "noise* otherwise. CMC keeps a memory bank per training camera: with the random "
+            "cameras each entry is refreshed less often (3 + the random cameras instead of 3), a "
+            "handicap of its own in *random* and *both*.",
+        ]
+    if ingredient_rows:
+        lines += [
+            "",
+            "Each ingredient against the paper's setting, and *both* against *random* (what "
+            "augmentation adds to the random cameras), same method (seen->unseen accuracy on "
+            "right and wrist, and the seen<->unseen alignment error):",
+            "",
+            "| method | setting | right | wrist | AE seen<->unseen |",
+            "|---|---|---|---|---|",
+            *ingredient_rows,
+        ]
+    if loss_rows:
         lines += [
             "",
             "CLfD's loss against TCN's and CMC's at equal ingredients:",
             "",
             "| setting | comparison | right | wrist | AE seen<->unseen |",
             "|---|---|---|---|---|",
+            *loss_rows,
         ]
-        for setting in args.settings:
-            ours = summaries[setting]["clfd"]
-            for other in (m for m in methods if m != "clfd"):
-                theirs = summaries[setting][other]
-                lines.append(
-                    f"| {setting} | CLfD vs {other.upper()} | "
-                    + " | ".join(_verdict(ours[c], theirs[c]) for c in UNSEEN)
-                    + f" | {_verdict(ours['seen<->unseen'], theirs['seen<->unseen'], True)} |"
-                )
     best_setting, best_method = max(
         ((s, m) for s in args.settings for m in methods),
         key=lambda sm: summaries[sm[0]][sm[1]]["right"]["mean"],
@@ -346,6 +405,9 @@ def main(argv: list[str] | None = None) -> dict[str, Any]:
     parser.add_argument("--stage-test-images", type=int, default=500)
     parser.add_argument("--stage-epochs", type=int, default=500)
     parser.add_argument("--progress", action=argparse.BooleanOptionalAction, default=False)
+    parser.add_argument(
+        "--reuse", default=None, help="an earlier study's results.json whose runs are reused"
+    )
     args = parser.parse_args(argv)
     args.settings = args.settings.split(",")
     args.methods = args.methods.split(",")
@@ -369,9 +431,18 @@ def main(argv: list[str] | None = None) -> dict[str, Any]:
         for seed in range(args.seeds)
     }
     rows: dict[str, dict[str, list[dict[str, Any]]]] = {}
-    train_s = 0.0
+    train_s, reused = 0.0, 0
+    prior, prior_run_min = (
+        _reusable_runs(pathlib.Path(args.reuse), args, stage_sets) if args.reuse else ({}, 0.0)
+    )
     for setting in args.settings:
         for method in args.methods:
+            if method in prior.get(setting, {}):
+                print(f"[invariance] {setting}-{method}: reused from {args.reuse}", flush=True)
+                rows.setdefault(setting, {})[method] = prior[setting][method]
+                reused += args.seeds
+                train_s += 60 * prior_run_min * args.seeds
+                continue
             for seed in range(args.seeds):
                 name = f"{setting}-{method}-s{seed}"
                 print(f"[invariance] {name}", flush=True)
@@ -389,6 +460,7 @@ def main(argv: list[str] | None = None) -> dict[str, Any]:
         "cpu": cpu_clock_ghz()[1],
         "wall_min": (time.perf_counter() - started) / 60,
         "train_min": train_s / 60,
+        "reused": {"from": args.reuse, "runs": reused} if reused else None,
     }
     plot(summaries, args, out / "invariance.png")
     (out / "report.md").write_text(report(summaries, args, meta))

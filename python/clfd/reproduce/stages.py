@@ -139,7 +139,7 @@ def make_data(
             demos=settings.demos,
             resolution=settings.resolution,
             splits=settings.splits,
-            random_cameras=settings.random_cameras or None,  # 0: as data sets made before it
+            random_cameras=settings.random_cameras,
             progress=progress,
         )
         if generated["given_up"]:
