@@ -641,15 +641,21 @@ def test_rl_without_tensorboard_leaves_no_sb3_folder_in_tmp(small_demos, tmp_pat
     assert [p.name for p in system_tmp.iterdir()] == []
 
 
-def test_frozen_encoder_graph_gives_the_eager_embeddings(small_demos, encoder):
+def test_fused_encoder_gives_the_eager_embeddings(small_demos, encoder):
+    """The env's encoder runs with batch norm folded into the convolutions (torch.fx), in
+    channels_last like the network it was made from, and embeds as eager mode does."""
     env = _env(small_demos, encoder=encoder, precision="fp32")
     frames = data.DemoStore(small_demos).read_batch([0, 0, 1], [0, 5, 9], ["front"] * 3)
-    env.encoder.optimize = True
-    frozen = env.encoder(frames)
+    assert env.encoder.optimize
+    fused = env.encoder(frames)
+    network = env.encoder._fused
+    assert not any(isinstance(m, torch.nn.BatchNorm2d) for m in network.modules())
+    conv = next(m for m in network.modules() if isinstance(m, torch.nn.Conv2d))
+    assert conv.weight.is_contiguous(memory_format=torch.channels_last)
     env.encoder.optimize = False
     eager = env.encoder(frames)
-    np.testing.assert_allclose(frozen, eager, rtol=1e-4, atol=1e-4)
-    assert frozen.shape == (3, 32) and frozen.dtype == np.float32
+    np.testing.assert_allclose(fused, eager, rtol=1e-4, atol=1e-4)
+    assert fused.shape == (3, 32) and fused.dtype == np.float32
 
 
 def test_bf16_encoder_runs_channels_last_and_stays_near_the_fp32_embeddings(small_demos, encoder):

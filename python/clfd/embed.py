@@ -13,13 +13,14 @@ from __future__ import annotations
 import logging
 import os
 import pathlib
-import warnings
+import threading
 from collections.abc import Sequence
 from typing import Any
 
 import numpy as np
 import torch
 from torch import nn
+from torch.fx.experimental.optimization import fuse
 from tqdm import tqdm
 
 import clfd
@@ -128,10 +129,6 @@ def resolve_bf16(precision: str, device: torch.device) -> bool:
     return precision == "bf16"
 
 
-# Whether this torch can trace and freeze a graph (torch 2.16 removed torch.jit.trace).
-TORCHSCRIPT = hasattr(torch.jit, "trace") and hasattr(torch.jit, "freeze")
-
-
 class Encoder:
     """A trained encoder network and its config: uint8 ``N x H x W x 3`` frames in, float32
     ``N x D`` embeddings out, in eval mode and without autograd (a network in training is put
@@ -139,20 +136,19 @@ class Encoder:
     the network's device, preprocessed as it was trained (:func:`preprocess`).
 
     ``bf16`` runs the network under bf16 autocast (training's validation does where the
-    hardware makes it pay). With ``optimize`` each input shape gets a frozen TorchScript graph
-    (batch norm folded into the convolutions, constants propagated: ``torch.jit.freeze``) on
-    its first call; the embeddings equal eager mode's to float rounding (a test checks it).
-    The environment uses it: it is what one image at a time needs (the TCN encoder at 64 px on
-    one thread of the Sapphire Rapids Xeon: 9-10 ms eager, 5.5-6.3 ms frozen). Not
-    ``optimize_for_inference`` on top: its oneDNN layouts made one 64 px image slower than
-    eager (14 ms). ``bf16`` (which skips the frozen graph) runs the network in channels_last
-    (:meth:`load` moves it; training does): on a Zen 4 with AVX512-BF16 the TCN encoder at
-    64 px on one thread takes 25 ms for 8 images against fp32's 45, and about the same for one
-    (11 ms); on the Sapphire Rapids one image in bf16 without channels_last took 13-18 ms.
-    bf16 moves embeddings by 0.4-1.7 % of their norm (up to 0.04 in one coordinate), a
-    seventh or less of what five control steps move them.
-    torch 2.16 removed ``torch.jit.trace``: there (:data:`TORCHSCRIPT` false) ``optimize`` runs
-    eager mode.
+    hardware makes it pay). A network in channels_last gets its input in channels_last too:
+    :meth:`load` moves it there, in any precision (oneDNN's convolutions are faster in it: on a
+    Zen 3 in fp32, 1.3x for the TCN encoder and 1.2-1.45x for ResNet18 at 64 px, from one
+    image to 128; on a Zen 4 in bf16 the TCN encoder on one thread took 25 ms for 8 images
+    against fp32's 45, and about the same for one, 11 ms). bf16 moves embeddings by 0.4-1.7 %
+    of their norm (up to 0.04 in one coordinate), a seventh or less of what five control
+    steps move them. With ``optimize`` the network runs with each batch norm folded into the
+    convolution before it (``torch.fx``'s ``fuse``, made on the first call from the network as
+    it is then): the embeddings equal eager mode's to float rounding (a test checks it), 1.05x
+    for the TCN encoder on 8 images at 64 px (Zen 3, fp32). The environment uses it. (Before
+    torch 2.16 removed ``torch.jit.trace`` this was a frozen TorchScript graph, which also cut
+    Python's overhead: one 64 px image on one thread of the Sapphire Rapids, 9-10 ms eager and
+    5.5-6.3 ms frozen.)
 
     Frames of another size than the data set the encoder was trained on (its config's
     ``data_resolution``) are resized as usual, with a warning logged (once per size): its
@@ -174,7 +170,10 @@ class Encoder:
         self.batch_size = batch_size
         self.optimize = optimize
         self._preprocess: dict[int, Preprocess] = {}
-        self._graphs: dict[tuple[int, ...], Any] = {}
+        self._fused: nn.Module | None = None
+        self._fusing = threading.Lock()
+        # Its layout tells the input's (training may move a shared network after this).
+        self._first_conv = next(m for m in model.modules() if isinstance(m, nn.Conv2d))
 
     @classmethod
     def load(
@@ -196,8 +195,7 @@ class Encoder:
             device = device_named("auto")
         model, config = load_checkpoint(path, device)
         bf16 = resolve_bf16(precision, next(model.parameters()).device)
-        if bf16:
-            model.to(memory_format=torch.channels_last)  # type: ignore[call-overload]
+        model.to(memory_format=torch.channels_last)  # type: ignore[call-overload]
         return cls(model, config, bf16=bf16)
 
     @property
@@ -219,20 +217,18 @@ class Encoder:
                 f"frames must be uint8 N x H x W x 3 images, got {frames.dtype} {frames.shape}"
             )
         x = self._preprocess_for(frames.shape[2])(frames).to(self.device)
-        if self.bf16:  # oneDNN's bf16 kernels want channels_last (2x on a batch of 8)
+        if self._first_conv.weight.is_contiguous(memory_format=torch.channels_last):
             x = x.contiguous(memory_format=torch.channels_last)
         was_training = self.model.training
         if was_training:
             self.model.eval()
         try:
-            if self.optimize and TORCHSCRIPT and not self.bf16:
-                with torch.no_grad():
-                    return self._graph(x)(x).float().cpu().numpy()
+            network = self._fused_network() if self.optimize else self.model
             with (
                 torch.inference_mode(),
                 torch.autocast(self.device.type, dtype=torch.bfloat16, enabled=self.bf16),
             ):
-                return self.model(x).float().cpu().numpy()
+                return network(x).float().cpu().numpy()
         finally:
             if was_training:
                 self.model.train()
@@ -305,14 +301,14 @@ class Encoder:
             self._preprocess[width] = preprocess(self.config, width)
         return self._preprocess[width]
 
-    def _graph(self, x: torch.Tensor) -> Any:
-        key = tuple(x.shape)
-        if key not in self._graphs:
-            with torch.no_grad(), warnings.catch_warnings():
-                warnings.simplefilter("ignore", FutureWarning)  # TorchScript is "deprecated"
-                traced = torch.jit.trace(self.model, x, check_trace=False)
-                self._graphs[key] = torch.jit.freeze(traced)
-        return self._graphs[key]
+    def _fused_network(self) -> nn.Module:
+        with self._fusing:  # the threads of a vector env share one encoder
+            if self._fused is None:
+                fused = fuse(self.model)  # a copy (in eval mode here): the network is untouched
+                if self._first_conv.weight.is_contiguous(memory_format=torch.channels_last):
+                    fused.to(memory_format=torch.channels_last)  # type: ignore[call-overload]
+                self._fused = fused
+        return self._fused
 
 
 def embed_split(

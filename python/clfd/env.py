@@ -900,8 +900,8 @@ class _DemoFollower:
 
 
 def make_vector_env(demos: str | os.PathLike[str], num_envs: int, **kwargs: Any) -> VectorPandaEnv:
-    """``num_envs`` environments stepped together, sharing one encoder; their images are
-    encoded in one batch. Also ``gym.make_vec(ENV_ID, num_envs,
+    """``num_envs`` environments stepped together, sharing one encoder; each core steps,
+    renders and encodes (in one batch) its share of them. Also ``gym.make_vec(ENV_ID, num_envs,
     vectorization_mode="vector_entry_point", ...)``."""
     if num_envs < 1:
         raise InvalidInputError(f"num_envs must be at least 1, got {num_envs}")
@@ -916,9 +916,10 @@ def make_vector_env(demos: str | os.PathLike[str], num_envs: int, **kwargs: Any)
 class VectorPandaEnv(gym.vector.VectorEnv):
     """Several :class:`PandaPickPlaceEnv` stepped in lockstep, a Gymnasium ``VectorEnv``: it
     returns what ``gym.vector.SyncVectorEnv(..., autoreset_mode=SAME_STEP)`` of the same
-    environments returns (a test checks it step by step), but runs the encoder once per step
-    on all their images, which is where the time goes. A finished episode resets in the same
-    step; its last observation and info are in ``infos["final_obs"]`` / ``["final_info"]``."""
+    environments returns (a test checks it step by step), but steps them on every core and
+    encodes the images of each core's share in one batch (the encoder is where the time
+    goes). A finished episode resets in the same step; its last observation and info are in
+    ``infos["final_obs"]`` / ``["final_info"]``."""
 
     metadata = {"autoreset_mode": gym.vector.AutoresetMode.SAME_STEP, "render_modes": []}
 
@@ -932,8 +933,8 @@ class VectorPandaEnv(gym.vector.VectorEnv):
         )
         self.action_space = gym.vector.utils.batch_space(self.single_action_space, self.num_envs)
         self.max_steps = self.envs[0].max_steps
-        workers = min(self.num_envs, len(os.sched_getaffinity(0)))
-        self._pool = concurrent.futures.ThreadPoolExecutor(workers, "clfd-env")
+        self._workers = min(self.num_envs, len(os.sched_getaffinity(0)))
+        self._pool = concurrent.futures.ThreadPoolExecutor(self._workers, "clfd-env")
 
     def close(self, **kwargs: Any) -> None:
         self._pool.shutdown()
@@ -992,24 +993,36 @@ class VectorPandaEnv(gym.vector.VectorEnv):
         end: ``(obs, reward, truncated, info)`` of each (what evaluation runs, a batch of
         held-out scenes at a time)."""
         envs = self.envs[: len(actions)]
-        # Physics and rendering of the envs on all cores (the simulator lets go of the GIL),
-        # then one batched encoder call.
-        list(self._pool.map(lambda env, a: env._advance(a), envs, actions))
-        encoder = envs[0].encoder
-        if encoder is not None:
-            embeddings = encoder(np.concatenate(list(self._pool.map(_frame_of, envs))))
-            features = [env._features(e) for env, e in zip(envs, embeddings, strict=True)]
-        else:
-            features = [env._features() for env in envs]
-        return [env._outcome(*f) for env, f in zip(envs, features, strict=True)]
+        # Each of the pool's threads (one per core) steps, renders and encodes its share of
+        # the envs, the simulator and torch letting go of the GIL. With torch on 1 thread, as
+        # `clfd rl` runs, that is 1.6x one pool pass for the physics and rendering of all envs
+        # followed by one encoder call on all images, whose convolutions then ran on one core
+        # while the other waited (8 envs, TCN encoder, Zen 3: 146 against 231 steps/s).
+        shares = [s for s in np.array_split(np.arange(len(envs)), self._workers) if len(s)]
+        stepped = self._pool.map(
+            lambda share: _step_share([envs[i] for i in share], actions[share]), shares
+        )
+        return [outcome for share in stepped for outcome in share]
 
     def stack(self, observations: list[dict[str, np.ndarray]]) -> dict[str, np.ndarray]:
         """Observations of single envs as one batched observation."""
         return {k: np.stack([o[k] for o in observations]) for k in self.single_observation_space}
 
 
-def _frame_of(env: PandaPickPlaceEnv) -> np.ndarray:
-    return env._frame()
+def _step_share(
+    envs: Sequence[PandaPickPlaceEnv], actions: np.ndarray
+) -> list[tuple[dict[str, np.ndarray], float, bool, dict[str, Any]]]:
+    """Physics, rendering and one encoder call (all their images in one batch) of some envs
+    of a vector env."""
+    for env, action in zip(envs, actions, strict=True):
+        env._advance(action)
+    encoder = envs[0].encoder
+    if encoder is None:
+        features = [env._features() for env in envs]
+    else:
+        embeddings = encoder(np.concatenate([env._frame() for env in envs]))
+        features = [env._features(e) for env, e in zip(envs, embeddings, strict=True)]
+    return [env._outcome(*f) for env, f in zip(envs, features, strict=True)]
 
 
 def _make_vector(num_envs: int = 1, **kwargs: Any) -> VectorPandaEnv:

@@ -1,15 +1,19 @@
-"""Environment steps per second: with rendering and encoding (eager and frozen-graph encoder,
-1 and all torch threads), single and vectorised (the encoder in fp32, the path before
-precision was a choice, and in ``auto``: bf16 on CPUs with AMX or AVX512-BF16), against
-stepping the physics alone, all in this process, as ratios (the machine's load is printed
-with them); then the single env again while another process keeps one core busy, to show
-whether it collapses under load.
+"""Environment steps per second: with rendering and encoding (eager and fused encoder, 1
+and all torch threads), single and vectorised (the encoder in fp32, the path before precision
+was a choice, and in ``auto``: bf16 on CPUs with AMX or AVX512-BF16), against stepping the
+physics alone, all in this process, as ratios (the machine's load is printed with them); then
+the single env again while another process keeps one core busy, to show whether it collapses
+under load.
 
     python -m clfd.bench.env [--data DIR] [--encoder CHECKPOINT] [--envs 8] [--seconds 5]
 
 Without ``--data`` a small data set is generated into ``data/bench-env``; without
-``--encoder`` a ResNet18 is trained for one short epoch on it (the speed does not depend on
-how well it is trained).
+``--encoder`` a TCN encoder (#29's target: 8 vectorised envs at >= 300 steps/s on 2 cores) is
+trained for one short epoch on it (the speed does not depend on how well it is trained). Each
+vectorised row runs twice: as the vector env steps now (the encoder fused and in
+channels_last, each core stepping, rendering and encoding its share of the envs) and as it
+did before (eager, contiguous, one thread-pool pass per stage and one encoder call on all
+images), the baseline of those changes.
 """
 
 from __future__ import annotations
@@ -28,6 +32,18 @@ from clfd import _native, data
 from clfd.config import TrainConfig
 from clfd.env import PandaPickPlaceEnv, make_vector_env
 from clfd.train import train
+
+LAYOUTS = {"contiguous": torch.contiguous_format, "channels_last": torch.channels_last}
+
+
+def _step_as_before(vec, actions: np.ndarray) -> list:
+    """The vector env's step before each core got its share: one pool pass for all envs'
+    physics, one for their rendering, then one encoder call on all their images."""
+    envs = vec.envs
+    list(vec._pool.map(lambda env, a: env._advance(a), envs, actions))
+    frames = np.concatenate(list(vec._pool.map(lambda env: env._frame(), envs)))
+    embeddings = envs[0].encoder(frames)
+    return [env._outcome(*env._features(e)) for env, e in zip(envs, embeddings, strict=True)]
 
 
 def _rate(step, seconds: float, per_call: int = 1) -> float:
@@ -56,6 +72,7 @@ def main() -> None:
             TrainConfig(
                 data=str(path),
                 out=str(path / "bench-encoder"),
+                encoder="tcn",
                 epochs=1,
                 batch_size=16,
                 frame_stride=10,
@@ -107,7 +124,7 @@ def main() -> None:
         return _rate(lambda: single.step(actions_of(1, 5)[0]), args.seconds)
 
     for optimize in (False, True):
-        what = "frozen graph" if optimize else "eager"
+        what = "fused" if optimize else "eager"
         for n in sorted({1, threads}):
             rows.append(
                 (
@@ -115,7 +132,7 @@ def main() -> None:
                     single_env_rate(n, optimize),
                 )
             )
-    vector_rates: dict[tuple[str, int], float] = {}
+    vector_rates: dict[tuple[str, int, str], float] = {}
     for precision in ("fp32", "auto"):
         for n in sorted({1, threads}):
             torch.set_num_threads(n)
@@ -129,13 +146,25 @@ def main() -> None:
                 precision=precision,
             )
             vec.reset(seed=0)
-            arithmetic = "bf16" if vec.envs[0].encoder.bf16 else "fp32"
-            rate = _rate(
-                lambda e=vec: e.step(actions_of(args.envs, 5)), args.seconds, per_call=args.envs
-            )
-            vector_rates[precision, n] = rate
-            what = f"{precision}: {arithmetic}, {n} torch threads"
-            rows.append((f"env, render + encode ({what}), {args.envs} vectorised", rate))
+            shared = vec.envs[0].encoder
+            arithmetic = "bf16" if shared.bf16 else "fp32"
+            for path_now in (False, True):
+                # Before: eager, contiguous, one pass per stage. Now: fused, channels_last,
+                # each core its share (the fused copy is made on the first call after this).
+                shared.optimize = path_now
+                shared.model.to(
+                    memory_format=LAYOUTS["channels_last" if path_now else "contiguous"]
+                )
+                step = vec.step if path_now else lambda a, e=vec: _step_as_before(e, a)
+                rate = _rate(lambda s=step: s(actions_of(args.envs, 5)), args.seconds, args.envs)
+                which = "now" if path_now else "before"
+                vector_rates[precision, n, which] = rate
+                what = (
+                    f"{precision}: {arithmetic}, {n} torch threads, "
+                    + ("fused, channels_last, a share per core" if path_now else
+                       "eager, contiguous, one batch (before)")
+                )  # fmt: skip
+                rows.append((f"env, render + encode ({what}), {args.envs} vectorised", rate))
             vec.close()
 
     # A busy neighbour: one process spinning on one core, as another job would, at normal
@@ -152,7 +181,7 @@ def main() -> None:
         for n in sorted({1, threads}):
             rows.append(
                 (
-                    f"env, render + encode (frozen graph, {n} torch threads), single, "
+                    f"env, render + encode (fused, {n} torch threads), single, "
                     "another process busy on one core",
                     single_env_rate(n),
                 )
@@ -171,9 +200,14 @@ def main() -> None:
     print("|---|---|---|")
     for what, rate in rows:
         print(f"| {what} | {rate:.1f} | {rate / physics:.2f}x |")
+    print()
     for n in sorted({1, threads}):
-        ratio = vector_rates["auto", n] / vector_rates["fp32", n]
-        print(f"\n{args.envs} vectorised envs, {n} torch threads: auto {ratio:.2f}x fp32")
+        now, before = vector_rates["auto", n, "now"], vector_rates["auto", n, "before"]
+        ratio = now / vector_rates["fp32", n, "now"]
+        print(
+            f"{args.envs} vectorised envs, auto, {n} torch threads: {now:.0f} steps/s, "
+            f"{now / before:.2f}x before; auto {ratio:.2f}x fp32"
+        )
 
 
 if __name__ == "__main__":
