@@ -293,9 +293,9 @@ def _load_encoder(
 ) -> Encoder:
     """The encoder of ``checkpoint`` (or ``checkpoint`` itself, already loaded: the envs of a
     vector env share one), checked to give ``embedding_dim``-d embeddings. The environment
-    encodes at 1 torch thread (``clfd rl`` sets it), in bf16 where ``precision`` resolves to
-    it, else through a frozen graph per input shape: see :class:`clfd.embed.Encoder` for what
-    was measured."""
+    encodes at 1 torch thread (``clfd rl`` sets it), in channels_last with batch norm folded
+    into the convolutions, under bf16 where ``precision`` resolves to it: see
+    :class:`clfd.embed.Encoder` for what was measured."""
     if isinstance(checkpoint, Encoder):
         encoder = checkpoint
     else:
