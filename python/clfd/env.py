@@ -994,10 +994,11 @@ class VectorPandaEnv(gym.vector.VectorEnv):
         held-out scenes at a time)."""
         envs = self.envs[: len(actions)]
         # Each of the pool's threads (one per core) steps, renders and encodes its share of
-        # the envs, the simulator and torch letting go of the GIL. With torch on 1 thread, as
-        # `clfd rl` runs, that is 1.6x one pool pass for the physics and rendering of all envs
-        # followed by one encoder call on all images, whose convolutions then ran on one core
-        # while the other waited (8 envs, TCN encoder, Zen 3: 146 against 231 steps/s).
+        # the envs, the simulator and torch letting go of the GIL. Before, one pool pass did
+        # the physics and rendering of all envs, then one encoder call on all images ran its
+        # convolutions on one core while the other waited: with torch on 1 thread, as `clfd
+        # rl` runs, 1.8-2.0x now (with the fused, channels_last encoder; python -m
+        # clfd.bench.env, 8 envs, TCN encoder, Zen 3 fp32: 232-279 against 109-143 steps/s).
         shares = [s for s in np.array_split(np.arange(len(envs)), self._workers) if len(s)]
         stepped = self._pool.map(
             lambda share: _step_share([envs[i] for i in share], actions[share]), shares
