@@ -5,6 +5,7 @@ from __future__ import annotations
 import json
 import pathlib
 import shutil
+import warnings
 
 import av
 import numpy as np
@@ -143,6 +144,18 @@ def test_a_data_set_written_by_lerobot_imports(tmp_path: pathlib.Path) -> None:
             expected[..., 1] = 40 * episode
             assert np.abs(left[t] - expected).mean() < 6, (episode, t)
             assert np.abs(right[t] - expected[:, ::-1]).mean() < 6, (episode, t)
+
+
+def test_export_sets_the_video_size_where_pyav_19_wants_it(
+    demos: str, tmp_path: pathlib.Path
+) -> None:
+    """PyAV 19 deprecates ``VideoStream.width``/``.height`` (set them on its codec context):
+    the export must write no deprecation warning of its own."""
+    with warnings.catch_warnings(record=True) as caught:
+        warnings.simplefilter("always")
+        lerobot.export(demos, tmp_path / "export", progress=False)
+    ours = [w for w in caught if w.filename.endswith("lerobot.py")]
+    assert not ours, [str(w.message) for w in ours]
 
 
 def test_export_refuses_an_existing_out(demos: str, exported: pathlib.Path) -> None:

@@ -152,7 +152,8 @@ def export(
             path.parent.mkdir(parents=True)
             container = av.open(str(path), "w")
             stream = container.add_stream("libx264", rate=fps, options={"g": "2", "crf": str(crf)})
-            stream.width, stream.height, stream.pix_fmt = store.width, store.height, "yuv420p"
+            codec = stream.codec_context  # PyAV 19 deprecates setting these on the stream
+            codec.width, codec.height, codec.pix_fmt = store.width, store.height, "yuv420p"
             writers[camera] = (container, stream)
 
         columns: dict[str, list[np.ndarray]] = {}
