@@ -7,7 +7,7 @@ Wilson intervals, held-out success of the deterministic policy against env steps
 (PNG), and a probe of how well each encoder's embeddings locate the box (what an
 embedding-rewarded agent must find).
 
-    python -m clfd.bench.rl                               # everything: hours on 2 cores
+    python -m clfd.bench.rl --jobs 2                      # everything: hours on 2 cores
     python -m clfd.bench.rl --agents oracle --settings demos --eval-episodes 30   # the README's
     python -m clfd.bench.rl --agents oracle --settings paper,demos --seeds 3
 
@@ -16,7 +16,9 @@ front/top/overhead); the encoders are trained on it (``--encoder-epochs``) unles
 ``--encoder clfd=PATH`` (repeatable). Agents train on scripted scenes (a fresh one every
 episode) and are judged on held-out seeds (``--scenes demos``: the data set's test and
 validation demos instead). Every run keeps its directory under ``--out``, so a rerun resumes
-and reuses finished agents (a smaller ``--seeds`` reuses the first seeds). Prints a Markdown
+and reuses finished agents (a smaller ``--seeds`` reuses the first seeds); ``--jobs N`` trains N
+agents at once, each in its own process on one torch thread (the same results as one after
+another: the runs are seeded and independent). Prints a Markdown
 table and writes ``results.json``, ``success-<stage>.png`` to ``--out``. The README's "What
 learns" section has the figures and what was tried.
 """
@@ -24,8 +26,10 @@ learns" section has the figures and what was tried.
 from __future__ import annotations
 
 import argparse
+import concurrent.futures
 import csv
 import json
+import multiprocessing
 import pathlib
 import time
 from typing import Any
@@ -197,8 +201,14 @@ def main(argv: list[str] | None = None) -> dict[str, Any]:
         "--precision", default="auto", choices=["auto", "fp32", "bf16"],
         help="the env's encoder (auto: bf16 where the CPU has it); the #27 rerun ran fp32",
     )  # fmt: skip
+    parser.add_argument(
+        "--jobs", type=int, default=1,
+        help="agents trained at once, one process and one torch thread each (one per core)",
+    )  # fmt: skip
     parser.add_argument("--progress", action=argparse.BooleanOptionalAction, default=False)
     args = parser.parse_args(argv)
+    if args.jobs < 1:
+        parser.error(f"--jobs must be at least 1, got {args.jobs}")
     args.agents = args.agents.split(",")
     suffix = "" if args.algorithm == "ddpg" else f"-{args.algorithm}"
     if args.curve_every is None:
@@ -232,14 +242,13 @@ def main(argv: list[str] | None = None) -> dict[str, Any]:
         probes["untrained"] = box_probe(first, data_path, args.camera, untrained=True)
 
     results: dict[str, Any] = {"args": vars(args), "box_probe_r2": probes, "stages": {}}
+    runs = {}  # (stage, setting, agent) -> the seeds' configs
     for stage in args.stages.split(","):
-        rows, curves, heldout = {}, {}, {}
         for setting in settings:
             demo_episodes = args.demo_episodes if setting == "demos" else 0
             for agent in args.agents:
-                runs = []
-                for seed in range(args.seeds):
-                    config = RLConfig(
+                runs[stage, setting, agent] = [
+                    RLConfig(
                         data=str(data_path),
                         encoder=checkpoints.get(agent, ""),
                         goal="box" if agent == "oracle" else "embedding",
@@ -264,15 +273,23 @@ def main(argv: list[str] | None = None) -> dict[str, Any]:
                         ),
                         action_noise=args.action_noise,
                         seed=seed,
-                        progress=args.progress,
+                        progress=args.progress and args.jobs == 1,
                     )
-                    result = train_agent(config)
-                    runs.append(result)
-                    curves.setdefault(f"{agent}, {setting}", []).append(_curve(config.run_dir()))
-                    heldout.setdefault(f"{agent}, {setting}", []).append(
-                        result.get("heldout_curve", [])
-                    )
-                rows[f"{setting}/{agent}"] = _row(setting, agent, runs)
+                    for seed in range(args.seeds)
+                ]
+    finished = train_agents([c for seeds in runs.values() for c in seeds], args.jobs)
+    for stage in args.stages.split(","):
+        rows, curves, heldout = {}, {}, {}
+        for (run_stage, setting, agent), configs in runs.items():
+            if run_stage != stage:
+                continue
+            seeds = [finished[c.out] for c in configs]
+            for config, result in zip(configs, seeds, strict=True):
+                curves.setdefault(f"{agent}, {setting}", []).append(_curve(config.run_dir()))
+                heldout.setdefault(f"{agent}, {setting}", []).append(
+                    result.get("heldout_curve", [])
+                )
+            rows[f"{setting}/{agent}"] = _row(setting, agent, seeds)
         name = f"{args.algorithm.upper()} + HER, {stage} stage"
         _plot(heldout, curves, out / f"success-{stage}{suffix}.png", name)
         results["stages"][stage] = rows
@@ -304,6 +321,33 @@ def main(argv: list[str] | None = None) -> dict[str, Any]:
         "\nBox position (x, y) read off the embeddings of approach frames, R^2 of a ridge "
         "probe on held-out demos: " + ", ".join(f"{m.upper()} {r:.2f}" for m, r in probes.items())
     )
+    return results
+
+
+def train_agents(configs: list[RLConfig], jobs: int) -> dict[str, dict[str, Any]]:
+    """Trains (or finds finished) every run of ``configs``, ``jobs`` at a time, each in a
+    process of its own (spawned: the renderer and torch's threads do not survive a fork);
+    returns each run's result by its ``out``. A run that fails stops the rest once the
+    running ones end; every finished run keeps its directory, so a rerun picks them up."""
+    if jobs == 1:
+        return {c.out: train_agent(c) for c in configs}
+    results = {}
+    context = multiprocessing.get_context("spawn")
+    with concurrent.futures.ProcessPoolExecutor(jobs, mp_context=context) as pool:
+        futures = {pool.submit(train_agent, c): c for c in configs}
+        for done, future in enumerate(concurrent.futures.as_completed(futures), 1):
+            config = futures[future]
+            try:
+                results[config.out] = result = future.result()
+            except BaseException:
+                for other in futures:
+                    other.cancel()
+                raise
+            print(
+                f"[{done}/{len(configs)}] {config.out}: held-out success "
+                f"{100 * result['eval_success_rate']:.0f} % of {result['eval_episodes']}",
+                flush=True,
+            )
     return results
 
 

@@ -1,0 +1,50 @@
+"""`python -m clfd.bench.rl`: the agents' table, curves and plots, serial or in parallel."""
+
+from __future__ import annotations
+
+import json
+import pathlib
+
+import pytest
+from clfd.bench import rl as bench_rl
+
+TINY = [
+    "--agents", "oracle", "--stages", "pick", "--settings", "demos", "--seeds", "2",
+    "--episodes", "2", "--demo-episodes", "2", "--eval-episodes", "2", "--curve-every", "1",
+    "--curve-scenes", "2",
+]  # fmt: skip
+
+
+def _rows(out: pathlib.Path) -> dict:
+    return json.loads((out / "results.json").read_text())["stages"]["pick"]
+
+
+def test_agents_trained_in_parallel_processes_give_the_serial_runs_results(
+    small_demos: str, tmp_path: pathlib.Path
+) -> None:
+    """`--jobs 2` trains the seeds in two spawned processes: each run's held-out result,
+    curve and episode log are those of the same run trained in this process, and the table
+    pools them the same way."""
+    parallel, serial = tmp_path / "parallel", tmp_path / "serial"
+    bench_rl.main(["--data", small_demos, "--out", str(parallel), "--jobs", "2", *TINY])
+    bench_rl.main(["--data", small_demos, "--out", str(serial), *TINY])
+    for seed in (0, 1):
+        run = f"pick/demos/oracle-s{seed}"
+        one, other = (json.loads((o / run / "result.json").read_text()) for o in (parallel, serial))
+        assert one["heldout_curve"] == other["heldout_curve"], seed
+        assert one["eval_success_rate"] == other["eval_success_rate"], seed
+        assert (parallel / run / "episodes.csv").read_text() == (
+            serial / run / "episodes.csv"
+        ).read_text()
+    row = _rows(parallel)["demos/oracle"]
+    assert row["eval_episodes"] == 4 and len(row["per_seed"]) == 2
+    timed = {"env_steps_per_s"}
+    assert {k: v for k, v in row.items() if k not in timed} == {
+        k: v for k, v in _rows(serial)["demos/oracle"].items() if k not in timed
+    }
+    assert (parallel / "success-pick.png").stat().st_size > 0
+
+
+def test_bench_refuses_no_jobs(small_demos: str, tmp_path: pathlib.Path) -> None:
+    with pytest.raises(SystemExit):
+        bench_rl.main(["--data", small_demos, "--out", str(tmp_path), "--jobs", "0", *TINY])
