@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import json
 import pathlib
+import shutil
 
 import pytest
 from clfd.bench import rl as bench_rl
@@ -43,6 +44,24 @@ def test_agents_trained_in_parallel_processes_give_the_serial_runs_results(
         k: v for k, v in _rows(serial)["demos/oracle"].items() if k not in timed
     }
     assert (parallel / "success-pick.png").stat().st_size > 0
+
+
+def test_a_stage_run_on_its_own_adds_to_the_other_stages_table(
+    small_demos: str, tmp_path: pathlib.Path
+) -> None:
+    """`--stages pick`, then `--stages place` into the same --out: one results.json with both
+    tables (the second used to overwrite the first); other settings replace it, saying so."""
+    one_seed = [*TINY, "--seeds", "1"]
+    bench_rl.main(["--data", small_demos, "--out", str(tmp_path), *one_seed])
+    pick = _rows(tmp_path)
+    place = [*one_seed, "--stages", "place"]
+    bench_rl.main(["--data", small_demos, "--out", str(tmp_path), *place])
+    results = json.loads((tmp_path / "results.json").read_text())
+    assert set(results["stages"]) == {"pick", "place"} and results["stages"]["pick"] == pick
+    assert results["args"]["stages"] == "pick,place"
+    shutil.rmtree(tmp_path / "place")  # its runs would refuse the other noise
+    bench_rl.main(["--data", small_demos, "--out", str(tmp_path), *place, "--action-noise", "0.1"])
+    assert set(json.loads((tmp_path / "results.json").read_text())["stages"]) == {"place"}
 
 
 def test_bench_refuses_no_jobs(small_demos: str, tmp_path: pathlib.Path) -> None:

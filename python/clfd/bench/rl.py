@@ -19,7 +19,8 @@ validation demos instead). Every run keeps its directory under ``--out``, so a r
 and reuses finished agents (a smaller ``--seeds`` reuses the first seeds); ``--jobs N`` trains N
 agents at once, each in its own process on one torch thread (the same results as one after
 another: the runs are seeded and independent). Prints a Markdown
-table and writes ``results.json``, ``success-<stage>.png`` to ``--out``. The README's "What
+table and writes ``results.json`` (``results-sac.json`` for SAC; a stage run on its own adds
+to the other stages' table) and ``success-<stage>.png`` to ``--out``. The README's "What
 learns" section has the figures and what was tried.
 """
 
@@ -294,7 +295,8 @@ def main(argv: list[str] | None = None) -> dict[str, Any]:
         _plot(heldout, curves, out / f"success-{stage}{suffix}.png", name)
         results["stages"][stage] = rows
     results["wall_s"] = time.perf_counter() - started
-    (out / "results.json").write_text(json.dumps(results, indent=2))
+    _keep_other_stages(out / f"results{suffix}.json", results)
+    (out / f"results{suffix}.json").write_text(json.dumps(results, indent=2))
 
     print(
         f"\n## {args.algorithm.upper()} + HER: {args.episodes} episodes x {args.seeds} seeds "
@@ -322,6 +324,31 @@ def main(argv: list[str] | None = None) -> dict[str, Any]:
         "probe on held-out demos: " + ", ".join(f"{m.upper()} {r:.2f}" for m, r in probes.items())
     )
     return results
+
+
+# Arguments that may differ between invocations writing one results file, a stage each.
+PER_INVOCATION = {"stages", "agents", "jobs", "progress", "encoder"}
+
+
+def _keep_other_stages(path: pathlib.Path, results: dict[str, Any]) -> None:
+    """Adds to ``results`` the stages of an earlier ``path`` that this invocation did not run,
+    when it was made with the same protocol (``--stages pick`` then ``--stages place`` make
+    one table); a stage run again replaces its earlier table and plot."""
+    if not path.exists():
+        return
+    earlier = json.loads(path.read_text())
+    differ = sorted(
+        k
+        for k in set(earlier.get("args", {})) | set(results["args"])
+        if k not in PER_INVOCATION and earlier.get("args", {}).get(k) != results["args"].get(k)
+    )
+    if differ:
+        print(f"{path}: replacing a table made with other settings ({', '.join(differ)} differ)")
+        return
+    stages = {**earlier.get("stages", {}), **results["stages"]}
+    results["stages"] = stages
+    results["box_probe_r2"] = {**earlier.get("box_probe_r2", {}), **results["box_probe_r2"]}
+    results["args"] = {**results["args"], "stages": ",".join(stages)}
 
 
 def train_agents(configs: list[RLConfig], jobs: int) -> dict[str, dict[str, Any]]:
