@@ -23,9 +23,9 @@ def _rows(out: pathlib.Path) -> dict:
 def test_agents_trained_in_parallel_processes_give_the_serial_runs_results(
     small_demos: str, tmp_path: pathlib.Path
 ) -> None:
-    """`--jobs 2` trains the seeds in two spawned processes: each run's held-out result,
-    curve and episode log are those of the same run trained in this process, and the table
-    pools them the same way."""
+    """`--jobs 2` trains the seeds in two spawned processes at once: each run's held-out
+    result, curve and episode log are those of the same run trained one after another
+    (`--jobs 1`), and the table pools them the same way."""
     parallel, serial = tmp_path / "parallel", tmp_path / "serial"
     bench_rl.main(["--data", small_demos, "--out", str(parallel), "--jobs", "2", *TINY])
     bench_rl.main(["--data", small_demos, "--out", str(serial), *TINY])

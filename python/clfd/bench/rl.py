@@ -353,14 +353,15 @@ def _keep_other_stages(path: pathlib.Path, results: dict[str, Any]) -> None:
 
 def train_agents(configs: list[RLConfig], jobs: int) -> dict[str, dict[str, Any]]:
     """Trains (or finds finished) every run of ``configs``, ``jobs`` at a time, each in a
-    process of its own (spawned: the renderer and torch's threads do not survive a fork);
+    fresh process (spawned: the renderer and torch's threads do not survive a fork);
     returns each run's result by its ``out``. A run that fails stops the rest once the
     running ones end; every finished run keeps its directory, so a rerun picks them up."""
-    if jobs == 1:
-        return {c.out: train_agent(c) for c in configs}
     results = {}
     context = multiprocessing.get_context("spawn")
-    with concurrent.futures.ProcessPoolExecutor(jobs, mp_context=context) as pool:
+    # A fresh process per run, --jobs 1 included: one process kept several GB per finished run
+    # (17 GB resident in the third run of a serial bench), which paged a 24 GB machine to a crawl.
+    pool = concurrent.futures.ProcessPoolExecutor(jobs, mp_context=context, max_tasks_per_child=1)
+    with pool:
         futures = {pool.submit(train_agent, c): c for c in configs}
         for done, future in enumerate(concurrent.futures.as_completed(futures), 1):
             config = futures[future]
