@@ -74,6 +74,17 @@ def test_the_encoder_batches_like_one_call_and_puts_a_training_network_back(tiny
     np.testing.assert_allclose(per_demo[0][0][3], once[1], rtol=1e-5, atol=1e-5)
 
 
+def test_embeddings_own_their_memory_and_keep_no_torch_tensor_alive(run):
+    # They were numpy views of the network's output tensor. An RL run keeps one per demo
+    # transition (13k in the bench), and the small tensors kept alive pinned the allocator's
+    # freed memory around them: 13 GB resident after the demo episodes, 1.2 GB with a copy.
+    encoder = Encoder.load(run / "best.pt")
+    for optimize in (False, True):
+        encoder.optimize = optimize
+        embeddings = encoder(np.zeros((2, 32, 32, 3), np.uint8))
+        assert embeddings.flags.owndata and embeddings.base is None
+
+
 def test_the_encoder_warns_on_frames_of_another_size_and_refuses_what_are_not_frames(run, logs):
     encoder = Encoder.load(run / "best.pt")
     encoder(np.zeros((2, 32, 32, 3), np.uint8))  # its own data's size: no warning

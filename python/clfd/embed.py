@@ -228,7 +228,11 @@ class Encoder:
                 torch.inference_mode(),
                 torch.autocast(self.device.type, dtype=torch.bfloat16, enabled=self.bf16),
             ):
-                return network(x).float().cpu().numpy()
+                # A copy that owns its memory: a numpy view keeps the torch tensor alive, and
+                # small tensors kept alive (the embeddings in an RL run's demo transitions) pin
+                # the allocator's freed arenas around them: 13 GB resident after a bench run's
+                # 100 demo episodes, 1.2 GB with the copy.
+                return network(x).float().cpu().numpy().copy()
         finally:
             if was_training:
                 self.model.train()
