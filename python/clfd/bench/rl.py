@@ -291,7 +291,12 @@ def main(argv: list[str] | None = None) -> dict[str, Any]:
                     result.get("heldout_curve", [])
                 )
             rows[f"{setting}/{agent}"] = _row(setting, agent, seeds)
-        name = f"{args.algorithm.upper()} + HER, {stage} stage"
+        seen = (
+            "each agent its own"
+            if args.observation == "goal"
+            else f"every agent the {args.observation}"
+        )
+        name = f"{args.algorithm.upper()} + HER, {stage} stage, {seen} observation"
         _plot(heldout, curves, out / f"success-{stage}{suffix}.png", name)
         results["stages"][stage] = rows
     results["wall_s"] = time.perf_counter() - started
@@ -358,8 +363,10 @@ def train_agents(configs: list[RLConfig], jobs: int) -> dict[str, dict[str, Any]
     running ones end; every finished run keeps its directory, so a rerun picks them up."""
     results = {}
     context = multiprocessing.get_context("spawn")
-    # A fresh process per run, --jobs 1 included: one process kept several GB per finished run
-    # (17 GB resident in the third run of a serial bench), which paged a 24 GB machine to a crawl.
+    # A fresh process per run, --jobs 1 included: a run's memory goes back with its process.
+    # One process once kept several GB per finished run (17 GB resident in the third run of a
+    # serial bench), which paged a 24 GB machine to a crawl: most likely the encoder's outputs,
+    # views of torch tensors, pinning freed memory (copies now: clfd.embed.Encoder.__call__).
     pool = concurrent.futures.ProcessPoolExecutor(jobs, mp_context=context, max_tasks_per_child=1)
     with pool:
         futures = {pool.submit(train_agent, c): c for c in configs}
