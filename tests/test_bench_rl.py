@@ -67,3 +67,22 @@ def test_a_stage_run_on_its_own_adds_to_the_other_stages_table(
 def test_bench_refuses_no_jobs(small_demos: str, tmp_path: pathlib.Path) -> None:
     with pytest.raises(SystemExit):
         bench_rl.main(["--data", small_demos, "--out", str(tmp_path), "--jobs", "0", *TINY])
+
+
+def test_select_writes_its_own_table_with_the_selected_policies_beside_the_final_ones(
+    small_demos: str, tmp_path: pathlib.Path
+) -> None:
+    """`--select` is another protocol (the curve on validation scenes): its runs and table
+    keep apart from the plain bench's, and each row carries the selected policies' figures."""
+    bench_rl.main(
+        ["--data", small_demos, "--out", str(tmp_path), *TINY, "--seeds", "1", "--select"]
+    )
+    assert not (tmp_path / "results.json").exists()
+    row = json.loads((tmp_path / "results-select.json").read_text())["stages"]["pick"][
+        "demos/oracle"
+    ]
+    run = json.loads((tmp_path / "pick/demos/oracle-select-s0/result.json").read_text())
+    assert row["selected_per_seed"] == [run["selected"]["eval_success_rate"]]
+    assert row["selected_episode"] == [run["selected"]["episode"]]
+    assert 0 <= row["selected_interval"][0] <= row["selected_eval_success"]
+    assert (tmp_path / "pick/demos/oracle-select-s0/policy-selected.pt").exists()

@@ -741,6 +741,40 @@ def test_the_held_out_curve_measures_the_same_scenes_without_noise_and_survives_
     assert math.isclose(first["success_rate"], curve[-1]["success_rate"])
 
 
+def test_select_keeps_the_policy_of_the_curves_best_validation_point_through_a_kill(
+    small_demos, tmp_path, monkeypatch
+):
+    # #29: the curve's scenes were the first test scenes, so a policy chosen on the curve was
+    # chosen on the test; with select the curve runs on validation scenes apart from them.
+    from clfd.env import VALIDATION_SEEDS
+    from clfd.rl import load_agent
+
+    config = RLConfig(
+        data=small_demos, goal="box", robot_urdf="", out=str(tmp_path / "run"), episodes=4,
+        max_steps=8, learning_starts=4, batch_size=8, checkpoint_every=2, eval_episodes=2,
+        curve_every=2, curve_scenes=2, select=True, progress=False, tensorboard=False,
+    )  # fmt: skip
+    validation, test = make_env(config, validation=True), make_env(config, evaluation=True)
+    assert validation.seeds == [VALIDATION_SEEDS, VALIDATION_SEEDS + 1]
+    assert not set(validation.seeds) & set(test.seeds)
+    _kill_after_the_first_checkpoint(config, monkeypatch)  # the selection so far is in it
+    result = train_agent(config)
+    curve, chosen = result["heldout_curve"], result["selected"]
+    best = max(curve, key=lambda p: p["success_rate"])  # the first of equal points
+    assert (chosen["episode"], chosen["success_rate"]) == (best["episode"], best["success_rate"])
+    agent = load_agent(tmp_path / "run", selected=True)
+    on_validation = evaluate_policy(agent, validation, 2, seed=10_000)
+    assert math.isclose(on_validation["success_rate"], chosen["success_rate"])
+    on_test = evaluate_policy(agent, test, 2, seed=10_000)
+    assert math.isclose(on_test["success_rate"], chosen["eval_success_rate"])
+    final = torch.load(tmp_path / "run/policy.pt", weights_only=True)["policy"]
+    picked = torch.load(tmp_path / "run/policy-selected.pt", weights_only=True)["policy"]
+    same = all(torch.equal(final[k], picked[k]) for k in final)
+    assert same == (chosen["episode"] == curve[-1]["episode"])
+    with pytest.raises(InvalidInputError, match="select chooses the policy"):
+        RLConfig(data=small_demos, goal="box", select=True).validate()  # no curve
+
+
 def test_every_agent_can_see_the_same_state_so_that_only_the_reward_differs(small_demos, encoder):
     # #29: the oracle saw the box and was rewarded by the true distance, an embedding agent
     # saw only the embedding: two differences at once. observation="state" gives both the

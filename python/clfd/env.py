@@ -90,6 +90,7 @@ __all__ = [
     "EVAL_SEEDS",
     "SCENES",
     "TRAINING_SEEDS",
+    "VALIDATION_SEEDS",
     "PandaPickPlaceEnv",
     "Scene",
     "VectorPandaEnv",
@@ -124,10 +125,13 @@ ACTIONS = ("end_effector", "joint")
 SCENES = ("demos", "scripted")
 REWARDS = ("dense", "sparse")
 # First seeds of the scripted scenes: training episodes draw theirs from [TRAINING_SEEDS,
-# EVAL_SEEDS), evaluation takes EVAL_SEEDS, EVAL_SEEDS + 1, ...; a data set's seeds count up
-# from `clfd gen-demos --seed` (0), so neither range meets them.
+# EVAL_SEEDS), evaluation takes EVAL_SEEDS, EVAL_SEEDS + 1, ..., and a run that selects its
+# policy on the held-out curve measures that curve on VALIDATION_SEEDS, VALIDATION_SEEDS + 1,
+# ... (apart from the test scenes); a data set's seeds count up from `clfd gen-demos --seed`
+# (0), so no range meets another.
 TRAINING_SEEDS = 1 << 40
 EVAL_SEEDS = 1 << 41
+VALIDATION_SEEDS = EVAL_SEEDS + (1 << 40)
 ENV_ID = "clfd/PandaPickPlace-v0"
 # Where end-effector actions may take the grasp point (metres, world frame): the reachable
 # part of the table in front of the robot, from the fingertips touching it to 50 cm above

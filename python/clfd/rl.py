@@ -22,11 +22,13 @@ directory holds::
     rewards.png      accumulated reward per episode
     heldout.csv      with curve_every: the deterministic policy's success on curve_scenes
                      held-out scenes (the same ones each time) every curve_every episodes
+                     (the first test scenes; with select, validation scenes apart from them)
     heldout.png      that curve, against env steps
     checkpoint.pt    networks, optimisers and replay buffer every checkpoint_every episodes
                      (resume after a kill): tensors only, read with weights_only
     demos.npz        the demo episodes' observations and expert actions (the cloning set)
     policy.pt        the final actor and critic (tensors only; :func:`load_agent` rebuilds it)
+    policy-selected.pt  with select: the policy at the held-out curve's best point
     result.json      success over the last 100 training episodes and in evaluation
 
 Nothing in a run directory is a pickle: a run directory someone sent you cannot run code when
@@ -58,6 +60,7 @@ from clfd.embed import Encoder
 from clfd.env import (
     EVAL_SEEDS,
     TRAINING_SEEDS,
+    VALIDATION_SEEDS,
     EnvConfig,
     PandaPickPlaceEnv,
     VectorPandaEnv,
@@ -151,7 +154,12 @@ class RLConfig:
     curve_every: int = 0
     """episodes between evaluations for the held-out learning curve (0: none)"""
     curve_scenes: int = 20
-    """held-out scenes of each point of the learning curve (the first of the final ones)"""
+    """held-out scenes of each point of the learning curve (the first of the final ones; with
+    --select, validation scenes apart from them)"""
+    select: bool = False
+    """also keep the policy at the held-out curve's best point (its first, where points tie)
+    and evaluate it on the test scenes beside the final one; the curve then runs on validation
+    scenes, so that the test scenes choose nothing (needs curve_every and scripted scenes)"""
     checkpoint_every: int = 50
     """episodes between checkpoints"""
     progress: bool = True
@@ -176,6 +184,12 @@ class RLConfig:
             raise InvalidInputError(
                 f"curve_every must be 0 or more and curve_scenes at least 1, got "
                 f"{self.curve_every} and {self.curve_scenes}"
+            )
+        if self.select and (not self.curve_every or self.scenes != "scripted"):
+            raise InvalidInputError(
+                "select chooses the policy on the held-out curve's validation scenes: it needs "
+                f"curve_every > 0 and scenes='scripted' (got {self.curve_every} and "
+                f"{self.scenes!r})"
             )
         if self.eval_episodes < 0 or self.demo_episodes < 0:
             raise InvalidInputError(
@@ -238,19 +252,27 @@ def _check_resumable(run_dir: pathlib.Path, config: RLConfig) -> None:
     rundir.refuse_other_settings(run_dir, "a run", saved, mine, may_change=may_change)
 
 
-def make_env(config: RLConfig, evaluation: bool = False, encoder: Encoder | None = None):
+def make_env(
+    config: RLConfig,
+    evaluation: bool = False,
+    encoder: Encoder | None = None,
+    validation: bool = False,
+):
     """The training environment, or (``evaluation``) the held-out one: for scripted scenes
-    the seeds ``EVAL_SEEDS``, ``EVAL_SEEDS + 1``, ... in turn (never a training seed); for
-    demo scenes the validation demos (training takes the test demos). ``encoder``: an
+    the seeds ``EVAL_SEEDS``, ``EVAL_SEEDS + 1``, ... in turn (never a training seed), or
+    with ``validation`` (the curve of a run that selects on it) ``VALIDATION_SEEDS``, ...;
+    for demo scenes the validation demos (training takes the test demos). ``encoder``: an
     already loaded :class:`clfd.embed.Encoder` of ``config.encoder`` to share (the envs of
     one run use one copy), else it is loaded."""
     seeds = None
-    if config.scenes == "scripted" and evaluation:
+    if config.scenes == "scripted" and validation:
+        seeds = [VALIDATION_SEEDS + k for k in range(config.curve_scenes)]
+    elif config.scenes == "scripted" and evaluation:
         seeds = [EVAL_SEEDS + k for k in range(max(config.eval_episodes, config.curve_scenes))]
     return PandaPickPlaceEnv(
         config.data,
         encoder=encoder or config.encoder or None,
-        config=config.env_config(goal_split="val" if evaluation else "test"),
+        config=config.env_config(goal_split="val" if evaluation or validation else "test"),
         seeds=seeds,
         robot_urdf=config.robot_urdf or None,
     )
@@ -439,7 +461,8 @@ def _add_demo_episodes(
 
 class EpisodeLog(BaseCallback):
     """Appends one row per finished episode to episodes.csv; saves checkpoints, which
-    carry the rows too (a kill between the two files loses no episode's row)."""
+    carry the rows too (a kill between the two files loses no episode's row), the held-out
+    curve and, with ``select``, the policy at its best point so far."""
 
     def __init__(
         self,
@@ -454,6 +477,9 @@ class EpisodeLog(BaseCallback):
         self.rows: list[dict[str, Any]] = rows
         self.curve: list[dict[str, Any]] = curve  # held-out points, see measure()
         self.curve_every, self.curve_scenes, self.eval_env = 0, 0, None
+        self.select = False
+        # With select: {"episode", "env_steps", "success_rate", "policy"} of the best point.
+        self.selected: dict[str, Any] | None = None
         self.reward: np.ndarray | None = None  # per environment, the running episode's
         self.steps: np.ndarray | None = None
         self.bar = tqdm(
@@ -506,14 +532,18 @@ class EpisodeLog(BaseCallback):
         """One point of the held-out curve: the deterministic policy (no exploration
         noise) on the same curve_scenes held-out scenes every time."""
         evaluation = evaluate_policy(self.model, self.eval_env, self.curve_scenes, 10_000)
-        self.curve.append(
-            {
-                "episode": len(self.rows),
-                "env_steps": sum(r["steps"] for r in self.rows),
-                "success_rate": evaluation["success_rate"],
-                "mean_reward": evaluation["mean_reward"],
-            }
-        )
+        point = {
+            "episode": len(self.rows),
+            "env_steps": sum(r["steps"] for r in self.rows),
+            "success_rate": evaluation["success_rate"],
+            "mean_reward": evaluation["mean_reward"],
+        }
+        self.curve.append(point)
+        if self.select and (
+            self.selected is None or point["success_rate"] > self.selected["success_rate"]
+        ):
+            policy = {k: v.detach().clone() for k, v in self.model.policy.state_dict().items()}
+            self.selected = {**point, "policy": policy}
 
     def save(self) -> None:
         path = self.path
@@ -531,6 +561,8 @@ class EpisodeLog(BaseCallback):
             os.replace(curve.with_name("heldout.csv.partial"), curve)
         if self.checkpoint is not None:
             state = {**_agent_state(self.model), "episodes": self.rows, "curve": self.curve}
+            if self.selected is not None:
+                state["selected"] = self.selected
             _save_tensors(state, self.checkpoint)
         os.replace(tmp, path)
 
@@ -538,6 +570,21 @@ class EpisodeLog(BaseCallback):
 # The rows a checkpoint carries beside the agent: episodes.csv's and the held-out curve's.
 EPISODE_FIELDS = {"episode": int, "steps": int, "reward": float, "success": int, "scene_seed": int}
 CURVE_FIELDS = {"episode": int, "env_steps": int, "success_rate": float, "mean_reward": float}
+
+
+def _checkpointed_selection(state: dict[str, Any], path: pathlib.Path) -> dict[str, Any] | None:
+    """The best curve point so far and its policy (``select``), or None before the first."""
+    selected = state.get("selected")
+    if selected is None:
+        return None
+    try:
+        point = {k: kind(selected[k]) for k, kind in CURVE_FIELDS.items()}
+        policy = dict(selected["policy"])
+        if not all(isinstance(v, torch.Tensor) for v in policy.values()):
+            raise TypeError("a policy of other than tensors")
+    except (KeyError, TypeError, ValueError) as e:
+        raise DataError(f"{path} is not a checkpoint of this run ({e!r})") from None
+    return {**point, "policy": policy}
 
 
 def _checkpointed_rows(
@@ -643,13 +690,15 @@ def _replay_rows(state: dict[str, Any], path: pathlib.Path) -> int:
         raise DataError(f"{path} is not a checkpoint of this run ({e!r})") from None
 
 
-def load_agent(run_dir: str | os.PathLike[str]):
-    """The trained agent of a finished run (its ``policy.pt`` in a model built from its
-    ``config.json``), for :func:`evaluate_policy` or ``model.predict``; the run's data set and
-    encoder must be where the config says.
+def load_agent(run_dir: str | os.PathLike[str], selected: bool = False):
+    """The trained agent of a finished run (its ``policy.pt``, or with ``selected`` its
+    ``policy-selected.pt``, in a model built from its ``config.json``), for
+    :func:`evaluate_policy` or ``model.predict``; the run's data set and encoder must be where
+    the config says.
 
     Raises:
-        FileNotFoundError: the run has no ``policy.pt`` (not finished).
+        FileNotFoundError: the run has no ``policy.pt`` (not finished; ``policy-selected.pt``:
+            or not run with select).
         DataError: the files are not the run's (crafted, truncated, another run's).
     """
     run_dir = pathlib.Path(run_dir)
@@ -663,13 +712,12 @@ def load_agent(run_dir: str | os.PathLike[str]):
     config.progress = False
     env = make_env(config)
     model = _build_model(config, env, env.max_steps, buffer_size=1)
-    state = rundir.load_tensors(run_dir / "policy.pt")
+    path = run_dir / ("policy-selected.pt" if selected else "policy.pt")
+    state = rundir.load_tensors(path)
     try:
         model.policy.load_state_dict(state["policy"])
     except (KeyError, TypeError, RuntimeError) as e:
-        raise DataError(
-            f"{run_dir / 'policy.pt'} is not this run's policy ({rundir.one_line(e)})"
-        ) from None
+        raise DataError(f"{path} is not this run's policy ({rundir.one_line(e)})") from None
     return model
 
 
@@ -833,11 +881,19 @@ def _train_agent(config: RLConfig) -> dict[str, Any]:
             for _ in range(min(config.lockstep_envs, scenes))
         ]
     )
+    curve_env = eval_env  # the curve's scenes: the first test scenes, or validation ones
+    if config.select:
+        curve_env = VectorPandaEnv(
+            [
+                make_env(config, validation=True, encoder=single.encoder)
+                for _ in range(min(config.lockstep_envs, config.curve_scenes))
+            ]
+        )
     with rundir.exclusive(run_dir, "clfd rl"):
         _check_resumable(run_dir, config)  # again: another writer may have been before us
         if (run_dir / "result.json").exists():
             return _read_result(run_dir / "result.json")
-        return _train_holding_the_run(config, run_dir, single, env, eval_env)
+        return _train_holding_the_run(config, run_dir, single, env, eval_env, curve_env)
 
 
 def _precision_of(encoder: Encoder | None) -> str | None:
@@ -852,7 +908,9 @@ def _read_result(path: pathlib.Path) -> dict[str, Any]:
     return result
 
 
-def _train_holding_the_run(config: RLConfig, run_dir: pathlib.Path, single, env, eval_env):
+def _train_holding_the_run(
+    config: RLConfig, run_dir: pathlib.Path, single, env, eval_env, curve_env
+):
     rundir.write_json(run_dir / "config.json", dataclasses.asdict(config))
     started = time.perf_counter()
 
@@ -860,10 +918,12 @@ def _train_holding_the_run(config: RLConfig, run_dir: pathlib.Path, single, env,
     _refuse_pickled_checkpoints(run_dir)
     episodes: list[dict[str, Any]] = []
     curve: list[dict[str, Any]] = []
+    selected = None
     if checkpoint.exists():
         state = rundir.load_tensors(checkpoint)
         episodes = _checkpointed_rows(state, "episodes", EPISODE_FIELDS, checkpoint)
         curve = _checkpointed_rows(state, "curve", CURVE_FIELDS, checkpoint)
+        selected = _checkpointed_selection(state, checkpoint) if config.select else None
         rows = _replay_rows(state, checkpoint)  # per environment
         model = _build_model(config, env, single.max_steps, rows * config.envs)
         _restore_agent(model, state, checkpoint)
@@ -898,8 +958,9 @@ def _train_holding_the_run(config: RLConfig, run_dir: pathlib.Path, single, env,
     log.curve_every, log.curve_scenes, log.eval_env = (
         config.curve_every,
         config.curve_scenes,
-        eval_env,
+        curve_env,
     )
+    log.select, log.selected = config.select, selected
     remaining = config.episodes - len(log.rows)
     board = sb3_logger(run_dir, config.tensorboard)
     model.set_logger(board)
@@ -918,7 +979,23 @@ def _train_holding_the_run(config: RLConfig, run_dir: pathlib.Path, single, env,
     train_seconds = time.perf_counter() - started
 
     evaluation = evaluate_policy(model, eval_env, config.eval_episodes, seed=10_000)
+    chosen = None
+    if config.select and log.selected is not None:
+        chosen = {k: v for k, v in log.selected.items() if k != "policy"}
+        _save_tensors({"policy": log.selected["policy"]}, run_dir / "policy-selected.pt")
+        try:
+            model.policy.load_state_dict(log.selected["policy"])
+        except (RuntimeError, KeyError) as e:  # a checkpoint's, checked only here
+            raise DataError(
+                f"{checkpoint}'s selected policy is not this run's ({rundir.one_line(e)})"
+            ) from None
+        picked = evaluate_policy(model, eval_env, config.eval_episodes, seed=10_000)
+        chosen.update(
+            eval_success_rate=picked["success_rate"], eval_mean_reward=picked["mean_reward"]
+        )
     eval_env.close()
+    if curve_env is not eval_env:
+        curve_env.close()
     rewards = [r["reward"] for r in log.rows]
     result = {
         "stage": config.stage,
@@ -943,6 +1020,9 @@ def _train_holding_the_run(config: RLConfig, run_dir: pathlib.Path, single, env,
         "env_steps_per_s": sum(r["steps"] for r in log.rows) / max(train_seconds, 1e-9),
         "rewards": rewards,
         "heldout_curve": log.curve,
+        # With select: the curve's best point (on validation scenes) and that policy's test
+        # figures, beside the final policy's above.
+        "selected": chosen,
     }
     label = (
         pathlib.Path(config.encoder).parent.name if config.encoder else f"oracle ({config.goal})"

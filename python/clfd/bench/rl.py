@@ -20,7 +20,10 @@ and reuses finished agents (a smaller ``--seeds`` reuses the first seeds); ``--j
 agents at once, each in its own process on one torch thread (the same results as one after
 another: the runs are seeded and independent). Prints a Markdown
 table and writes ``results.json`` (``results-sac.json`` for SAC; a stage run on its own adds
-to the other stages' table) and ``success-<stage>.png`` to ``--out``. The README's "What
+to the other stages' table) and ``success-<stage>.png`` to ``--out``. ``--select`` also keeps
+each agent's policy at its held-out curve's best point, the curve then measured on validation
+scenes apart from the test scenes, and reports that policy's test success beside the final
+one's (its runs and files take a ``-select`` suffix: another protocol). The README's "What
 learns" section has the figures and what was tried.
 """
 
@@ -179,6 +182,11 @@ def main(argv: list[str] | None = None) -> dict[str, Any]:
         help="episodes between held-out evaluations of the curve (default: episodes / 6)",
     )  # fmt: skip
     parser.add_argument("--curve-scenes", type=int, default=20, help="held-out scenes per point")
+    parser.add_argument(
+        "--select", action="store_true",
+        help="also evaluate each agent's policy at its curve's best point (the curve then on "
+        "validation scenes, apart from the test scenes)",
+    )  # fmt: skip
     parser.add_argument("--scenes", default="scripted", choices=["scripted", "demos"])
     parser.add_argument("--actions", default="end_effector", choices=["end_effector", "joint"])
     parser.add_argument(
@@ -211,7 +219,9 @@ def main(argv: list[str] | None = None) -> dict[str, Any]:
     if args.jobs < 1:
         parser.error(f"--jobs must be at least 1, got {args.jobs}")
     args.agents = args.agents.split(",")
-    suffix = "" if args.algorithm == "ddpg" else f"-{args.algorithm}"
+    suffix = ("" if args.algorithm == "ddpg" else f"-{args.algorithm}") + (
+        "-select" if args.select else ""
+    )
     if args.curve_every is None:
         args.curve_every = max(1, args.episodes // 6)
     unknown = sorted(set(args.agents) - {"oracle", *METHODS})
@@ -268,6 +278,7 @@ def main(argv: list[str] | None = None) -> dict[str, Any]:
                         eval_episodes=args.eval_episodes,
                         curve_every=args.curve_every,
                         curve_scenes=args.curve_scenes,
+                        select=args.select,
                         demo_episodes=demo_episodes,
                         demo_cloning=(
                             args.demo_cloning if demo_episodes and args.algorithm == "ddpg" else 0.0
@@ -324,6 +335,22 @@ def main(argv: list[str] | None = None) -> dict[str, Any]:
                 f"{', '.join(f'{100 * s:.0f}' for s in row['train_success_last_100'])} | "
                 f"{row['env_steps_per_s']:.0f} |"
             )
+    if args.select:
+        print("\nThe policy at each curve's best point (chosen on validation scenes), on the test")
+        print("scenes:\n\n| stage | setting | agent | held-out success (95 % CI) | per seed |"
+              " at episode |\n|---|---|---|---|---|---|")  # fmt: skip
+        for stage, rows in results["stages"].items():
+            for row in rows.values():
+                if "selected_eval_success" not in row:
+                    continue
+                low, high = row["selected_interval"]
+                print(
+                    f"| {stage} | {row['setting']} | {row['agent']} | "
+                    f"{100 * row['selected_eval_success']:.0f} % [{100 * low:.0f}, "
+                    f"{100 * high:.0f}] of {row['eval_episodes']} | "
+                    f"{', '.join(f'{100 * s:.0f}' for s in row['selected_per_seed'])} | "
+                    f"{', '.join(str(e) for e in row['selected_episode'])} |"
+                )
     print(
         "\nBox position (x, y) read off the embeddings of approach frames, R^2 of a ridge "
         "probe on held-out demos: " + ", ".join(f"{m.upper()} {r:.2f}" for m, r in probes.items())
@@ -386,22 +413,42 @@ def train_agents(configs: list[RLConfig], jobs: int) -> dict[str, dict[str, Any]
     return results
 
 
+def _pooled(rates: list[float], episodes: list[int]) -> tuple[float, list[float]]:
+    """Success pooled over seeds x scenes, and the Wilson interval of the pooled count."""
+    successes = sum(round(rate * n) for rate, n in zip(rates, episodes, strict=True))
+    n = sum(episodes)
+    low, high = (max(0.0, v / 100) for v in wilson_interval(successes, n))  # fractions
+    return successes / max(n, 1), [low, high]
+
+
 def _row(setting: str, agent: str, runs: list[dict[str, Any]]) -> dict[str, Any]:
     """Held-out success of one agent over its seeds: pooled over seeds x scenes, with the
-    Wilson interval of the pooled count (the per-seed rates beside it show the spread)."""
-    successes = sum(round(r["eval_success_rate"] * r["eval_episodes"]) for r in runs)
-    n = sum(r["eval_episodes"] for r in runs)
-    low, high = (max(0.0, v / 100) for v in wilson_interval(successes, n))  # fractions
+    Wilson interval of the pooled count (the per-seed rates beside it show the spread); with
+    --select the same of the policies its curves selected."""
+    episodes = [r["eval_episodes"] for r in runs]
+    success, interval = _pooled([r["eval_success_rate"] for r in runs], episodes)
+    selected = {}
+    if all(r.get("selected") for r in runs):
+        chosen = [r["selected"] for r in runs]
+        rate, low_high = _pooled([c["eval_success_rate"] for c in chosen], episodes)
+        selected = {
+            "selected_eval_success": rate,
+            "selected_interval": low_high,
+            "selected_per_seed": [c["eval_success_rate"] for c in chosen],
+            "selected_episode": [c["episode"] for c in chosen],
+            "selected_curve_success": [c["success_rate"] for c in chosen],
+        }
     return {
         "setting": setting,
         "agent": agent,
-        "eval_success": successes / max(n, 1),
-        "interval": [low, high],
-        "eval_episodes": n,
+        "eval_success": success,
+        "interval": interval,
+        "eval_episodes": sum(episodes),
         "per_seed": [r["eval_success_rate"] for r in runs],
         "train_success_last_100": [r["train_success_last_100"] for r in runs],
         "env_steps": int(np.mean([r["env_steps"] for r in runs])),
         "env_steps_per_s": float(np.mean([r["env_steps_per_s"] for r in runs])),
+        **selected,
     }
 
 
