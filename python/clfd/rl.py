@@ -1029,7 +1029,10 @@ def _train_holding_the_run(
     )
     plot_rewards({label: rewards}, run_dir / "rewards.png", f"{config.stage} stage")
     if log.curve:
-        _plot_heldout({label: [log.curve]}, run_dir / "heldout.png", f"{config.stage} stage")
+        scenes = "validation scenes" if config.select else "first test scenes"
+        _plot_heldout(
+            {label: [log.curve]}, run_dir / "heldout.png", f"{config.stage} stage, {scenes}"
+        )
     rundir.write_json(run_dir / "result.json", result)
     for leftover in (checkpoint, run_dir / "demos.npz"):
         leftover.unlink(missing_ok=True)  # the run is complete: policy.pt is what stays

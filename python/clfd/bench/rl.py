@@ -126,10 +126,12 @@ def _plot(
     training: dict[str, list[tuple[np.ndarray, np.ndarray]]],
     path: pathlib.Path,
     title: str,
+    curve_scenes: str,
 ) -> None:
-    """Two panels: held-out success of the deterministic policy against env steps (mean over
-    seeds, band from the lowest to the highest seed), and the training episodes' running
-    success (with exploration noise: what the agent experienced, not what it can do)."""
+    """Two panels: held-out success of the deterministic policy on ``curve_scenes`` against
+    env steps (mean over seeds, band from the lowest to the highest seed), and the training
+    episodes' running success (with exploration noise: what the agent experienced, not what
+    it can do)."""
     from clfd.plots import pyplot
 
     plt = pyplot()
@@ -146,7 +148,7 @@ def _plot(
         for j, (steps, success) in enumerate(runs):
             right.plot(steps, success, color=f"C{k}", alpha=0.8, label=label if j == 0 else None)
     left.set_ylim(-0.02, 1.02)
-    for ax, name in ((left, "held-out success (deterministic policy)"),
+    for ax, name in ((left, f"held-out success (deterministic policy, {curve_scenes})"),
                      (right, "training success (last 50 episodes, with noise)")):  # fmt: skip
         ax.set_xlabel("env steps")
         ax.set_title(name, fontsize=10)
@@ -308,7 +310,8 @@ def main(argv: list[str] | None = None) -> dict[str, Any]:
             else f"every agent the {args.observation}"
         )
         name = f"{args.algorithm.upper()} + HER, {stage} stage, {seen} observation"
-        _plot(heldout, curves, out / f"success-{stage}{suffix}.png", name)
+        scenes = "validation scenes" if args.select else "first test scenes"
+        _plot(heldout, curves, out / f"success-{stage}{suffix}.png", name, scenes)
         results["stages"][stage] = rows
     results["wall_s"] = time.perf_counter() - started
     _keep_other_stages(out / f"results{suffix}.json", results)
