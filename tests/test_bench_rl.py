@@ -86,3 +86,19 @@ def test_select_writes_its_own_table_with_the_selected_policies_beside_the_final
     assert row["selected_episode"] == [run["selected"]["episode"]]
     assert 0 <= row["selected_interval"][0] <= row["selected_eval_success"]
     assert (tmp_path / "pick/demos/oracle-select-s0/policy-selected.pt").exists()
+
+
+def test_a_stage_run_on_its_own_keeps_the_other_stages_mean_goal_contrast(
+    tmp_path: pathlib.Path,
+) -> None:
+    """XIRL's goal contrast is per stage: `--stages place` after `--stages pick` keeps pick's."""
+    path = tmp_path / "results.json"
+    args = {"stages": "pick", "agents": "clfd", "goal_embedding": "mean"}
+    earlier = {"args": args, "box_probe_r2": {}, "stages": {"pick": {}},
+               "mean_goal_contrast": {"clfd": {"pick": 0.5}}}  # fmt: skip
+    path.write_text(json.dumps(earlier))
+    results = {"args": {**args, "stages": "place"}, "box_probe_r2": {}, "stages": {"place": {}},
+               "mean_goal_contrast": {"clfd": {"place": 0.9}}}  # fmt: skip
+    bench_rl._keep_other_stages(path, results)
+    assert results["mean_goal_contrast"] == {"clfd": {"pick": 0.5, "place": 0.9}}
+    assert results["args"]["stages"] == "pick,place"

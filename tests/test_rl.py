@@ -829,6 +829,32 @@ def test_xirls_goal_is_the_mean_of_the_training_demos_ends_and_a_start_is_reward
         _env(small_demos, encoder=encoder, goal_embedding="last")
 
 
+def test_mean_goal_contrast_compares_the_held_out_demos_stage_ends_and_starts_with_the_goal(
+    small_demos, encoder
+):
+    # #29: XIRL's reward failed on place (0-5 %); its one goal is as far from a held-out
+    # demo's successful end as from its start. The figure is the held-out demos', not the
+    # training demos' that make the goal.
+    env = _env(small_demos, encoder=encoder, goal_embedding="mean", distance="normalised")
+    infos = env.store.demos()
+    held_out = [d for d, info in enumerate(infos) if info["split"] != "train"]
+    assert held_out and len(held_out) < len(infos)
+    to_end, to_start = [], []
+    for demo in held_out:
+        start, end = goal_frames(env.store, demo, "pick")
+        frames = np.stack([env.store.read_frame(demo, f, "front") for f in (start, end)])
+        embeddings = env.encoder(frames)
+        embeddings /= np.linalg.norm(embeddings, axis=1, keepdims=True)
+        goal = env.reset(seed=0)[0]["desired_goal"]
+        to_start.append(np.linalg.norm(embeddings[0] - goal))
+        to_end.append(np.linalg.norm(embeddings[1] - goal))
+    expected = float(np.mean(np.array(to_end) / np.array(to_start)))
+    assert env.mean_goal_contrast() == pytest.approx(expected, rel=1e-4)
+    assert 0.0 < expected < 3.0
+    with pytest.raises(InvalidInputError, match="needs goal_embedding='mean'"):
+        _env(small_demos, encoder=encoder).mean_goal_contrast()
+
+
 def test_sac_with_her_trains_resumes_with_its_entropy_coefficient_and_loads(
     small_demos, tmp_path, monkeypatch
 ):

@@ -597,20 +597,47 @@ class PandaPickPlaceEnv(gym.Env):
         norms = np.linalg.norm(embeddings, axis=-1, keepdims=True)
         return (embeddings / np.maximum(norms, 1e-12)).astype(np.float32)
 
-    def _training_goal(self) -> tuple[np.ndarray, float]:
-        """XIRL's goal: the mean over the training demos of their stage-end frame's embedding
-        (in the goal space), and the reward scale that makes a stage start about -1."""
-        demos = FrameIndex(self.store, "train").demos
+    def _stage_ends(self, demos: Sequence[int]) -> tuple[np.ndarray, np.ndarray]:
+        """The embeddings (in the goal space) of the stage's first and last frame in each of
+        ``demos``."""
         assert self.encoder is not None
-        ends, starts = [], []
+        starts, ends = [], []
         for demo in demos:
             start, end = goal_frames(self.store, demo, self.stage)
             starts.append(self.store.read_frame(demo, start, self.camera))
             ends.append(self.store.read_frame(demo, end, self.camera))
-        goal = self._goal_space(self._goal_space(self.encoder(np.stack(ends))).mean(0))
-        start = self._goal_space(self.encoder(np.stack(starts)))
+        return (
+            self._goal_space(self.encoder(np.stack(starts))),
+            self._goal_space(self.encoder(np.stack(ends))),
+        )
+
+    def _training_goal(self) -> tuple[np.ndarray, float]:
+        """XIRL's goal: the mean over the training demos of their stage-end frame's embedding
+        (in the goal space), and the reward scale that makes a stage start about -1."""
+        start, ends = self._stage_ends(FrameIndex(self.store, "train").demos)
+        goal = self._goal_space(ends.mean(0))
         scale = 1.0 / max(float(np.linalg.norm(start - goal, axis=-1).mean()), 1e-6)
         return goal, scale
+
+    def mean_goal_contrast(self) -> float:
+        """How well XIRL's one goal tells a held-out demo's stage end from its start: the mean
+        over the demos outside the training split of ``d(end, goal) / d(start, goal)`` in the
+        goal space. 0: every end is the goal; 1: the goal is as far from the ends as from the
+        starts, so its reward does not say where the stage ends (the paper's goal, each
+        scene's own stage end, is 0 on its own demo by construction)."""
+        if self._mean_goal is None:
+            raise InvalidInputError("mean_goal_contrast needs goal_embedding='mean'")
+        held_out = [
+            d
+            for d, info in enumerate(self._infos)
+            if info["split"] != "train" and info["has_robot_state"]
+        ]
+        if not held_out:
+            raise DataError(f"{self.store.path}: no demos outside the training split")
+        starts, ends = self._stage_ends(held_out)
+        to_end = np.linalg.norm(ends - self._mean_goal, axis=-1)
+        to_start = np.linalg.norm(starts - self._mean_goal, axis=-1)
+        return float(np.mean(to_end / np.maximum(to_start, 1e-12)))
 
     def _desired_goal(self, scene: Scene) -> np.ndarray:
         return self.goal.desired(scene)

@@ -111,6 +111,31 @@ def box_probe(checkpoint: str, data_path: pathlib.Path, camera: str, untrained: 
     return float(1.0 - residual / ((y[~fit] - y[fit].mean(0)) ** 2).sum())
 
 
+def mean_goal_contrasts(
+    checkpoints: dict[str, str], data_path: pathlib.Path, stages: list[str], args
+) -> dict[str, dict[str, float]]:
+    """Per method and stage, how well XIRL's one goal tells a held-out demo's stage end from
+    its start (:meth:`clfd.env.PandaPickPlaceEnv.mean_goal_contrast`: 1, the goal's reward
+    does not say where the stage ends), in the goal space the runs reward in."""
+    from clfd.env import PandaPickPlaceEnv
+
+    contrasts: dict[str, dict[str, float]] = {}
+    for method, checkpoint in checkpoints.items():
+        for stage in stages:
+            env = PandaPickPlaceEnv(
+                str(data_path),
+                encoder=checkpoint,
+                stage=stage,
+                camera=args.camera,
+                goal_embedding="mean",
+                distance=args.distance,
+                precision=args.precision,
+            )
+            contrasts.setdefault(method, {})[stage] = env.mean_goal_contrast()
+            env.close()
+    return contrasts
+
+
 def _curve(run_dir: pathlib.Path, window: int = 50) -> tuple[np.ndarray, np.ndarray]:
     """(cumulative env steps, running success rate over the last ``window`` episodes)."""
     with open(run_dir / "episodes.csv") as f:
@@ -255,6 +280,10 @@ def main(argv: list[str] | None = None) -> dict[str, Any]:
         probes["untrained"] = box_probe(first, data_path, args.camera, untrained=True)
 
     results: dict[str, Any] = {"args": vars(args), "box_probe_r2": probes, "stages": {}}
+    if args.goal_embedding == "mean":
+        results["mean_goal_contrast"] = mean_goal_contrasts(
+            checkpoints, data_path, args.stages.split(","), args
+        )
     runs = {}  # (stage, setting, agent) -> the seeds' configs
     for stage in args.stages.split(","):
         for setting in settings:
@@ -358,6 +387,12 @@ def main(argv: list[str] | None = None) -> dict[str, Any]:
         "\nBox position (x, y) read off the embeddings of approach frames, R^2 of a ridge "
         "probe on held-out demos: " + ", ".join(f"{m.upper()} {r:.2f}" for m, r in probes.items())
     )
+    for method, stages in results.get("mean_goal_contrast", {}).items():
+        print(
+            f"XIRL's mean goal, {method.upper()}: d(held-out stage end, goal) / d(start, goal) "
+            + ", ".join(f"{stage} {c:.2f}" for stage, c in stages.items())
+            + " (1: the goal does not tell them apart)"
+        )
     return results
 
 
@@ -383,6 +418,12 @@ def _keep_other_stages(path: pathlib.Path, results: dict[str, Any]) -> None:
     stages = {**earlier.get("stages", {}), **results["stages"]}
     results["stages"] = stages
     results["box_probe_r2"] = {**earlier.get("box_probe_r2", {}), **results["box_probe_r2"]}
+    if "mean_goal_contrast" in results:
+        earlier_contrast = earlier.get("mean_goal_contrast", {})
+        results["mean_goal_contrast"] = {
+            m: {**earlier_contrast.get(m, {}), **results["mean_goal_contrast"].get(m, {})}
+            for m in dict.fromkeys([*earlier_contrast, *results["mean_goal_contrast"]])
+        }
     results["args"] = {**results["args"], "stages": ",".join(stages)}
 
 
