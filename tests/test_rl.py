@@ -839,16 +839,18 @@ def test_mean_goal_contrast_compares_the_held_out_demos_stage_ends_and_starts_wi
     infos = env.store.demos()
     held_out = [d for d, info in enumerate(infos) if info["split"] != "train"]
     assert held_out and len(held_out) < len(infos)
-    to_end, to_start = [], []
-    for demo in held_out:
-        start, end = goal_frames(env.store, demo, "pick")
-        frames = np.stack([env.store.read_frame(demo, f, "front") for f in (start, end)])
-        embeddings = env.encoder(frames)
+    goal = env.reset(seed=0)[0]["desired_goal"]
+    bounds = [goal_frames(env.store, demo, "pick") for demo in held_out]
+    distances = []
+    for which in (0, 1):  # the starts in one batch, the ends in another, as the env encodes
+        frames = [
+            env.store.read_frame(d, b[which], "front")
+            for d, b in zip(held_out, bounds, strict=True)
+        ]
+        embeddings = env.encoder(np.stack(frames))  # bf16 may differ with the batch: keep it
         embeddings /= np.linalg.norm(embeddings, axis=1, keepdims=True)
-        goal = env.reset(seed=0)[0]["desired_goal"]
-        to_start.append(np.linalg.norm(embeddings[0] - goal))
-        to_end.append(np.linalg.norm(embeddings[1] - goal))
-    expected = float(np.mean(np.array(to_end) / np.array(to_start)))
+        distances.append(np.linalg.norm(embeddings - goal, axis=1))
+    expected = float(np.mean(distances[1] / distances[0]))
     assert env.mean_goal_contrast() == pytest.approx(expected, rel=1e-4)
     assert 0.0 < expected < 3.0
     with pytest.raises(InvalidInputError, match="needs goal_embedding='mean'"):
