@@ -102,3 +102,16 @@ def test_a_stage_run_on_its_own_keeps_the_other_stages_mean_goal_contrast(
     bench_rl._keep_other_stages(path, results)
     assert results["mean_goal_contrast"] == {"clfd": {"pick": 0.5, "place": 0.9}}
     assert results["args"]["stages"] == "pick,place"
+
+
+def test_sac_runs_and_says_they_have_no_cloning_loss(
+    small_demos: str, tmp_path: pathlib.Path, capsys: pytest.CaptureFixture[str]
+) -> None:
+    """The demos setting's cloning loss is DDPG's: SAC's runs had none while the table's header
+    said "cloning 1.0"."""
+    bench_rl.main(
+        ["--data", small_demos, "--out", str(tmp_path), *TINY, "--seeds", "1", "--algorithm", "sac"]
+    )
+    run = json.loads((tmp_path / "pick/demos/oracle-sac-s0/result.json").read_text())
+    assert run["algorithm"] == "sac" and run["demo_cloning"] == 0.0
+    assert "no cloning loss" in capsys.readouterr().out

@@ -775,6 +775,39 @@ def test_select_keeps_the_policy_of_the_curves_best_validation_point_through_a_k
         RLConfig(data=small_demos, goal="box", select=True).validate()  # no curve
 
 
+def test_select_does_not_evaluate_the_final_policy_twice_when_it_is_the_best_point(
+    small_demos, tmp_path, monkeypatch
+):
+    # #29: with select, a run whose best curve point was its last evaluated the same policy on
+    # the same 100 test scenes twice (a minute or more of a bench run).
+    import clfd.rl
+    from clfd.env import VALIDATION_SEEDS
+
+    real, on_test, on_validation = clfd.rl.evaluate_policy, [], []
+
+    def rising_curve(model, env, episodes, seed):  # every curve point beats the one before
+        result = real(model, env, episodes, seed)
+        first = env.envs[0] if hasattr(env, "envs") else env
+        if first.seeds[0] == VALIDATION_SEEDS:
+            on_validation.append(episodes)
+            return {**result, "success_rate": len(on_validation) / 10}
+        on_test.append(episodes)
+        return result
+
+    monkeypatch.setattr(clfd.rl, "evaluate_policy", rising_curve)
+    config = RLConfig(
+        data=small_demos, goal="box", robot_urdf="", out=str(tmp_path / "run"), episodes=4,
+        max_steps=8, learning_starts=4, batch_size=8, eval_episodes=2, curve_every=2,
+        curve_scenes=2, select=True, progress=False, tensorboard=False,
+    )  # fmt: skip
+    result = train_agent(config)
+    chosen = result["selected"]
+    assert chosen["episode"] == result["heldout_curve"][-1]["episode"] == 4
+    assert on_test == [2]  # the final policy, once
+    assert chosen["eval_success_rate"] == result["eval_success_rate"]
+    assert chosen["eval_mean_reward"] == result["eval_mean_reward"]
+
+
 def test_every_agent_can_see_the_same_state_so_that_only_the_reward_differs(small_demos, encoder):
     # #29: the oracle saw the box and was rewarded by the true distance, an embedding agent
     # saw only the embedding: two differences at once. observation="state" gives both the

@@ -572,6 +572,10 @@ EPISODE_FIELDS = {"episode": int, "steps": int, "reward": float, "success": int,
 CURVE_FIELDS = {"episode": int, "env_steps": int, "success_rate": float, "mean_reward": float}
 
 
+def _same_tensors(a: dict[str, Any], b: dict[str, Any]) -> bool:
+    return a.keys() == b.keys() and all(torch.equal(a[k], b[k]) for k in a)
+
+
 def _checkpointed_selection(state: dict[str, Any], path: pathlib.Path) -> dict[str, Any] | None:
     """The best curve point so far and its policy (``select``), or None before the first."""
     selected = state.get("selected")
@@ -975,7 +979,8 @@ def _train_holding_the_run(
     # else: killed after its last checkpoint, which holds every episode: nothing to redo (the
     # logger, never started, used to fail here on every rerun).
     board.close()
-    _save_tensors({"policy": model.policy.state_dict()}, run_dir / "policy.pt")
+    final_policy = {k: v.detach().clone() for k, v in model.policy.state_dict().items()}
+    _save_tensors({"policy": final_policy}, run_dir / "policy.pt")
     train_seconds = time.perf_counter() - started
 
     evaluation = evaluate_policy(model, eval_env, config.eval_episodes, seed=10_000)
@@ -989,7 +994,12 @@ def _train_holding_the_run(
             raise DataError(
                 f"{checkpoint}'s selected policy is not this run's ({rundir.one_line(e)})"
             ) from None
-        picked = evaluate_policy(model, eval_env, config.eval_episodes, seed=10_000)
+        # The best point is often the final policy: its test figures are already measured.
+        picked = (
+            evaluation
+            if _same_tensors(log.selected["policy"], final_policy)
+            else evaluate_policy(model, eval_env, config.eval_episodes, seed=10_000)
+        )
         chosen.update(
             eval_success_rate=picked["success_rate"], eval_mean_reward=picked["mean_reward"]
         )

@@ -311,9 +311,7 @@ def main(argv: list[str] | None = None) -> dict[str, Any]:
                         curve_scenes=args.curve_scenes,
                         select=args.select,
                         demo_episodes=demo_episodes,
-                        demo_cloning=(
-                            args.demo_cloning if demo_episodes and args.algorithm == "ddpg" else 0.0
-                        ),
+                        demo_cloning=demo_cloning(args) if demo_episodes else 0.0,
                         action_noise=args.action_noise,
                         seed=seed,
                         progress=args.progress and args.jobs == 1,
@@ -346,11 +344,13 @@ def main(argv: list[str] | None = None) -> dict[str, Any]:
     _keep_other_stages(out / f"results{suffix}.json", results)
     (out / f"results{suffix}.json").write_text(json.dumps(results, indent=2))
 
+    cloning = demo_cloning(args)
     print(
         f"\n## {args.algorithm.upper()} + HER: {args.episodes} episodes x {args.seeds} seeds "
         "per agent, "
         f"{args.actions} actions, {args.scenes} scenes, demos setting: {args.demo_episodes} demo "
-        f"episodes, cloning {args.demo_cloning}; action noise {args.action_noise}; "
+        f"episodes, {f'cloning {cloning}' if cloning else 'no cloning loss'}; "
+        f"action noise {args.action_noise}; "
         f"wall {results['wall_s'] / 60:.1f} min\n"
     )
     header = "| stage | setting | agent | held-out success (95 % CI) | per seed |"
@@ -394,6 +394,11 @@ def main(argv: list[str] | None = None) -> dict[str, Any]:
             + " (1: the goal does not tell them apart)"
         )
     return results
+
+
+def demo_cloning(args: argparse.Namespace) -> float:
+    """The demos setting's cloning-loss weight: DDPG's (Nair et al.); SAC has no cloning loss."""
+    return args.demo_cloning if args.algorithm == "ddpg" else 0.0
 
 
 # Arguments that may differ between invocations writing one results file, a stage each.
