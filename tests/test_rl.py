@@ -911,3 +911,32 @@ def test_sac_with_her_trains_resumes_with_its_entropy_coefficient_and_loads(
     assert type(agent).__name__ == "SAC"
     with pytest.raises(ValueError, match="demo_cloning is DDPG's"):
         RLConfig(data=small_demos, algorithm="sac", demo_episodes=2, demo_cloning=1.0).validate()
+
+
+def test_env_bench_counts_the_multiply_adds_of_convolutions_and_linear_layers():
+    from clfd.bench.env import _multiply_adds
+
+    network = torch.nn.Sequential(
+        torch.nn.Conv2d(3, 8, 3),  # 8 x 8 x 8 outputs of 3 * 3 * 3 each
+        torch.nn.Conv2d(8, 8, 1, groups=4),  # 8 x 8 x 8 outputs of 2 each
+        torch.nn.Flatten(),
+        torch.nn.Linear(512, 4),  # 4 outputs of 512 each
+    )
+    assert _multiply_adds(network, torch.zeros(2, 3, 10, 10)) == 2 * (512 * 27 + 512 * 2 + 4 * 512)
+
+
+def test_env_bench_ceiling_is_the_cores_over_one_env_steps_stages(small_demos, encoder):
+    import os
+
+    from clfd.bench.env import _describe_ceiling, _multiply_adds, ceiling
+
+    limit = ceiling(small_demos, encoder, "front", 8, 0.05)
+    cores = os.cpu_count()
+    assert limit["cores"] == cores and limit["share"] == -(-8 // cores)
+    stages = limit["physics"] + limit["render"] + limit["encode"] + limit["rest"]
+    assert min(limit["physics"], limit["render"], limit["encode"]) > 0 <= limit["rest"]
+    assert limit["steps_per_s"] == pytest.approx(cores / stages)
+    loaded = embed.Encoder.load(encoder)
+    size = loaded.config.image_size
+    assert limit["multiply_adds"] == _multiply_adds(loaded.model, torch.zeros(1, 3, size, size)) > 0
+    assert f"at most {limit['steps_per_s']:.0f} steps/s" in _describe_ceiling(limit, 8)

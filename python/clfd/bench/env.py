@@ -14,6 +14,13 @@ vectorised row runs twice: as the vector env steps now (the encoder fused and in
 channels_last, each core stepping, rendering and encoding its share of the envs) and as it
 did before (eager, contiguous, one thread-pool pass per stage and one encoder call on all
 images), the baseline of those changes.
+
+Last, the ceiling of the vector env on this machine: each stage of one env step timed alone on
+one core (physics with inverse kinematics, rendering one image, encoding a core's share of the
+images, with the encoder's multiply-adds and the rate its convolutions reach, and the rest of a
+step in Python), and the steps/s that the machine's cores would give if those stages of all
+envs overlapped perfectly. A target
+above the ceiling needs a cheaper encoder or faster arithmetic (bf16), not a better schedule.
 """
 
 from __future__ import annotations
@@ -53,6 +60,87 @@ def _rate(step, seconds: float, per_call: int = 1) -> float:
         step()
         count += per_call
     return count / (time.perf_counter() - start)
+
+
+def _multiply_adds(model: torch.nn.Module, x: torch.Tensor) -> int:
+    """Multiply-adds of one forward pass of ``model`` on ``x`` in its convolutions and linear
+    layers (all but a few per cent of a convolutional encoder's arithmetic)."""
+    total = 0
+
+    def count(module: torch.nn.Module, _inputs: tuple, out: torch.Tensor) -> None:
+        nonlocal total
+        if isinstance(module, torch.nn.Conv2d):
+            per_output = module.in_channels // module.groups * int(np.prod(module.kernel_size))
+        else:
+            per_output = module.in_features
+        total += out.numel() * per_output
+
+    hooks = [
+        m.register_forward_hook(count)
+        for m in model.modules()
+        if isinstance(m, torch.nn.Conv2d | torch.nn.Linear)
+    ]
+    try:
+        with torch.inference_mode():
+            model(x)
+    finally:
+        for hook in hooks:
+            hook.remove()
+    return total
+
+
+def ceiling(path: pathlib.Path, encoder: str, camera: str, envs: int, seconds: float) -> dict:
+    """Each stage of a vector env's step timed alone on one core (seconds an env step; the
+    rest: what a whole single-env step takes beyond physics, rendering and encoding), the
+    encoder's multiply-adds an image, and the steps/s of ``envs`` envs if the machine's cores
+    overlapped those stages perfectly."""
+    torch.set_num_threads(1)
+    env = PandaPickPlaceEnv(
+        path, encoder=encoder, camera=camera, max_steps=10**9, scenes="demos", precision="auto"
+    )
+    env.reset(seed=0)
+    rng = np.random.default_rng(1)
+    cores = os.cpu_count() or 1
+    share = -(-envs // cores)  # the images one core encodes per vector step
+
+    def action() -> np.ndarray:
+        return rng.uniform(-1, 1, 5).astype(np.float32)
+
+    physics = 1 / _rate(lambda: env._advance(action()), seconds)
+    render = 1 / _rate(env._frame, seconds)
+    frame = env._frame()
+    one_image = 1 / _rate(lambda: env.encoder(frame), seconds)
+    frames = np.concatenate([frame] * share)
+    encode = 1 / _rate(lambda: env.encoder(frames), seconds) / share
+    # The rest of a step (checks, observation, reward, info) is Python under the GIL.
+    step = 1 / _rate(lambda: env.step(action()), seconds)
+    rest = max(step - physics - render - one_image, 0.0)
+    x = env.encoder._preprocess_for(frames.shape[2])(frames[:1])
+    macs = _multiply_adds(env.encoder._fused_network(), x)
+    return {
+        "cores": cores,
+        "share": share,
+        "bf16": env.encoder.bf16,
+        "physics": physics,
+        "render": render,
+        "encode": encode,
+        "rest": rest,
+        "multiply_adds": macs,
+        "steps_per_s": cores / (physics + render + encode + rest),
+    }
+
+
+def _describe_ceiling(c: dict, envs: int) -> str:
+    return (
+        f"Ceiling of {envs} vectorised envs on {c['cores']} cores (each stage timed alone on one "
+        f"core; {'bf16' if c['bf16'] else 'fp32'} encoder): physics with inverse kinematics "
+        f"{c['physics'] * 1e3:.2f} ms, rendering {c['render'] * 1e3:.2f} ms, encoding "
+        f"{c['encode'] * 1e3:.2f} ms an env step ({c['multiply_adds'] / 1e6:.0f} M "
+        f"multiply-adds an image in batches of {c['share']}: "
+        f"{2 * c['multiply_adds'] / c['encode'] / 1e9:.0f} GFLOP/s on one core) and "
+        f"{c['rest'] * 1e3:.2f} ms of the rest (checks, observation, reward), so at most "
+        f"{c['steps_per_s']:.0f} steps/s if the stages of all envs overlapped perfectly"
+    )
 
 
 def main() -> None:
@@ -189,6 +277,7 @@ def main() -> None:
     finally:
         spinner.kill()
         spinner.wait()
+    limit = ceiling(path, encoder, args.camera, args.envs, args.seconds)
     torch.set_num_threads(threads)
 
     load = os.getloadavg()[0]
@@ -208,6 +297,9 @@ def main() -> None:
             f"{args.envs} vectorised envs, auto, {n} torch threads: {now:.0f} steps/s, "
             f"{now / before:.2f}x before; auto {ratio:.2f}x fp32"
         )
+    now = vector_rates["auto", 1, "now"]
+    share = now / limit["steps_per_s"]
+    print(f"\n{_describe_ceiling(limit, args.envs)}: the vector env now reaches {share:.0%} of it.")
 
 
 if __name__ == "__main__":
