@@ -19,8 +19,8 @@ Last, the ceiling of the vector env on this machine: each stage of one env step 
 one core (physics with inverse kinematics, rendering one image, encoding a core's share of the
 images, with the encoder's multiply-adds and the rate its convolutions reach, and the rest of a
 step in Python), and the steps/s that the machine's cores would give if those stages of all
-envs overlapped perfectly. A target
-above the ceiling needs a cheaper encoder or faster arithmetic (bf16), not a better schedule.
+envs overlapped perfectly. A target above the ceiling needs a cheaper encoder or faster
+arithmetic (bf16), not a better schedule.
 """
 
 from __future__ import annotations
@@ -298,8 +298,8 @@ def main() -> None:
             f"{now / before:.2f}x before; auto {ratio:.2f}x fp32"
         )
     now = vector_rates["auto", 1, "now"]
-    share = now / limit["steps_per_s"]
-    print(f"\n{_describe_ceiling(limit, args.envs)}: the vector env now reaches {share:.0%} of it.")
+    reached = now / limit["steps_per_s"]
+    print(f"\n{_describe_ceiling(limit, args.envs)}: the vector env reaches {reached:.0%} of it.")
 
 
 if __name__ == "__main__":
