@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import argparse
 import json
 import pathlib
 import shutil
@@ -115,3 +116,17 @@ def test_sac_runs_and_says_they_have_no_cloning_loss(
     run = json.loads((tmp_path / "pick/demos/oracle-sac-s0/result.json").read_text())
     assert run["algorithm"] == "sac" and run["demo_cloning"] == 0.0
     assert "no cloning loss" in capsys.readouterr().out
+
+
+def test_the_plots_title_names_the_form_of_the_embedding_reward() -> None:
+    """The state-xirl plots of sessions 19-21 could not say which reward their runs had: the
+    title names the paper's form, XIRL's, and any mix of the two options."""
+
+    def form(goal: str, distance: str) -> str:
+        args = argparse.Namespace(goal_embedding=goal, distance=distance)
+        return bench_rl.embedding_reward(args)
+
+    assert form("demo", "raw") == "the paper's embedding reward"
+    assert form("mean", "normalised") == "XIRL's embedding reward"
+    assert form("demo", "normalised") == "embedding reward: demo goal, normalised distance"
+    assert form("mean", "raw") == "embedding reward: mean goal, raw distance"

@@ -319,6 +319,8 @@ def main(argv: list[str] | None = None) -> dict[str, Any]:
                     for seed in range(args.seeds)
                 ]
     finished = train_agents([c for seeds in runs.values() for c in seeds], args.jobs)
+    rewarded = any(agent != "oracle" for agent in args.agents)
+    reward_form = embedding_reward(args) if rewarded else ""
     for stage in args.stages.split(","):
         rows, curves, heldout = {}, {}, {}
         for (run_stage, setting, agent), configs in runs.items():
@@ -337,6 +339,8 @@ def main(argv: list[str] | None = None) -> dict[str, Any]:
             else f"every agent the {args.observation}"
         )
         name = f"{args.algorithm.upper()} + HER, {stage} stage, {seen} observation"
+        if reward_form:
+            name += f", {reward_form}"
         scenes = "validation scenes" if args.select else "first test scenes"
         _plot(heldout, curves, out / f"success-{stage}{suffix}.png", name, scenes)
         results["stages"][stage] = rows
@@ -351,7 +355,8 @@ def main(argv: list[str] | None = None) -> dict[str, Any]:
         f"{args.actions} actions, {args.scenes} scenes, demos setting: {args.demo_episodes} demo "
         f"episodes, {f'cloning {cloning}' if cloning else 'no cloning loss'}; "
         f"action noise {args.action_noise}; "
-        f"wall {results['wall_s'] / 60:.1f} min\n"
+        + (f"{reward_form}; " if reward_form else "")
+        + f"wall {results['wall_s'] / 60:.1f} min\n"
     )
     header = "| stage | setting | agent | held-out success (95 % CI) | per seed |"
     print(header + " training, last 100 | env steps/s |")
@@ -394,6 +399,16 @@ def main(argv: list[str] | None = None) -> dict[str, Any]:
             + " (1: the goal does not tell them apart)"
         )
     return results
+
+
+def embedding_reward(args: argparse.Namespace) -> str:
+    """Which form of the embedding reward the runs have, for the plots' titles and the table's
+    header (the oracle's reward is the true distance either way)."""
+    if args.goal_embedding == "demo" and args.distance == "raw":
+        return "the paper's embedding reward"
+    if args.goal_embedding == "mean" and args.distance == "normalised":
+        return "XIRL's embedding reward"
+    return f"embedding reward: {args.goal_embedding} goal, {args.distance} distance"
 
 
 def demo_cloning(args: argparse.Namespace) -> float:
